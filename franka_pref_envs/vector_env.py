@@ -364,6 +364,12 @@ class FrankaVectorEnv(VectorEnv):
     # ------------------------------------------------------------------------------ render
     def render(self):
         """Frames of every env, (num_envs, height, width, 3) uint8, or None without render_mode."""
+        return self.render_batch()
+
+    def render_batch(self):
+        """Frames of every env in one array, (num_envs, height, width, 3) uint8 (numpy here, a
+        torch tensor on the device for the warp backend), or None without render_mode. This is
+        what train/ reads: one call, no per-env copies."""
         if self.render_mode is None:
             gym.logger.warn("render() called without render_mode='rgb_array'; returning None")
             return None

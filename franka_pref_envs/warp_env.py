@@ -327,7 +327,7 @@ class WarpVectorEnv(FrankaVectorEnv):
         self._rgb_t = wp.to_torch(self._rgb_wp)  # (N, H, W, 3) float32 view
         self._cam_index = 0
 
-    def render(self):
+    def render_batch(self):
         if self.render_mode is None:
             import gymnasium as gym
 
