@@ -1,6 +1,7 @@
 """SAC: the tanh-Gaussian log-probability, hyperparameters, target-update schedule, learning a
 bandit, checkpoints, and the standalone script on the real env."""
 
+import copy
 import json
 import math
 import pathlib
@@ -108,3 +109,116 @@ def test_standalone_script_on_real_env(tmp_path):
     assert 90 <= summary["sac_updates"] <= 110 and (run / "checkpoint.pt").exists()
     assert json.loads((run / "config.json").read_text())["reward"] == "progress"
     assert math.isfinite(lines[-1]["critic_loss"])
+
+
+class ReferenceSAC:
+    """The SAC update as it was written before the fused path: two separate critic MLPs, one
+    Linear layer at a time, plain Adam, a Python loop for the Polyak step. The fused agent must
+    reproduce it number for number."""
+
+    def __init__(self, agent: SAC):
+        c = agent.cfg
+        self.cfg, self.target_entropy = c, agent.target_entropy
+        self.actor = copy.deepcopy(agent.actor)
+        dims = [agent.obs_dim + agent.act_dim] + [c.hidden] * c.depth + [1]
+
+        def unstack(stacked, k):
+            layers = []
+            for i, (w, b) in enumerate(zip(stacked.weights, stacked.biases)):
+                lin = torch.nn.Linear(dims[i], dims[i + 1])
+                with torch.no_grad():
+                    lin.weight.copy_(w[k].T)
+                    lin.bias.copy_(b[k, 0])
+                layers += [lin, torch.nn.ReLU()]
+            return torch.nn.Sequential(*layers[:-1])
+
+        self.q = [unstack(agent.critic.q, k) for k in range(2)]
+        self.q_target = [copy.deepcopy(q) for q in self.q]
+        self.log_alpha = agent.log_alpha.detach().clone().requires_grad_(True)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
+        self.critic_params = [p for q in self.q for p in q.parameters()]
+        self.critic_opt = torch.optim.Adam(self.critic_params, lr=c.critic_lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=c.alpha_lr)
+        self.updates = 0
+
+    def update(self, batch):
+        c = self.cfg
+        obs, action, reward, next_obs = batch["obs"], batch["action"], batch["reward"], batch["next_obs"]
+        alpha = self.log_alpha.exp()
+        with torch.no_grad():
+            na, nlogp, _ = self.actor(next_obs)
+            x = torch.cat([next_obs, na], -1)
+            tv = torch.min(self.q_target[0](x), self.q_target[1](x)).squeeze(-1) - alpha * nlogp
+            tq = reward + c.discount * (1.0 - batch["terminated"].float()) * tv
+        x = torch.cat([obs, action], -1)
+        q1, q2 = self.q[0](x).squeeze(-1), self.q[1](x).squeeze(-1)
+        loss = torch.nn.functional.mse_loss(q1, tq) + torch.nn.functional.mse_loss(q2, tq)
+        self.critic_opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.critic_params, c.grad_clip)
+        self.critic_opt.step()
+        self.updates += 1
+        new_a, logp, _ = self.actor(obs)
+        x = torch.cat([obs, new_a], -1)
+        actor_loss = (alpha.detach() * logp - torch.min(self.q[0](x), self.q[1](x)).squeeze(-1)).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
+        self.actor_opt.step()
+        alpha_loss = (self.log_alpha.exp() * (-logp.detach() - self.target_entropy)).mean()
+        self.alpha_opt.zero_grad()
+        alpha_loss.backward()
+        self.alpha_opt.step()
+        if self.updates % c.target_update_every == 0:
+            with torch.no_grad():
+                for q, qt in zip(self.q, self.q_target):
+                    for p, tp in zip(q.parameters(), qt.parameters()):
+                        tp.lerp_(p, c.tau)
+        return loss.item(), actor_loss.item()
+
+
+def test_fused_update_matches_the_reference_update():
+    """Stacked twin critics + foreach clipping + Polyak by foreach + on-device sampling: the
+    same numbers as the straightforward update, over several updates (same seed, same batches)."""
+    torch.manual_seed(0)
+    agent = SAC(6, 3, SACConfig(hidden=64, depth=3, batch_size=64))
+    ref = ReferenceSAC(agent)
+    for i in range(6):
+        batch = _batch(64, obs_dim=6, act_dim=3, seed=i)
+        torch.manual_seed(100 + i)
+        info = agent.update(batch)
+        torch.manual_seed(100 + i)
+        critic_loss, actor_loss = ref.update(batch)
+        assert float(info["critic_loss"]) == pytest.approx(critic_loss, rel=1e-5, abs=1e-6)
+        assert float(info["actor_loss"]) == pytest.approx(actor_loss, rel=1e-5, abs=1e-6)
+    for p, r in zip(agent.actor.parameters(), ref.actor.parameters()):
+        torch.testing.assert_close(p, r, rtol=1e-5, atol=1e-6)
+    for k in range(2):
+        for i, lin in enumerate(m for m in ref.q[k] if isinstance(m, torch.nn.Linear)):
+            torch.testing.assert_close(agent.critic.q.weights[i][k].T, lin.weight, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(agent.critic.q.biases[i][k, 0], lin.bias, rtol=1e-5, atol=1e-6)
+        for i, lin in enumerate(m for m in ref.q_target[k] if isinstance(m, torch.nn.Linear)):
+            torch.testing.assert_close(agent.critic_target.q.weights[i][k].T, lin.weight, rtol=1e-5, atol=1e-6)
+    assert float(agent.log_alpha.detach()) == pytest.approx(float(ref.log_alpha.detach()), rel=1e-6)
+    assert agent.num_updates == 6 and agent.critic_updates == 6
+
+
+def test_update_from_samples_the_buffer_on_its_device():
+    from replay import ReplayBuffer
+
+    agent = SAC(4, 2, SACConfig(hidden=32, batch_size=16))
+    buf = ReplayBuffer(64, 4, 2, image_shape=None)
+    b = _batch(40)
+    buf.add(b["obs"], b["action"], b["reward"], b["next_obs"], b["terminated"])
+    target0 = [p.clone() for p in agent.critic_target.parameters()]
+    info = agent.update_from(buf, 5)
+    assert agent.num_updates == 5 and set(info) >= {"critic_loss", "q", "actor_loss", "alpha", "entropy"}
+    assert all(torch.is_tensor(v) and v.dim() == 0 for v in info.values())   # no host reads inside
+    assert not all(torch.equal(a, p) for a, p in zip(target0, agent.critic_target.parameters()))
+    # sampled indices stay inside the stored part, also after the ring wraps
+    buf2 = ReplayBuffer(8, 4, 2, image_shape=None)
+    for start in (0, 5):
+        x = torch.arange(start, start + 5, dtype=torch.float32)[:, None].repeat(1, 4)
+        buf2.add(x, torch.zeros(5, 2), torch.zeros(5), x, torch.zeros(5, dtype=torch.bool))
+    got = buf2.sample(4096)["obs"][:, 0].unique().tolist()
+    assert got == [2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]   # slots of ids 0, 1 were overwritten

@@ -16,12 +16,14 @@ The scripts in train/ are flat and import each other by putting train/ on ``sys.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
 import os
 import pathlib
 import random
 import subprocess
+import time
 import sys
 from typing import Any, Iterable
 
@@ -49,6 +51,32 @@ def resolve_device(name: str = "auto") -> torch.device:
     return torch.device(name)
 
 
+def resolve_backend(name: str, device: torch.device) -> str:
+    """Map ``--backend`` to an env backend: "auto" is MuJoCo Warp on a CUDA device when it
+    imports, else the CPU engine ("mujoco")."""
+    import importlib.util
+
+    has_warp = importlib.util.find_spec("mujoco_warp") is not None and importlib.util.find_spec("warp") is not None
+    if name == "auto":
+        return "warp" if device.type == "cuda" and has_warp else "mujoco"
+    if name == "warp" and not has_warp:
+        raise SystemExit("--backend warp needs MuJoCo Warp: pip install -e '.[gpu]' (mujoco-warp, warp-lang)")
+    if name not in ("mujoco", "warp"):
+        raise SystemExit(f"--backend must be auto, mujoco or warp, not {name!r}")
+    return name
+
+
+def to_numpy(x) -> np.ndarray:
+    """Env outputs as numpy (the warp backend returns torch tensors; this copies them to the host)."""
+    return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
+
+
+def synchronize(device: torch.device) -> None:
+    """Wait for the device's queued work (CUDA); a no-op on the CPU. For honest timers only."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def set_threads(n: int) -> None:
     """Torch intra-op threads. 0 = one thread: SAC's small MLPs gain little from more, and on a
     busy machine several spinning threads per process make updates many times slower."""
@@ -61,6 +89,34 @@ def seed_everything(seed: int) -> np.random.Generator:
     np.random.seed(seed % (2**32))
     torch.manual_seed(seed)
     return np.random.default_rng(seed)
+
+
+class Timers:
+    """Wall seconds spent per phase of a loop, accumulated: ``with timers("env"): ...``.
+
+    On a GPU most work is queued asynchronously, so a phase's host time says little about its
+    GPU time. With ``sync=True`` the device is synchronised at every phase boundary, which
+    charges GPU work to the phase that queued it (for profiling: it removes the overlap of host
+    and device work, so the whole loop runs slower)."""
+
+    def __init__(self, names, device: torch.device | str = "cpu", sync: bool = False):
+        self.totals = {k: 0.0 for k in names}
+        self.device, self.sync = torch.device(device), bool(sync)
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        if self.sync:
+            synchronize(self.device)
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            if self.sync:
+                synchronize(self.device)
+            self.totals[name] = self.totals.get(name, 0.0) + time.perf_counter() - t
+
+    def rounded(self, digits: int = 2) -> dict:
+        return {k: round(v, digits) for k, v in self.totals.items()}
 
 
 # --------------------------------------------------------------------------------------------

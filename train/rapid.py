@@ -93,15 +93,11 @@ import common  # noqa: E402
 import labelers  # noqa: E402
 from replay import ReplayBuffer  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
-from sac import SAC, UpdatesPerTransition, add_sac_args, evaluate, make_vec_env, sac_config_from_args  # noqa: E402
+from sac import (SAC, EpisodeClock, UpdatesPerTransition, add_sac_args, evaluate, make_vec_env,  # noqa: E402
+                 random_actions, sac_config_from_args, take_rows)
 
 IMAGE_SIZE = 128
 SCHEDULE_EVENTS = 5   # the first scheduled SAC iterations each get a line in events.jsonl
-
-
-def to_numpy(x) -> np.ndarray:
-    """Env outputs as numpy (the GPU backend returns torch tensors on the device)."""
-    return x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
 
 
 # --------------------------------------------------------------------------------------------
@@ -118,7 +114,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--total-steps", type=int, default=1_000_000, help="env steps of the run (paper 1M)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    g.add_argument("--backend", default="auto", choices=["auto", "mujoco", "warp"],
+                   help="env backend of the training and evaluation envs: auto = MuJoCo Warp on a CUDA device "
+                        "(when installed; then envs, replay, SAC and reward model all stay on the GPU), else MuJoCo on the CPU")
     g.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    g.add_argument("--sync-timers", action="store_true",
+                   help="profiling: synchronise the GPU at every timer boundary, so summary.json's timers_s charge GPU "
+                        "work to the phase that queued it (slower: host and GPU work no longer overlap)")
     g.add_argument("--run-dir", default=None, help="default runs/<env>-<config>-s<seed>-<time>")
     g.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
     g.add_argument("--progress-bar", action=argparse.BooleanOptionalAction, default=None,
@@ -153,7 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--reward-batch", type=int, default=64)
     g.add_argument("--reward-lr", type=float, default=3e-4)
     g.add_argument("--reward-early-stop", type=float, default=0.97, help="stop a round above this train accuracy")
-    g.add_argument("--relabel-batch", type=int, default=256)
+    g.add_argument("--relabel-batch", type=int, default=None,
+                   help="images per reward-model batch when relabelling and scoring (default 256 on the CPU, 4096 on CUDA)")
 
     g = p.add_argument_group("stability stopping (component 3)")
     g.add_argument("--stability", action=argparse.BooleanOptionalAction, default=False,
@@ -507,11 +510,11 @@ class RepresentativePool(FifoPool):
         for start in range(0, len(slots), self.batch):
             images = buffer.images[slots[start:start + self.batch]]
             if self.features == "pixels":
-                out.append(pixel_features(images, self.res).cpu())
+                out.append(pixel_features(images, self.res))
             else:
                 if ensemble is None:
                     raise ValueError("--sample-features encoder needs the reward ensemble")
-                out.append(ensemble.features(images).float().cpu())
+                out.append(ensemble.features(images).float())
         return torch.cat(out)
 
     def build(self, buffer: ReplayBuffer, ensemble: RewardEnsemble | None = None) -> None:
@@ -620,20 +623,26 @@ class Trainer:
         if not self.resuming:
             if (self.run / "checkpoint.pt").exists() or (self.run / "labels.jsonl").exists():
                 raise SystemExit(f"{self.run.path} already holds a run: use --resume {self.run.path}")
-            config = dict(vars(args), device_resolved=str(self.device), script="train/rapid.py",
+            config = dict(vars(args), device_resolved=str(self.device), backend_resolved=common.resolve_backend(
+                              args.backend, self.device), script="train/rapid.py",
                           pool=args.sampling, **common.code_version())
             key = os.environ.get(getattr(args, "api_key_env", "") or "", "")
             self.run.write_json("config.json", common.strip_secrets(config, (key,)))
 
         # envs: training envs render the next-state images; eval envs need no camera
-        self.env = make_vec_env(args.env, args.num_envs, render=True, image_size=IMAGE_SIZE)
-        self.eval_env = make_vec_env(args.env, max(1, min(args.eval_envs, args.eval_episodes)))
+        self.backend = common.resolve_backend(args.backend, self.device)
+        if args.relabel_batch is None:
+            args.relabel_batch = 4096 if self.device.type == "cuda" else 256
+        self.env = make_vec_env(args.env, args.num_envs, render=True, image_size=IMAGE_SIZE,
+                                backend=self.backend, device=self.device)
+        self.eval_env = make_vec_env(args.env, max(1, min(args.eval_envs, args.eval_episodes)),
+                                     backend=self.backend, device=self.device)
         self.goal_phrase = getattr(self.env.unwrapped, "goal_phrase", args.env)
         obs_dim = self.env.single_observation_space.shape[0]
         act_dim = self.env.single_action_space.shape[0]
         self.act_dim = act_dim
 
-        self.agent = SAC(obs_dim, act_dim, sac_config_from_args(args), self.device)
+        self.agent = SAC(obs_dim, act_dim, sac_config_from_args(args), self.device, cuda_graphs=args.cuda_graphs)
         self.ensemble = RewardEnsemble(3, IMAGE_SIZE, lr=args.reward_lr, device=self.device)
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,
                                    image_shape=(IMAGE_SIZE, IMAGE_SIZE, 3), device=self.device)
@@ -659,8 +668,11 @@ class Trainer:
         self.last_eval_step = None
         self.wall_before = 0.0        # wall seconds of earlier processes of this run
         self.calls_before = 0         # labeller calls of earlier processes of this run
-        self.timers = {k: 0.0 for k in ("env", "render", "reward_infer", "update", "label",
-                                        "reward_train", "relabel", "eval", "checkpoint")}
+        self.timers = common.Timers(("env", "render", "reward_infer", "store", "update", "label",
+                                     "reward_train", "relabel", "eval", "checkpoint"), self.device, args.sync_timers)
+        self.clock = EpisodeClock(args.num_envs, self.env.unwrapped.max_episode_steps)
+        self.last_done = None         # (terminated, truncated) of the latest step, for clock.check
+        self.labelled_at = None       # (env_steps, wall_s) when the first labelling finished
         self.stopped_reason = None
         self.train_info: dict = {}
 
@@ -686,13 +698,14 @@ class Trainer:
                                                         "last_eval_step", "pending_transitions", "schedule_logged")},
             "wall_s": self.wall_s(), "labeler_calls": self.labeler_calls(),
             "numpy_rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
             "buffer_saved": save_buffer, "buffer_total_added": self.buffer.total_added,
         }
         common.atomic_torch_save(state, self.run / "checkpoint.pt")
         self.run.write_json("checkpoint.json", {"env_steps": self.env_steps, "rounds_done": self.rounds_done,
                                                 "pairs_asked": self.pairs_asked, "buffer_saved": save_buffer,
                                                 "wall_s": round(self.wall_s(), 2)})
-        self.timers["checkpoint"] += time.time() - t
+        self.timers.totals["checkpoint"] += time.time() - t
 
     def load_checkpoint(self) -> None:
         path = self.run / "checkpoint.pt"
@@ -710,8 +723,12 @@ class Trainer:
         if self.frozen and self.args.drop_images_after_freeze:
             drop_replay_images(self.buffer)        # the saved buffer has no images either
         self.wall_before = float(state["wall_s"])
+        if self.labeled_once:
+            self.labelled_at = (self.env_steps, self.wall_before)
         self.rng.bit_generator.state = state["numpy_rng"]
         torch.set_rng_state(state["torch_rng"])
+        if self.device.type == "cuda" and state.get("cuda_rng") is not None:
+            torch.cuda.set_rng_state(state["cuda_rng"], self.device)
         if state["buffer_saved"] and (self.run / "replay.npz").exists():
             self.buffer.load(self.run / "replay.npz")
         # labeller calls: everything earlier processes asked for, including rounds after the
@@ -772,7 +789,7 @@ class Trainer:
             self.labels.append_answers(r, pairs, full, missing[done], self.env_steps)
         new_calls = self.labeler.calls - calls_before
         label_s = time.time() - t
-        self.timers["label"] += label_s
+        self.timers.totals["label"] += label_s
         answers = self.labels.answers.get(r, {})
         round_labels = np.array([answers[i] for i in sorted(answers)])
         complete = len(answers) == n
@@ -796,9 +813,10 @@ class Trainer:
         train_s = time.time() - t
         t = time.time()
         relabelled = self.buffer.relabel(lambda im: self.ensemble.reward(im, a.relabel_batch), a.relabel_batch)
+        common.synchronize(self.device)     # the relabel timer covers the GPU work
         relabel_s = time.time() - t
-        self.timers["reward_train"] += train_s
-        self.timers["relabel"] += relabel_s
+        self.timers.totals["reward_train"] += train_s
+        self.timers.totals["relabel"] += relabel_s
         pairs_total, valid_total = self.labels.count(range(self.rounds_done))
         self.run.append_jsonl("events.jsonl", {
             "event": "reward_update", "round": r, "env_steps": self.env_steps,
@@ -824,12 +842,11 @@ class Trainer:
         if self.stopped_reason is not None:
             return
         self.agent.reset_critic()
-        t = time.time()
         if len(self.buffer) >= self.args.batch_size:
-            for _ in range(self.args.first_updates):
-                self.train_info = self.agent.update(self.buffer.sample(self.args.batch_size))
-        self.timers["update"] += time.time() - t
+            with self.timers("update"):
+                self.train_info = self.agent.update_from(self.buffer, self.args.first_updates)
         self.labeled_once = True
+        self.labelled_at = (self.env_steps, self.wall_s())
         if not getattr(self.schedule, "counts_seed_transitions", False):
             self.pending_transitions = 0   # baseline: the seed phase earns no SAC updates
         self.run.append_jsonl("events.jsonl", {"event": "critic_reset", "env_steps": self.env_steps,
@@ -838,20 +855,22 @@ class Trainer:
     # -- evaluation
     def evaluate(self) -> dict:
         a = self.args
-        t = time.time()
-        ev = evaluate(self.agent, self.eval_env, a.eval_episodes, seed=a.seed + 1_000_003 * (self.evals + 1))
-        self.timers["eval"] += time.time() - t
+        if self.last_done is not None:
+            self.clock.check(*self.last_done)    # the host's episode count still matches the env
+        with self.timers("eval"):
+            ev = evaluate(self.agent, self.eval_env, a.eval_episodes, seed=a.seed + 1_000_003 * (self.evals + 1))
+        sac_info = {k: round(float(v), 5) for k, v in self.train_info.items()}   # reads the device: here only
         self.evals += 1
         self.last_eval_step = self.env_steps
         pairs_total, valid_total = self.labels.count(range(self.rounds_done))
         rec = {"env_steps": self.env_steps, "wall_s": round(self.wall_s(), 2), **ev,
                "labeler_calls": self.labeler_calls(), "labels": pairs_total, "labels_valid": valid_total,
                "label_rounds": self.rounds_done, "frozen": self.frozen, "sac_updates": self.agent.num_updates,
-               **{k: round(v, 5) for k, v in self.train_info.items()}}
+               **sac_info}
         self.run.append_jsonl("metrics.jsonl", rec)
         self.logger.scalars(self.env_steps, {f"eval/{k}": v for k, v in ev.items()})
         self.logger.scalars(self.env_steps, {"labels/calls": rec["labeler_calls"], "labels/pairs": pairs_total})
-        self.logger.scalars(self.env_steps, {f"sac/{k}": v for k, v in self.train_info.items()})
+        self.logger.scalars(self.env_steps, {f"sac/{k}": v for k, v in sac_info.items()})
         self.save_checkpoint()
         return rec
 
@@ -867,8 +886,8 @@ class Trainer:
         self.logger = common.ScalarLogger(self.run.path, enabled=a.tensorboard)
         bar = common.make_progress(a.total_steps, initial=self.env_steps, enabled=a.progress_bar)
         obs, _ = self.env.reset(seed=a.seed + 7919 * (1 + self.evals if self.resuming else 0))
-        obs = to_numpy(obs)
-        autoreset = np.zeros(a.num_envs, bool)
+        self.clock.reset()
+        autoreset = self.clock.pending
         try:
             while self.env_steps < a.total_steps and self.stopped_reason is None:
                 if a.max_wall_s is not None and time.time() - self.t0 > a.max_wall_s:
@@ -906,35 +925,34 @@ class Trainer:
         return summary
 
     def step(self, obs, autoreset, bar):
-        """One vector step: act, step, render, store, and the scheduled SAC updates."""
+        """One vector step: act, step, render, score and store, and the scheduled SAC updates.
+
+        Nothing here reads a device array on the host: on the warp backend observations,
+        actions, frames, rewards and the replay buffer stay on the GPU, which transitions to
+        keep is counted on the host (``EpisodeClock``), and the updates only queue GPU work."""
         a = self.args
-        t = time.time()
-        if self.env_steps < a.seed_steps and not self.labeled_once:
-            action = self.rng.uniform(-1, 1, size=(a.num_envs, self.act_dim)).astype(np.float32)
-        else:
-            action = self.agent.act(obs)
-        next_obs, _, term, trunc, info = self.env.step(action)
-        term, trunc = to_numpy(term).astype(bool), to_numpy(trunc).astype(bool)
-        next_obs = to_numpy(next_obs)
-        t1 = time.time()
-        images = self.env.render()
-        t2 = time.time()
+        with self.timers("env"):
+            if self.env_steps < a.seed_steps and not self.labeled_once:
+                action = random_actions(a.num_envs, self.act_dim, obs, self.rng)
+            else:
+                action = self.agent.act(obs)
+            next_obs, _, term, trunc, info = self.env.step(action)
+        with self.timers("render"):
+            images = self.env.unwrapped.render_batch()
         keep = ~autoreset   # a step after a final step only resets that env: no transition
         n_new = int(keep.sum())
         if n_new:
-            imgs = images[keep] if not torch.is_tensor(images) else images[torch.as_tensor(keep, device=images.device)]
-            reward = self.ensemble.reward(imgs)
-            t3 = time.time()
-            self.buffer.add(obs[keep], action[keep], reward, next_obs[keep], term[keep], images=imgs,
-                            progress=to_numpy(info["progress"])[keep], success=to_numpy(info["success"])[keep])
-            self.timers["reward_infer"] += t3 - t2
-        self.timers["env"] += t1 - t
-        self.timers["render"] += t2 - t1
+            o, act, no, te, im, prog, succ = take_rows(keep, obs, action, next_obs, term, images,
+                                                      info["progress"], info["success"])
+            with self.timers("reward_infer"):
+                reward = self.ensemble.reward(im, a.relabel_batch)
+            with self.timers("store"):
+                self.buffer.add(o, act, reward, no, te, images=im, progress=prog, success=succ)
+        self.last_done = (term, trunc)
         self.env_steps += n_new
         self.pending_transitions += n_new
         bar.update(n_new)
         if self.labeled_once and len(self.buffer) >= a.batch_size:
-            t = time.time()
             n_updates = self.schedule.updates_for(self.pending_transitions)
             if self.schedule_logged < SCHEDULE_EVENTS:
                 self.schedule_logged += 1
@@ -943,10 +961,17 @@ class Trainer:
                     "updates": n_updates, "credit": round(float(self.schedule.credit), 6),
                     "schedule": type(self.schedule).__name__})
             self.pending_transitions = 0
-            for _ in range(n_updates):
-                self.train_info = self.agent.update(self.buffer.sample(a.batch_size))
-            self.timers["update"] += time.time() - t
-        return next_obs, term | trunc
+            with self.timers("update"):
+                self.train_info = self.agent.update_from(self.buffer, n_updates)
+        return next_obs, self.clock.step(info)
+
+    def rate_after_labelling(self) -> float | None:
+        """Env steps per wall second from the end of the first labelling (seed phase, first
+        reward training and the critic's first updates done) to now: the loop's steady speed."""
+        if self.labelled_at is None:
+            return None
+        steps, wall = self.env_steps - self.labelled_at[0], self.wall_s() - self.labelled_at[1]
+        return round(steps / wall, 1) if wall > 0 and steps > 0 else None
 
     def summary(self) -> dict:
         metrics = self.run.read_jsonl("metrics.jsonl")
@@ -962,7 +987,10 @@ class Trainer:
             "labeler_calls": self.labeler_calls(), "labels": pairs_total, "labels_valid": valid_total,
             "label_rounds": self.rounds_done, "freeze_step": self.freeze_step,
             "sac_updates": self.agent.num_updates, "evaluations": len(metrics),
-            "timers_s": {k: round(v, 2) for k, v in self.timers.items()},
+            "timers_s": self.timers.rounded(),
+            "sync_timers": bool(self.args.sync_timers),
+            "backend": self.backend, "device": str(self.device),
+            "env_steps_per_s_after_first_labelling": self.rate_after_labelling(),
             "labeler_stats": self.labeler.stats(),
         }
 

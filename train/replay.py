@@ -85,6 +85,7 @@ class ReplayBuffer:
                        if self.image_shape is not None else None)
         self.pos = 0          # next slot to write
         self.size = 0         # entries stored (<= capacity)
+        self._size_t = torch.zeros((), dtype=torch.float64, device=self.device)  # size, for sample()
         self.total_added = 0  # entries ever added (for "recent" queries and logs)
 
     def __len__(self) -> int:
@@ -106,25 +107,44 @@ class ReplayBuffer:
                      pick(images), pick(progress), pick(success))
             self.total_added += b - self.capacity
             return
-        idx = (torch.arange(b, device=self.device) + self.pos) % self.capacity
-        self.obs[idx] = obs
-        self.next_obs[idx] = self._t(next_obs, torch.float32)
-        self.action[idx] = self._t(action, torch.float32)
-        self.reward[idx] = self._t(reward, torch.float32).reshape(b)
-        self.terminated[idx] = self._t(terminated, torch.bool).reshape(b)
-        self.progress[idx] = self._t(progress, torch.float32).reshape(b) if progress is not None else 0.0
-        self.success[idx] = self._t(success, torch.bool).reshape(b) if success is not None else False
+        # at most two contiguous slices (the second when the ring wraps): plain copies, no index
+        # tensors, and no host synchronisation for inputs already on the device
+        first = min(b, self.capacity - self.pos)
+        parts = [(slice(self.pos, self.pos + first), slice(0, first))]
+        if first < b:
+            parts.append((slice(0, b - first), slice(first, b)))
+        fields = [(self.obs, obs), (self.next_obs, self._t(next_obs, torch.float32)),
+                  (self.action, self._t(action, torch.float32)),
+                  (self.reward, self._t(reward, torch.float32).reshape(b)),
+                  (self.terminated, self._t(terminated, torch.bool).reshape(b))]
+        if progress is not None:
+            fields.append((self.progress, self._t(progress, torch.float32).reshape(b)))
+        if success is not None:
+            fields.append((self.success, self._t(success, torch.bool).reshape(b)))
         if self.images is not None:
             if images is None:
                 raise ValueError("this buffer stores images: pass images=")
-            self.images[idx] = self._t(images, torch.uint8)
+            fields.append((self.images, self._t(images, torch.uint8)))
+        for dst, src in parts:
+            for store, x in fields:
+                store[dst] = x[src]
+            if progress is None:
+                self.progress[dst] = 0.0
+            if success is None:
+                self.success[dst] = False
         self.pos = (self.pos + b) % self.capacity
         self.size = min(self.size + b, self.capacity)
+        self._size_t.fill_(self.size)
         self.total_added += b
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> dict:
-        """A uniform random minibatch (with replacement) for SAC: dict of tensors on the device."""
-        idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator)
+        """A uniform random minibatch (with replacement) for SAC: dict of tensors on the device.
+
+        The indices are drawn on the device from the stored size as a device scalar, so the
+        call never synchronises with the host and a CUDA graph can capture it (a captured
+        sample keeps drawing from the current size as the buffer fills)."""
+        u = torch.rand(batch_size, device=self.device, dtype=torch.float64, generator=generator)
+        idx = (u * self._size_t).long()
         return {"obs": self.obs[idx], "action": self.action[idx], "reward": self.reward[idx],
                 "next_obs": self.next_obs[idx], "terminated": self.terminated[idx]}
 
@@ -174,6 +194,7 @@ class ReplayBuffer:
             n = len(z["obs"])
             keep = slice(max(0, n - self.capacity), n)
             self.pos = self.size = 0
+            self._size_t.fill_(0)
             self.add(z["obs"][keep], z["action"][keep], z["reward"][keep], z["next_obs"][keep],
                      z["terminated"][keep], images=z["images"][keep] if "images" in z else None,
                      progress=z["progress"][keep], success=z["success"][keep])

@@ -117,34 +117,36 @@ class RewardEnsemble:
         """Train on every labelled pair (labels -1 are dropped here). Returns training stats."""
         labels = np.asarray(labels)
         keep = labels >= 0
-        a, b, y = images_a[keep], images_b[keep], labels[keep]
-        n = len(y)
-        stats = {"pairs": int(n), "epochs": 0, "loss": None, "acc": None}
+        n = int(keep.sum())
+        stats = {"pairs": n, "epochs": 0, "loss": None, "acc": None}
         if n == 0:
             return stats
         rng = rng or np.random.default_rng()
-        y_t = torch.as_tensor(y, dtype=torch.long, device=self.device)
+        # the labelled images go to the device once per round (uint8); minibatches are gathered
+        # there, and loss/accuracy are summed there and read once per epoch
+        rows = torch.as_tensor(np.flatnonzero(keep))
+        a = torch.as_tensor(images_a)[rows].to(self.device)
+        b = torch.as_tensor(images_b)[rows].to(self.device)
+        y_t = torch.as_tensor(labels[keep], dtype=torch.long, device=self.device)
         self.members.train()
         for epoch in range(epochs):
-            orders = [rng.permutation(n) for _ in self.members]  # each member its own shuffling
-            loss_sum, correct = 0.0, 0.0
+            orders = [torch.as_tensor(rng.permutation(n), device=self.device) for _ in self.members]
+            loss_sum = torch.zeros((), device=self.device)
+            correct = torch.zeros((), device=self.device)
             for start in range(0, n, batch_size):
                 total_loss = 0.0
-                for member, order in zip(self.members, orders):
+                for member, order in zip(self.members, orders):   # each member its own shuffling
                     idx = order[start:start + batch_size]
-                    xa = to_input(a[idx], self.device)
-                    xb = to_input(b[idx], self.device)
-                    ra, rb = member(xa), member(xb)
-                    yi = y_t[torch.as_tensor(idx, device=self.device)]
+                    ra, rb = member(to_input(a[idx], self.device)), member(to_input(b[idx], self.device))
+                    yi = y_t[idx]
                     total_loss = total_loss + bradley_terry_loss(ra, rb, yi)
-                    with torch.no_grad():
-                        correct += ((rb > ra).long() == yi).float().sum().item()
+                    correct += ((rb > ra).long() == yi).sum()
                 self.opt.zero_grad(set_to_none=True)
                 total_loss.backward()
                 self.opt.step()
-                loss_sum += total_loss.item() * len(idx)
-            acc = correct / (n * len(self.members))
-            stats.update(epochs=epoch + 1, loss=loss_sum / (n * len(self.members)), acc=acc)
+                loss_sum += total_loss.detach() * len(idx)
+            acc = float(correct) / (n * len(self.members))
+            stats.update(epochs=epoch + 1, loss=float(loss_sum) / (n * len(self.members)), acc=acc)
             if acc > early_stop_acc:
                 break
         self.rounds_trained += 1

@@ -82,18 +82,54 @@ class Actor(nn.Module):
         return action, log_prob, torch.tanh(mu)
 
 
+class StackedMLP(nn.Module):
+    """``n`` independent MLPs of the same shape, evaluated together.
+
+    Layer ``i`` of all members is one weight tensor ``(n, d_in, d_out)`` and one bias ``(n, 1,
+    d_out)``, so a forward pass is one batched matmul (``baddbmm``) per layer for all members
+    instead of ``n`` separate ones. Each member is initialised like ``mlp`` + ``orthogonal_init``
+    (orthogonal weights, zero biases). ``forward(x)`` takes ``(B, d)`` (the same input for every
+    member) or ``(n, B, d)`` and returns ``(n, B, out_dim)``."""
+
+    def __init__(self, n: int, in_dim: int, out_dim: int, hidden: int, depth: int):
+        super().__init__()
+        self.n = n
+        dims = [in_dim] + [hidden] * depth + [out_dim]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for d_in, d_out in zip(dims[:-1], dims[1:]):
+            w = torch.empty(n, d_in, d_out)
+            for k in range(n):
+                m = torch.empty(d_out, d_in)   # nn.Linear's layout, so the init is the same
+                nn.init.orthogonal_(m)
+                w[k] = m.T
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(torch.zeros(n, 1, d_out)))
+
+    def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        """``detach_params``: use the weights as constants (gradients reach ``x`` only), e.g. for
+        the actor loss, which must not spend work on critic weight gradients."""
+        h = x if x.dim() == 3 else x.unsqueeze(0).expand(self.n, *x.shape)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            if detach_params:
+                w, b = w.detach(), b.detach()
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = F.relu(h)
+        return h
+
+
 class TwinCritic(nn.Module):
-    """Two independent Q networks Q1(s, a), Q2(s, a)."""
+    """The twin Q networks Q1(s, a), Q2(s, a) as one ``StackedMLP``: both in one batched matmul
+    per layer. ``forward`` returns ``(2, B)``: row 0 is Q1, row 1 is Q2."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int, depth: int):
         super().__init__()
-        self.q1 = mlp(obs_dim + act_dim, 1, hidden, depth)
-        self.q2 = mlp(obs_dim + act_dim, 1, hidden, depth)
-        self.apply(orthogonal_init)
+        self.q = StackedMLP(2, obs_dim + act_dim, 1, hidden, depth)
 
-    def forward(self, obs: torch.Tensor, action: torch.Tensor):
-        x = torch.cat([obs, action], dim=-1)
-        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+    def forward(self, obs: torch.Tensor, action: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        return self.q(torch.cat([obs, action], dim=-1), detach_params).squeeze(-1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -132,6 +168,8 @@ def add_sac_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--tau", type=float, default=d.tau)
     g.add_argument("--target-update-every", type=int, default=d.target_update_every)
     g.add_argument("--grad-clip", type=float, default=d.grad_clip)
+    g.add_argument("--cuda-graphs", action=argparse.BooleanOptionalAction, default=True,
+                   help="on CUDA: capture the SAC update in CUDA graphs and replay them (no effect on the CPU)")
 
 
 def sac_config_from_args(args: argparse.Namespace) -> SACConfig:
@@ -142,27 +180,51 @@ def sac_config_from_args(args: argparse.Namespace) -> SACConfig:
                      grad_clip=args.grad_clip)
 
 
+GRAPH_WARMUP = 3   # eager updates (real, counted ones) on the capture stream before the first capture
+
+
 class SAC:
     """Soft Actor-Critic on state observations.
 
     ``update(batch)`` does one critic update and, on schedule, one actor + temperature update and
     one Polyak step of the target critic. ``batch`` is a dict of tensors ``obs, action, reward,
     next_obs, terminated`` as ``ReplayBuffer.sample`` returns it.
+
+    ``update_from(buffer, n)`` does ``n`` such updates, each on a fresh minibatch that
+    ``buffer.sample`` draws on the device. This is what the training loops call. On CUDA (and
+    with ``cuda_graphs``) the whole update, sampling included, is captured once in a CUDA graph
+    (two graphs: with and without the target-critic step) and replayed: one launch per update
+    instead of hundreds of kernel launches, and no host synchronisation (the optimisers are
+    ``capturable`` and fused; the schedule of actor/target updates comes from host counters).
+
+    The update returns its diagnostics as 0-dim tensors on the device (``critic_loss``, ``q``,
+    ``actor_loss``, ``alpha``, ``entropy``): reading them (``float(v)``) synchronises, so the
+    loops read them only when they log.
     """
 
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig | None = None,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", cuda_graphs: bool = True):
         self.cfg = config or SACConfig()
         self.device = torch.device(device)
         self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.cuda_graphs = bool(cuda_graphs) and self.device.type == "cuda"
         c = self.cfg
         self.actor = Actor(obs_dim, act_dim, c.hidden, c.depth, (c.log_std_min, c.log_std_max)).to(self.device)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
+        self.actor_opt = self._adam(self.actor.parameters(), c.actor_lr)
         self.log_alpha = torch.tensor(math.log(c.init_temperature), device=self.device, requires_grad=True)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=c.alpha_lr)
+        self.alpha_opt = self._adam([self.log_alpha], c.alpha_lr)
         self.target_entropy = -float(act_dim)
-        self.reset_critic()
         self.num_updates = 0
+        self.info: dict = {}
+        self._stream = None   # CUDA stream the graphs are captured on
+        self.reset_critic()
+
+    def _adam(self, params, lr: float) -> torch.optim.Adam:
+        """Adam; on CUDA fused (one kernel for all parameters) and capturable (its step count
+        lives on the device, so a CUDA graph can replay it)."""
+        if self.device.type == "cuda":
+            return torch.optim.Adam(params, lr=lr, fused=True, capturable=True)
+        return torch.optim.Adam(params, lr=lr)
 
     # -- critic reset (used after the first labelling: the critic learned from an untrained reward)
     def reset_critic(self) -> None:
@@ -171,61 +233,137 @@ class SAC:
         self.critic_target = copy.deepcopy(self.critic)
         for p in self.critic_target.parameters():
             p.requires_grad_(False)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.critic_lr)
+        self.critic_opt = self._adam(self.critic.parameters(), c.critic_lr)
         self.critic_updates = 0
+        self._drop_graphs()
+
+    def _drop_graphs(self) -> None:
+        """Forget captured graphs (they refer to tensors that were just replaced); the next
+        ``GRAPH_WARMUP`` updates run eagerly, then the graphs are captured again."""
+        self._graphs, self._warm = {}, 0
 
     @property
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.exp()
 
     @torch.no_grad()
-    def act(self, obs, deterministic: bool = False) -> np.ndarray:
-        """Actions in [-1, 1] for a batch of observations (numpy or torch)."""
+    def act(self, obs, deterministic: bool = False):
+        """Actions in [-1, 1] for a batch of observations: a numpy array for numpy input, a
+        tensor on the agent's device for tensor input (the GPU env path stays on the device)."""
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         action, _, mean_action = self.actor(obs_t)
-        return (mean_action if deterministic else action).cpu().numpy()
+        out = mean_action if deterministic else action
+        return out if torch.is_tensor(obs) else out.cpu().numpy()
 
-    def update(self, batch: dict) -> dict:
+    # -- the update
+    def _schedule(self) -> tuple[bool, bool]:
+        """(actor update, target step) for the next update, from the host counters."""
+        c = self.cfg
+        return ((self.num_updates + 1) % c.actor_update_every == 0,
+                (self.critic_updates + 1) % c.target_update_every == 0)
+
+    def _count(self) -> None:
+        self.num_updates += 1
+        self.critic_updates += 1
+
+    def _update_step(self, batch: dict, update_actor: bool, update_target: bool) -> dict:
+        """One SAC update on ``batch`` without any host synchronisation (capturable)."""
         c = self.cfg
         obs, action, reward = batch["obs"], batch["action"], batch["reward"]
         next_obs, terminated = batch["next_obs"], batch["terminated"]
 
         # critic: soft Bellman target with the min of the twin targets
         with torch.no_grad():
+            alpha = self.log_alpha.exp()
             next_action, next_logp, _ = self.actor(next_obs)
-            tq1, tq2 = self.critic_target(next_obs, next_action)
-            target_v = torch.min(tq1, tq2) - self.alpha * next_logp
+            target_v = self.critic_target(next_obs, next_action).min(0).values - alpha * next_logp
             target_q = reward + c.discount * (1.0 - terminated.float()) * target_v
-        q1, q2 = self.critic(obs, action)
-        critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
+        q = self.critic(obs, action)                               # (2, B)
+        critic_loss = (q - target_q).square().mean(1).sum()        # MSE of Q1 + MSE of Q2
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
-        nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip)
+        nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip, foreach=True)
         self.critic_opt.step()
-        self.critic_updates += 1
-        self.num_updates += 1
-        info = {"critic_loss": critic_loss.item(), "q": q1.mean().item()}
+        info = {"critic_loss": critic_loss.detach(), "q": q[0].detach().mean()}
 
-        if self.num_updates % c.actor_update_every == 0:
+        if update_actor:
             new_action, logp, _ = self.actor(obs)
-            aq1, aq2 = self.critic(obs, new_action)
-            actor_loss = (self.alpha.detach() * logp - torch.min(aq1, aq2)).mean()
+            q_new = self.critic(obs, new_action, detach_params=True).min(0).values
+            actor_loss = (alpha * logp - q_new).mean()
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
-            nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
+            nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip, foreach=True)
             self.actor_opt.step()
             # temperature: push the policy entropy towards the target entropy
-            alpha_loss = (self.alpha * (-logp.detach() - self.target_entropy)).mean()
+            alpha_loss = (self.log_alpha.exp() * (-logp.detach() - self.target_entropy)).mean()
             self.alpha_opt.zero_grad(set_to_none=True)
             alpha_loss.backward()
             self.alpha_opt.step()
-            info.update(actor_loss=actor_loss.item(), alpha=self.alpha.item(), entropy=-logp.mean().item())
+            info.update(actor_loss=actor_loss.detach(), alpha=self.log_alpha.detach().exp(),
+                        entropy=-logp.detach().mean())
 
-        if self.critic_updates % c.target_update_every == 0:
+        if update_target:
             with torch.no_grad():
-                for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
-                    tp.lerp_(p, c.tau)
+                torch._foreach_lerp_(list(self.critic_target.parameters()),
+                                     list(self.critic.parameters()), c.tau)
         return info
+
+    def update(self, batch: dict) -> dict:
+        """One update on a given minibatch (eager)."""
+        info = self._update_step(batch, *self._schedule())
+        self._count()
+        self.info.update(info)
+        return self.info
+
+    def update_from(self, buffer, n: int) -> dict:
+        """``n`` updates, each on a minibatch of ``cfg.batch_size`` that ``buffer`` samples on the
+        device; through CUDA graphs where enabled. Returns the diagnostics of the last one."""
+        if not self.cuda_graphs:
+            for _ in range(int(n)):
+                self.update(buffer.sample(self.cfg.batch_size))
+            return self.info
+        for _ in range(int(n)):
+            flags = self._schedule()
+            key = (id(buffer), flags)
+            if key not in self._graphs and self._warm < GRAPH_WARMUP:
+                self._on_side_stream(lambda: self.update(buffer.sample(self.cfg.batch_size)))
+                self._warm += 1
+                continue
+            if key not in self._graphs:
+                self._capture(buffer, flags)
+            graph, out = self._graphs[key]
+            graph.replay()
+            self._count()
+            self.info.update(out)
+        return self.info
+
+    def _on_side_stream(self, fn):
+        """Run ``fn`` on the capture stream, ordered after and before the current stream's work
+        (eager warm-up before a capture must run on the stream that is captured)."""
+        if self._stream is None:
+            self._stream = torch.cuda.Stream(self.device)
+        current = torch.cuda.current_stream(self.device)
+        self._stream.wait_stream(current)
+        with torch.cuda.stream(self._stream):
+            out = fn()
+        current.wait_stream(self._stream)
+        return out
+
+    def _capture(self, buffer, flags: tuple[bool, bool]) -> None:
+        """Record one update (sampling included) with these flags into a CUDA graph (each graph
+        with its own small memory pool, so replays in any order are safe). The diagnostics
+        are cloned inside the graph: ``out`` holds the values of its latest replay."""
+        graph = torch.cuda.CUDAGraph()
+
+        def record():
+            with torch.cuda.graph(graph, stream=self._stream):
+                info = self._update_step(buffer.sample(self.cfg.batch_size), *flags)
+                out = {k: v.clone() for k, v in info.items()}
+            return out
+
+        torch.cuda.synchronize(self.device)
+        out = self._on_side_stream(record)
+        self._graphs[(id(buffer), flags)] = (graph, out)
 
     # -- checkpointing
     def state_dict(self) -> dict:
@@ -247,6 +385,7 @@ class SAC:
             self.log_alpha.copy_(state["log_alpha"].to(self.device))
         self.num_updates = int(state["num_updates"])
         self.critic_updates = int(state["critic_updates"])
+        self._drop_graphs()   # the optimisers' state tensors are new
 
 
 class UpdatesPerTransition:
@@ -274,16 +413,75 @@ class UpdatesPerTransition:
 
 
 # --------------------------------------------------------------------------------------------
-# evaluation (shared with rapid.py)
+# env helpers and evaluation (shared with rapid.py)
 # --------------------------------------------------------------------------------------------
+class EpisodeClock:
+    """Which envs' next ``step()`` only resets them (gymnasium's NextStep autoreset), known on
+    the host without reading the env's device arrays.
+
+    Every episode of these reward-free tasks lasts ``max_steps`` (they never terminate); an env
+    whose physics blew up restarts its episode at once (``info["physics_reset"]``, rare). So the
+    host can count, and the GPU loop need not copy ``terminated | truncated`` back every step.
+    ``check(terminated, truncated)`` compares the count with the env's own flags (the loops call
+    it when they synchronise anyway, at evaluation) and raises if they ever disagree.
+    """
+
+    def __init__(self, num_envs: int, max_steps: int):
+        self.max_steps = int(max_steps)
+        self.steps = np.zeros(num_envs, np.int64)
+        self.pending = np.zeros(num_envs, bool)   # True: this env's next step is a reset step
+
+    def reset(self) -> None:
+        self.steps[:] = 0
+        self.pending[:] = False
+
+    def step(self, info: dict) -> np.ndarray:
+        """Advance after one ``env.step``; returns (and keeps) the autoreset mask for the next."""
+        self.steps = np.where(self.pending, 0, self.steps + 1)
+        if "physics_reset" in info:
+            self.steps[common.to_numpy(info["physics_reset"]).astype(bool)] = 0
+        self.pending = self.steps >= self.max_steps
+        return self.pending
+
+    def check(self, terminated, truncated) -> None:
+        done = common.to_numpy(terminated).astype(bool) | common.to_numpy(truncated).astype(bool)
+        if not np.array_equal(done, self.pending):
+            raise RuntimeError(f"episode bookkeeping disagrees with the env: env done {np.flatnonzero(done)}, "
+                               f"counted {np.flatnonzero(self.pending)} (an env that terminates early?)")
+
+
+def random_actions(num_envs: int, act_dim: int, like, rng: np.random.Generator):
+    """Uniform actions in [-1, 1]: numpy from ``rng`` for numpy observations ``like``; a tensor
+    drawn on the observations' device (torch's generator) for tensor observations."""
+    if torch.is_tensor(like):
+        return torch.rand(num_envs, act_dim, device=like.device) * 2 - 1
+    return rng.uniform(-1, 1, size=(num_envs, act_dim)).astype(np.float32)
+
+
+def take_rows(keep: np.ndarray, *arrays):
+    """``arrays`` restricted to the rows where the host mask ``keep`` is True (numpy or device
+    tensors). All rows kept (the common case): the arrays themselves, no copy, no index tensor."""
+    if keep.all():
+        return arrays
+    rows = np.flatnonzero(keep)
+    out = []
+    for x in arrays:
+        if torch.is_tensor(x):
+            out.append(x[torch.as_tensor(rows, device=x.device)])
+        else:
+            out.append(np.asarray(x)[rows])
+    return tuple(out)
+
+
 def evaluate(agent: SAC, eval_env, episodes: int, seed: int) -> dict:
-    """Run ``episodes`` deterministic episodes on the vector env ``eval_env``.
+    """Run ``episodes`` deterministic episodes on the vector env ``eval_env`` (either backend).
 
     All its envs start together and, with a fixed episode length, end together; rounds of
     ``num_envs`` episodes are played until ``episodes`` are done. Success of an episode: the env
     reported success at any step of it (MetaWorld's convention); ``success_final``: at its last step.
     """
     n = eval_env.num_envs
+    np_ = common.to_numpy
     ever, final, progress = [], [], []
     rounds = math.ceil(episodes / n)
     for r in range(rounds):
@@ -295,11 +493,11 @@ def evaluate(agent: SAC, eval_env, episodes: int, seed: int) -> dict:
         while not done.all():
             obs, _, term, trunc, info = eval_env.step(agent.act(obs, deterministic=True))
             live = ~done
-            succ = np.asarray(info.get("success", np.zeros(n, bool)), bool)
+            succ = np_(info["success"]).astype(bool)
             hit |= succ & live
             last_success = np.where(live, succ, last_success)
-            last_progress = np.where(live, np.asarray(info.get("progress", np.zeros(n)), np.float32), last_progress)
-            done |= np.asarray(term, bool) | np.asarray(trunc, bool)
+            last_progress = np.where(live, np_(info["progress"]).astype(np.float32), last_progress)
+            done |= np_(term).astype(bool) | np_(trunc).astype(bool)
         ever += hit.tolist()
         final += last_success.tolist()
         progress += last_progress.tolist()
@@ -308,8 +506,11 @@ def evaluate(agent: SAC, eval_env, episodes: int, seed: int) -> dict:
             "final_progress": float(np.mean(progress)), "episodes": len(ever)}
 
 
-def make_vec_env(env_id: str, num_envs: int, render: bool = False, image_size: int = 128):
-    """``gymnasium.make_vec`` for the franka_pref_envs ids (imports the package to register them)."""
+def make_vec_env(env_id: str, num_envs: int, render: bool = False, image_size: int = 128,
+                 backend: str = "mujoco", device: torch.device | str | None = None):
+    """``gymnasium.make_vec`` for the franka_pref_envs ids (imports the package to register them).
+    ``backend="warp"`` builds the MuJoCo Warp env on ``device`` (its arrays are torch tensors
+    there); ``mujoco`` the CPU one (numpy)."""
     import gymnasium
     try:
         import franka_pref_envs  # noqa: F401  (registers the ids)
@@ -318,6 +519,8 @@ def make_vec_env(env_id: str, num_envs: int, render: bool = False, image_size: i
     kwargs = {}
     if render:
         kwargs.update(render_mode="rgb_array", width=image_size, height=image_size)
+    if backend == "warp":
+        kwargs.update(backend="warp", device=str(device or "cpu"))
     return gymnasium.make_vec(env_id, num_envs=num_envs, **kwargs)
 
 
@@ -337,7 +540,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--eval-every", type=int, default=10_000)
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="auto")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    p.add_argument("--backend", default="auto", choices=["auto", "mujoco", "warp"],
+                   help="env backend: auto = MuJoCo Warp on a CUDA device (when installed), else MuJoCo on the CPU")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--max-wall-s", type=float, default=None,
                    help="stop (evaluate, write the summary) after this many seconds")
@@ -356,13 +561,15 @@ def main(argv=None) -> dict:
     rng = common.seed_everything(args.seed)
     run = common.RunDir(args.run_dir or common.default_run_dir(args.env, f"sac-{args.reward}", args.seed))
     config = dict(vars(args), device=str(device), script="train/sac.py", **common.code_version())
-    run.write_json("config.json", common.strip_secrets(config))
 
-    env = make_vec_env(args.env, args.num_envs)
-    eval_env = make_vec_env(args.env, min(args.eval_episodes, 10))
+    backend = common.resolve_backend(args.backend, device)
+    config["backend_resolved"] = backend
+    run.write_json("config.json", common.strip_secrets(config))
+    env = make_vec_env(args.env, args.num_envs, backend=backend, device=device)
+    eval_env = make_vec_env(args.env, min(args.eval_episodes, 10), backend=backend, device=device)
     obs_dim = env.single_observation_space.shape[0]
     act_dim = env.single_action_space.shape[0]
-    agent = SAC(obs_dim, act_dim, sac_config_from_args(args), device)
+    agent = SAC(obs_dim, act_dim, sac_config_from_args(args), device, cuda_graphs=args.cuda_graphs)
     buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim, image_shape=None, device=device)
     schedule = UpdatesPerTransition(args.updates_per_step)
     logger = common.ScalarLogger(run.path)
@@ -370,41 +577,41 @@ def main(argv=None) -> dict:
 
     t0 = time.time()
     obs, _ = env.reset(seed=args.seed)
-    autoreset = np.zeros(args.num_envs, bool)  # True: this env's next step() is a reset step
+    clock = EpisodeClock(args.num_envs, env.unwrapped.max_episode_steps)
+    keep = np.ones(args.num_envs, bool)   # False: this env's step only resets it (no transition)
     env_steps, next_eval, metrics = 0, args.eval_every, []
     train_info: dict = {}
     out_of_time = False
     while env_steps < args.total_steps and not out_of_time:
         if env_steps < args.seed_steps:
-            action = rng.uniform(-1, 1, size=(args.num_envs, act_dim)).astype(np.float32)
+            action = random_actions(args.num_envs, act_dim, obs, rng)
         else:
             action = agent.act(obs)
         next_obs, _, term, trunc, info = env.step(action)
-        keep = ~autoreset  # the step after a final step only resets that env: not a transition
-        reward = np.asarray(info["progress"] if args.reward == "progress" else info["success"], np.float32)
+        reward = info["progress"] if args.reward == "progress" else info["success"]
         n_new = int(keep.sum())
         if n_new:
-            buffer.add(obs[keep], action[keep], reward[keep], next_obs[keep], np.asarray(term)[keep])
-        autoreset = np.asarray(term, bool) | np.asarray(trunc, bool)
+            buffer.add(*take_rows(keep, obs, action, reward, next_obs, term))
+        keep = ~clock.step(info)
         obs = next_obs
         env_steps += n_new
         bar.update(n_new)
 
         if env_steps >= args.seed_steps and len(buffer) >= args.batch_size:
-            for _ in range(schedule.updates_for(n_new)):
-                train_info = agent.update(buffer.sample(args.batch_size))
+            train_info = agent.update_from(buffer, schedule.updates_for(n_new))
 
         out_of_time = args.max_wall_s is not None and time.time() - t0 > args.max_wall_s
         if env_steps >= next_eval or env_steps >= args.total_steps or out_of_time:
             next_eval += args.eval_every
+            clock.check(term, trunc)
             ev = evaluate(agent, eval_env, args.eval_episodes, seed=args.seed + 1_000_000)
+            scalars = {k: round(float(v), 5) for k, v in train_info.items()}
             rec = {"env_steps": env_steps, "wall_s": round(time.time() - t0, 2), **ev,
-                   "sac_updates": agent.num_updates,
-                   **{k: round(v, 5) for k, v in train_info.items()}}
+                   "sac_updates": agent.num_updates, **scalars}
             metrics.append(rec)
             run.append_jsonl("metrics.jsonl", rec)
             logger.scalars(env_steps, {f"eval/{k}": v for k, v in ev.items()})
-            logger.scalars(env_steps, {f"train/{k}": v for k, v in train_info.items()})
+            logger.scalars(env_steps, {f"train/{k}": v for k, v in scalars.items()})
             bar.write(f"steps {env_steps:>8d}  success {ev['success']:.2f}  "
                       f"progress {ev['final_progress']:.3f}  wall {rec['wall_s']:.0f}s")
             common.atomic_torch_save({"sac": agent.state_dict(), "env_steps": env_steps},
