@@ -40,26 +40,42 @@ def gl_backend() -> str:
     return "glfw" if os.environ.get("DISPLAY") else "egl"
 
 
+class OpenGLUnavailable(RuntimeError):
+    """The CPU backend's camera found no working OpenGL (EGL, OSMesa or a display)."""
+
+
+def gl_help(backend: str, error: BaseException | str) -> str:
+    """What failed, which library is missing, and the ways out."""
+    import ctypes.util
+
+    missing = [name for lib, name in (("EGL", "libEGL.so.1"), ("OSMesa", "libOSMesa.so"))
+               if not ctypes.util.find_library(lib)]
+    lines = [f"the CPU camera could not start OpenGL with MUJOCO_GL={backend}: {error}"]
+    if missing:
+        lines.append(f"not found on this machine: {', '.join(missing)}")
+    lines.append("fixes: install EGL (Debian/Ubuntu: apt-get install libegl1 libgl1-mesa-dri; "
+                 "MUJOCO_GL=egl, the default without a display), or OSMesa (apt-get install libosmesa6; "
+                 "MUJOCO_GL=osmesa), or on a machine with a CUDA GPU use the warp backend, which renders "
+                 "without OpenGL (gymnasium.make_vec(..., backend='warp'); train/: --backend warp)")
+    return "; ".join(lines)
+
+
 def _make_gl_context(width: int, height: int):
     backend = gl_backend()
-    if backend == "egl":
-        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-        from mujoco.egl import GLContext
-    elif backend == "osmesa":
-        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
-        from mujoco.osmesa import GLContext
-    elif backend == "glfw":
-        from mujoco.glfw import GLContext
-    else:
+    if backend not in ("egl", "osmesa", "glfw"):
         raise ValueError(f"MUJOCO_GL={backend!r}: expected one of egl, osmesa, glfw")
     try:
+        if backend == "egl":
+            os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+            from mujoco.egl import GLContext
+        elif backend == "osmesa":
+            os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+            from mujoco.osmesa import GLContext
+        else:
+            from mujoco.glfw import GLContext
         return GLContext(width, height)
-    except Exception as exc:  # pragma: no cover - depends on the machine's GL stack
-        raise RuntimeError(
-            f"could not create an OpenGL context with MUJOCO_GL={backend}: {exc}. On a headless "
-            "Debian/Ubuntu machine install libegl1 and libgl1-mesa-dri (EGL) or libosmesa6 "
-            "(OSMesa, with MUJOCO_GL=osmesa)."
-        ) from exc
+    except Exception as exc:  # PyOpenGL without its library fails with AttributeError/ImportError
+        raise OpenGLUnavailable(gl_help(backend, f"{type(exc).__name__}: {exc}")) from exc
 
 
 def grid_shape(n: int) -> tuple[int, int]:
@@ -102,8 +118,11 @@ class TiledRenderer:
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, buf_w)
         model.vis.global_.offheight = max(model.vis.global_.offheight, buf_h)
         self._gl = _make_gl_context(buf_w, buf_h)
-        self._gl.make_current()
-        self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        try:
+            self._gl.make_current()
+            self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        except Exception as exc:  # e.g. GLFW without a display: the context exists but is unusable
+            raise OpenGLUnavailable(gl_help(gl_backend(), f"{type(exc).__name__}: {exc}")) from exc
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
         self._scene = mujoco.MjvScene(model, maxgeom=max(200, 2 * model.ngeom))
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,

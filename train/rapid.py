@@ -155,6 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--reward-batch", type=int, default=64)
     g.add_argument("--reward-lr", type=float, default=3e-4)
     g.add_argument("--reward-early-stop", type=float, default=0.97, help="stop a round above this train accuracy")
+    g.add_argument("--reward-bf16", action=argparse.BooleanOptionalAction, default=False,
+                   help="reward-model inference (scoring new frames, relabelling, encoder features) under bfloat16 "
+                        "autocast; training stays float32")
     g.add_argument("--relabel-batch", type=int, default=None,
                    help="images per reward-model batch when relabelling and scoring (default 256 on the CPU, 4096 on CUDA)")
 
@@ -643,7 +646,8 @@ class Trainer:
         self.act_dim = act_dim
 
         self.agent = SAC(obs_dim, act_dim, sac_config_from_args(args), self.device, cuda_graphs=args.cuda_graphs)
-        self.ensemble = RewardEnsemble(3, IMAGE_SIZE, lr=args.reward_lr, device=self.device)
+        self.ensemble = RewardEnsemble(3, IMAGE_SIZE, lr=args.reward_lr, device=self.device,
+                                       bf16_inference=args.reward_bf16)
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,
                                    image_shape=(IMAGE_SIZE, IMAGE_SIZE, 3), device=self.device)
         self.labels = LabelStore(self.run)

@@ -74,8 +74,11 @@ class RewardEnsemble:
     """Three ``RewardCNN`` members, one Adam over all of them."""
 
     def __init__(self, n_members: int = 3, image_size: int = 128, lr: float = 3e-4,
-                 device: torch.device | str = "cpu", seed: int | None = None):
+                 device: torch.device | str = "cpu", seed: int | None = None, bf16_inference: bool = False):
         self.device = torch.device(device)
+        # inference only (scoring, relabelling, pool features): the convolutions under bfloat16
+        # autocast, the linear head and tanh in float32; training always runs in float32
+        self.bf16_inference = bool(bf16_inference)
         if seed is not None:
             torch.manual_seed(seed)
         self.members = nn.ModuleList([RewardCNN(image_size) for _ in range(n_members)]).to(self.device)
@@ -84,6 +87,9 @@ class RewardEnsemble:
         self.rounds_trained = 0
 
     # -- inference
+    def _autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16_inference)
+
     @torch.no_grad()
     def member_rewards(self, images, batch_size: int = 256) -> torch.Tensor:
         """(n_members, B) rewards for uint8 images (B, H, W, 3)."""
@@ -91,7 +97,9 @@ class RewardEnsemble:
         out = []
         for start in range(0, len(images), batch_size):
             x = to_input(images[start:start + batch_size], self.device)
-            out.append(torch.stack([m(x) for m in self.members]))
+            with self._autocast():
+                feats = [m.features(x) for m in self.members]
+            out.append(torch.stack([torch.tanh(m.head(f.float())).squeeze(-1) for m, f in zip(self.members, feats)]))
         if not out:
             return torch.zeros((len(self.members), 0), device=self.device)
         return torch.cat(out, dim=1)
@@ -107,7 +115,8 @@ class RewardEnsemble:
         out = []
         for start in range(0, len(images), batch_size):
             x = to_input(images[start:start + batch_size], self.device)
-            out.append(torch.cat([m.features(x) for m in self.members], dim=1))
+            with self._autocast():
+                out.append(torch.cat([m.features(x) for m in self.members], dim=1).float())
         return torch.cat(out) if out else torch.zeros((0, len(self.members) * feature_dim(self.image_size)))
 
     # -- training

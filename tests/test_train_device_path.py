@@ -1,0 +1,104 @@
+"""The pieces of the GPU training path, on the CPU (CI has no GPU): the host-side episode
+clock, row selection for numpy and tensors, tensor-in/tensor-out acting, buffer inputs that are
+already tensors, bfloat16 reward inference, the backend choice and the phase timers."""
+
+import argparse
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "train"))
+torch.set_num_threads(1)
+import common  # noqa: E402
+from replay import ReplayBuffer  # noqa: E402
+from reward_model import RewardEnsemble  # noqa: E402
+from sac import SAC, SACConfig, EpisodeClock, random_actions, take_rows  # noqa: E402
+
+
+def test_episode_clock_matches_the_real_env():
+    """The host count of NextStep autoresets agrees with the env's own truncation flags."""
+    gym = pytest.importorskip("gymnasium")
+    import franka_pref_envs  # noqa: F401
+
+    env = gym.make_vec("FrankaPushButton-v0", num_envs=3, max_episode_steps=4)
+    env.reset(seed=0)
+    clock = EpisodeClock(3, env.unwrapped.max_episode_steps)
+    pattern = []
+    for _ in range(11):
+        _, _, term, trunc, info = env.step(np.zeros((3, 8), np.float32))
+        pending = clock.step(info).copy()
+        clock.check(term, trunc)                     # raises on any disagreement
+        pattern.append(bool(pending[0]))
+    # 4 steps, then one reset step, repeated: done after steps 4 and 9
+    assert pattern == [False, False, False, True, False, False, False, False, True, False, False]
+    env.close()
+
+
+def test_episode_clock_physics_reset_and_disagreement():
+    clock = EpisodeClock(2, max_steps=3)
+    clock.step({})
+    clock.step({"physics_reset": torch.tensor([True, False])})   # env 0 restarted its episode
+    assert clock.step({}).tolist() == [False, True]
+    with pytest.raises(RuntimeError, match="bookkeeping"):
+        clock.check(np.zeros(2, bool), np.zeros(2, bool))
+
+
+def test_take_rows_numpy_and_tensors():
+    keep = np.array([True, False, True])
+    a, t = np.arange(6).reshape(3, 2), torch.arange(3)
+    ra, rt = take_rows(keep, a, t)
+    assert ra.tolist() == [[0, 1], [4, 5]] and rt.tolist() == [0, 2]
+    same_a, same_t = take_rows(np.ones(3, bool), a, t)
+    assert same_a is a and same_t is t                # all kept: no copies
+
+
+def test_acting_and_storing_stay_in_the_input_type():
+    agent = SAC(5, 8, SACConfig(hidden=16, batch_size=4))
+    obs_t = torch.randn(3, 5)
+    act_t = agent.act(obs_t)
+    assert torch.is_tensor(act_t) and act_t.shape == (3, 8) and act_t.abs().max() <= 1
+    assert isinstance(agent.act(obs_t.numpy()), np.ndarray)
+    rnd = random_actions(3, 8, obs_t, np.random.default_rng(0))
+    assert torch.is_tensor(rnd) and rnd.min() >= -1 and rnd.max() <= 1
+    assert isinstance(random_actions(3, 8, obs_t.numpy(), np.random.default_rng(0)), np.ndarray)
+    buf = ReplayBuffer(4, 5, 8, image_shape=(8, 8, 3))
+    imgs = torch.randint(0, 256, (3, 8, 8, 3), dtype=torch.uint8)
+    for _ in range(2):   # 6 entries into 4 slots: the second add wraps
+        buf.add(obs_t, act_t, torch.ones(3), obs_t, torch.zeros(3, dtype=torch.bool), images=imgs,
+                progress=torch.full((3,), 0.5), success=torch.ones(3, dtype=torch.bool))
+    assert len(buf) == 4 and buf.pos == 2 and float(buf._size_t) == 4
+    assert torch.equal(buf.images[0], imgs[1]) and torch.equal(buf.images[3], imgs[0])
+    assert buf.success.all() and torch.allclose(buf.progress, torch.full((4,), 0.5))
+
+
+def test_bf16_inference_is_close_to_float32():
+    ens = RewardEnsemble(3, 64, seed=0)
+    imgs = torch.randint(0, 256, (6, 64, 64, 3), dtype=torch.uint8)
+    for m in ens.members:   # a head with real weight, so rewards are not all ~0
+        torch.nn.init.normal_(m.head.weight, std=1.0)
+    r32 = ens.reward(imgs)
+    ens.bf16_inference = True
+    r16 = ens.reward(imgs)
+    assert r16.dtype == torch.float32
+    assert (r16 - r32).abs().max() < 0.02 and r32.std() > 0.01
+
+
+def test_backend_choice():
+    cpu = torch.device("cpu")
+    assert common.resolve_backend("auto", cpu) == "mujoco"
+    assert common.resolve_backend("mujoco", cpu) == "mujoco"
+    with pytest.raises(SystemExit):
+        common.resolve_backend("vulkan", cpu)
+
+
+def test_timers_accumulate():
+    timers = common.Timers(["a"], "cpu", sync=True)
+    for _ in range(2):
+        with timers("a"):
+            sum(range(1000))
+    with timers("b"):
+        pass
+    assert timers.totals["a"] > 0 and "b" in timers.totals and set(timers.rounded()) == {"a", "b"}

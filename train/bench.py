@@ -1,0 +1,208 @@
+"""Speed of the training loop's parts, in one process on one device, as a table and JSON lines.
+
+    python train/bench.py --device cuda                      # everything (needs MuJoCo Warp for 'loop')
+    python train/bench.py --device cpu --parts sac,reward    # what runs anywhere
+
+Parts (``--parts``, comma separated):
+
+  sac     ms per SAC update (batch ``--batch-size``, 256x3 nets, minibatches sampled from a
+          replay buffer on the device): the eager update vs the CUDA-graph path that the loops
+          use (``SAC.update_from``). Median over ``--repeats`` timed blocks of ``--updates``.
+  reward  the reward ensemble: scoring one step's frames (``--num-envs`` images), relabelling
+          ``--relabel-images`` stored images (images/s), float32 and bfloat16 autocast.
+  pool    building RAPID's representative query pool (farthest-point sampling over
+          ``--candidates`` images; pixel and encoder features).
+  loop    the whole loop: ``train/rapid.py --config C5`` with the oracle for ``--loop-steps`` env
+          steps (``--num-envs`` envs), env steps/s after the first labelling; then the same run
+          with ``--sync-timers`` for an honest per-phase breakdown (GPU work charged to the phase
+          that queued it).
+
+Every timing synchronises the device before reading the clock. Numbers depend on the card:
+quote them with the device name the output gives.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import common  # noqa: E402
+from replay import ReplayBuffer  # noqa: E402
+from reward_model import RewardEnsemble  # noqa: E402
+from sac import SAC, SACConfig  # noqa: E402
+
+OBS_DIM, ACT_DIM, IMAGE = 33, 8, (128, 128, 3)
+
+
+def timed(fn, device, repeats: int) -> list[float]:
+    """Seconds of ``fn()`` per repeat, the device synchronised around each."""
+    out = []
+    for _ in range(repeats):
+        common.synchronize(device)
+        t = time.perf_counter()
+        fn()
+        common.synchronize(device)
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    import platform
+    return f"CPU ({platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads)"
+
+
+def bench_sac(args, device) -> list[dict]:
+    torch.manual_seed(0)
+    buf = ReplayBuffer(100_000, OBS_DIM, ACT_DIM, image_shape=None, device=device)
+    n = 100_000
+    buf.add(torch.randn(n, OBS_DIM, device=device), torch.rand(n, ACT_DIM, device=device) * 2 - 1,
+            torch.randn(n, device=device), torch.randn(n, OBS_DIM, device=device),
+            torch.zeros(n, dtype=torch.bool, device=device))
+    cfg = SACConfig(batch_size=args.batch_size)
+    rows = []
+    modes = [("eager", False)] + ([("cuda_graphs", True)] if device.type == "cuda" else [])
+    for name, graphs in modes:
+        agent = SAC(OBS_DIM, ACT_DIM, cfg, device, cuda_graphs=graphs)
+        agent.update_from(buf, 10)          # warm-up (and, with graphs, the captures)
+        k = args.updates if graphs or device.type == "cuda" else max(5, args.updates // 10)
+        secs = timed(lambda: agent.update_from(buf, k), device, args.repeats)
+        ms = 1000 * statistics.median(secs) / k
+        rows.append({"part": "sac", "mode": name, "batch": args.batch_size, "updates_per_block": k,
+                     "ms_per_update": round(ms, 4), "updates_per_s": round(1000 / ms, 1)})
+    return rows
+
+
+def bench_reward(args, device) -> list[dict]:
+    rows = []
+    gen = torch.Generator(device="cpu").manual_seed(0)
+    frames = torch.randint(0, 256, (args.num_envs, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
+    stored = torch.randint(0, 256, (args.relabel_images, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
+    batch = 4096 if device.type == "cuda" else 256
+    for bf16 in (False, True):
+        ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, bf16_inference=bf16)
+        ens.reward(frames)
+        step = timed(lambda: ens.reward(frames), device, max(args.repeats, 20))
+        ens.reward(stored[:batch], batch)
+        rel = timed(lambda: ens.reward(stored, batch), device, args.repeats)
+        rows.append({"part": "reward", "dtype": "bf16-autocast" if bf16 else "float32",
+                     "score_step_ms": round(1000 * statistics.median(step), 3), "step_images": args.num_envs,
+                     "relabel_images_per_s": round(args.relabel_images / statistics.median(rel)),
+                     "relabel_images": args.relabel_images, "relabel_batch": batch})
+    return rows
+
+
+def bench_pool(args, device) -> list[dict]:
+    import rapid
+
+    rows = []
+    buf = ReplayBuffer(args.candidates, OBS_DIM, ACT_DIM, IMAGE, device=device)
+    gen = torch.Generator(device="cpu").manual_seed(1)
+    imgs = torch.randint(0, 256, (args.candidates, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
+    z = torch.zeros(args.candidates, device=device)
+    buf.add(torch.zeros(args.candidates, OBS_DIM, device=device), torch.zeros(args.candidates, ACT_DIM, device=device),
+            z, torch.zeros(args.candidates, OBS_DIM, device=device), z.bool(), images=imgs)
+    ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0)
+    for features in ("pixels", "encoder"):
+        pool = rapid.RepresentativePool(args.candidates, 50, features, 16)
+        pool.build(buf, ens)
+        secs = timed(lambda: pool.build(buf, ens), device, args.repeats)
+        rows.append({"part": "pool", "features": features, "candidates": args.candidates, "pool": 50,
+                     "build_s": round(statistics.median(secs), 4)})
+    return rows
+
+
+def bench_loop(args, device) -> list[dict]:
+    import rapid
+
+    rows = []
+    for sync in (False, True):
+        with tempfile.TemporaryDirectory() as tmp:
+            argv = ["--env", args.env, "--config", "C5", "--num-envs", str(args.num_envs),
+                    "--total-steps", str(args.loop_steps), "--seed-steps", str(args.seed_steps),
+                    "--eval-every", str(10 * args.loop_steps), "--eval-episodes", "10",
+                    "--device", str(device), "--backend", args.backend, "--run-dir", f"{tmp}/run",
+                    "--no-progress-bar", "--no-tensorboard", "--replay-capacity", str(args.replay_capacity)]
+            if sync:
+                argv.append("--sync-timers")
+            t = time.perf_counter()
+            summary = rapid.main(argv)
+            wall = time.perf_counter() - t
+        rows.append({"part": "loop", "sync_timers": sync, "env": args.env, "num_envs": args.num_envs,
+                     "env_steps": summary["env_steps"], "backend": summary["backend"],
+                     "steps_per_s_after_first_labelling": summary["env_steps_per_s_after_first_labelling"],
+                     "process_wall_s": round(wall, 1), "timers_s": summary["timers_s"],
+                     "sac_updates": summary["sac_updates"], "labeler_calls": summary["labeler_calls"]})
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    lines = []
+    for r in rows:
+        p = r["part"]
+        if p == "sac":
+            lines.append(f"SAC update ({r['mode']}, batch {r['batch']}): {r['ms_per_update']:.3f} ms "
+                         f"({r['updates_per_s']:,.0f} updates/s)")
+        elif p == "reward":
+            lines.append(f"reward model ({r['dtype']}): scoring {r['step_images']} frames {r['score_step_ms']:.2f} ms; "
+                         f"relabel {r['relabel_images_per_s']:,} images/s")
+        elif p == "pool":
+            lines.append(f"representative pool ({r['features']}, {r['candidates']} candidates): {r['build_s']:.3f} s")
+        elif p == "loop":
+            what = "with --sync-timers" if r["sync_timers"] else "free-running"
+            lines.append(f"loop C5 {r['env']} x{r['num_envs']} ({r['backend']}, {what}): "
+                         f"{r['steps_per_s_after_first_labelling']} env steps/s after the first labelling; "
+                         f"timers {r['timers_s']}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--parts", default="sac,reward,pool,loop")
+    p.add_argument("--batch-size", type=int, default=512)
+    p.add_argument("--updates", type=int, default=250, help="SAC updates per timed block")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--num-envs", type=int, default=50)
+    p.add_argument("--relabel-images", type=int, default=20_000)
+    p.add_argument("--candidates", type=int, default=5000)
+    p.add_argument("--env", default="FrankaPushButton-v0")
+    p.add_argument("--backend", default="auto")
+    p.add_argument("--loop-steps", type=int, default=20_000, help="env steps of each loop run (seed phase included)")
+    p.add_argument("--seed-steps", type=int, default=10_000)
+    p.add_argument("--replay-capacity", type=int, default=100_000)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default=None, help="also append the rows as JSON lines to this file")
+    args = p.parse_args(argv)
+    device = common.resolve_device(args.device)
+    common.set_threads(args.threads)
+    header = {"part": "device", "device": str(device), "name": device_name(device), "torch": torch.__version__,
+              "time": time.strftime("%Y-%m-%d %H:%M:%S")}
+    print(f"device: {header['name']} ({device}), torch {torch.__version__}", flush=True)
+    rows = [header]
+    parts = {"sac": bench_sac, "reward": bench_reward, "pool": bench_pool, "loop": bench_loop}
+    for name in [x.strip() for x in args.parts.split(",") if x.strip()]:
+        if name not in parts:
+            raise SystemExit(f"unknown part {name!r}; choose from {', '.join(parts)}")
+        got = parts[name](args, device)
+        print(table(got), flush=True)
+        rows += got
+    if args.out:
+        with open(args.out, "a") as f:
+            for r in rows:
+                f.write(json.dumps(r) + "\n")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
