@@ -71,14 +71,20 @@ def bench_sac(args, device) -> list[dict]:
             torch.zeros(n, dtype=torch.bool, device=device))
     cfg = SACConfig(batch_size=args.batch_size)
     rows = []
-    modes = [("eager", False)] + ([("cuda_graphs", True)] if device.type == "cuda" else [])
-    for name, graphs in modes:
-        agent = SAC(OBS_DIM, ACT_DIM, cfg, device, cuda_graphs=graphs)
+    modes = [("eager", False, False)]
+    if device.type == "cuda":
+        modes += [("cuda_graphs", True, False), ("compile+cuda_graphs", True, True)]
+    for name, graphs, compiled in modes:
+        agent = SAC(OBS_DIM, ACT_DIM, cfg, device, cuda_graphs=graphs, compile=compiled)
+        t = time.perf_counter()
         agent.update_from(buf, 10)          # warm-up (and, with graphs, the captures)
+        common.synchronize(device)
+        setup_s = time.perf_counter() - t
         k = args.updates if graphs or device.type == "cuda" else max(5, args.updates // 10)
         secs = timed(lambda: agent.update_from(buf, k), device, args.repeats)
         ms = 1000 * statistics.median(secs) / k
         rows.append({"part": "sac", "mode": name, "batch": args.batch_size, "updates_per_block": k,
+                     "setup_s": round(setup_s, 2),
                      "ms_per_update": round(ms, 4), "updates_per_s": round(1000 / ms, 1)})
     return rows
 
@@ -152,7 +158,7 @@ def table(rows: list[dict]) -> str:
         p = r["part"]
         if p == "sac":
             lines.append(f"SAC update ({r['mode']}, batch {r['batch']}): {r['ms_per_update']:.3f} ms "
-                         f"({r['updates_per_s']:,.0f} updates/s)")
+                         f"({r['updates_per_s']:,.0f} updates/s; first 10 updates incl. capture/compile {r['setup_s']} s)")
         elif p == "reward":
             lines.append(f"reward model ({r['dtype']}): scoring {r['step_images']} frames {r['score_step_ms']:.2f} ms; "
                          f"relabel {r['relabel_images_per_s']:,} images/s")

@@ -645,7 +645,8 @@ class Trainer:
         act_dim = self.env.single_action_space.shape[0]
         self.act_dim = act_dim
 
-        self.agent = SAC(obs_dim, act_dim, sac_config_from_args(args), self.device, cuda_graphs=args.cuda_graphs)
+        self.agent = SAC(obs_dim, act_dim, sac_config_from_args(args), self.device, cuda_graphs=args.cuda_graphs,
+                         compile=args.compile)
         self.ensemble = RewardEnsemble(3, IMAGE_SIZE, lr=args.reward_lr, device=self.device,
                                        bf16_inference=args.reward_bf16)
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,

@@ -67,12 +67,13 @@ class Actor(nn.Module):
         self.log_std_min, self.log_std_max = log_std_bounds
         self.apply(orthogonal_init)
 
-    def forward(self, obs: torch.Tensor):
+    def forward(self, obs: torch.Tensor, noise: torch.Tensor | None = None):
+        """``noise``: the standard-normal sample (B, act_dim) to use (drawn here when None)."""
         mu, raw_log_std = self.net(obs).chunk(2, dim=-1)
         # Smoothly bound log-std into [min, max].
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(raw_log_std) + 1)
         std = log_std.exp()
-        pre_tanh = mu + std * torch.randn_like(mu)
+        pre_tanh = mu + std * (torch.randn_like(mu) if noise is None else noise)
         action = torch.tanh(pre_tanh)
         # log N(pre_tanh; mu, std) minus the log-det of the tanh Jacobian (numerically stable form:
         # log(1 - tanh(x)^2) = 2 * (log 2 - x - softplus(-2x))).
@@ -170,6 +171,8 @@ def add_sac_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--grad-clip", type=float, default=d.grad_clip)
     g.add_argument("--cuda-graphs", action=argparse.BooleanOptionalAction, default=True,
                    help="on CUDA: capture the SAC update in CUDA graphs and replay them (no effect on the CPU)")
+    g.add_argument("--compile", action=argparse.BooleanOptionalAction, default=False,
+                   help="on CUDA: torch.compile the SAC loss functions (fused kernels; compiling takes a minute once)")
 
 
 def sac_config_from_args(args: argparse.Namespace) -> SACConfig:
@@ -203,11 +206,16 @@ class SAC:
     """
 
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig | None = None,
-                 device: torch.device | str = "cpu", cuda_graphs: bool = True):
+                 device: torch.device | str = "cpu", cuda_graphs: bool = True, compile: bool = False):
         self.cfg = config or SACConfig()
         self.device = torch.device(device)
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.cuda_graphs = bool(cuda_graphs) and self.device.type == "cuda"
+        self.compiled = bool(compile) and self.device.type == "cuda"
+        self._critic_fn, self._actor_fn = self._critic_loss, self._actor_losses
+        if self.compiled:
+            self._critic_fn = torch.compile(self._critic_loss, dynamic=False)
+            self._actor_fn = torch.compile(self._actor_losses, dynamic=False)
         c = self.cfg
         self.actor = Actor(obs_dim, act_dim, c.hidden, c.depth, (c.log_std_min, c.log_std_max)).to(self.device)
         self.actor_opt = self._adam(self.actor.parameters(), c.actor_lr)
@@ -217,6 +225,7 @@ class SAC:
         self.num_updates = 0
         self.info: dict = {}
         self._stream = None   # CUDA stream the graphs are captured on
+        self.critic = None
         self.reset_critic()
 
     def _adam(self, params, lr: float) -> torch.optim.Adam:
@@ -228,11 +237,18 @@ class SAC:
 
     # -- critic reset (used after the first labelling: the critic learned from an untrained reward)
     def reset_critic(self) -> None:
+        """Fresh critic weights (and target, and optimiser). After the first call the weights
+        are overwritten in place, so compiled functions keep their parameters."""
         c = self.cfg
-        self.critic = TwinCritic(self.obs_dim, self.act_dim, c.hidden, c.depth).to(self.device)
-        self.critic_target = copy.deepcopy(self.critic)
-        for p in self.critic_target.parameters():
-            p.requires_grad_(False)
+        fresh = TwinCritic(self.obs_dim, self.act_dim, c.hidden, c.depth).to(self.device)
+        if getattr(self, "critic", None) is None:
+            self.critic = fresh
+            self.critic_target = copy.deepcopy(fresh)
+            for p in self.critic_target.parameters():
+                p.requires_grad_(False)
+        else:
+            self.critic.load_state_dict(fresh.state_dict())
+            self.critic_target.load_state_dict(fresh.state_dict())
         self.critic_opt = self._adam(self.critic.parameters(), c.critic_lr)
         self.critic_updates = 0
         self._drop_graphs()
@@ -266,41 +282,54 @@ class SAC:
         self.num_updates += 1
         self.critic_updates += 1
 
+    # The two loss computations are pure functions of the batch and the noise, so that on CUDA
+    # they can be compiled (``compile=True``: torch.compile fuses their elementwise work, forward
+    # and backward); the optimiser steps stay outside them.
+    def _critic_loss(self, obs, action, reward, next_obs, terminated, noise):
+        """Soft Bellman error of both critics against the min of the twin targets."""
+        c = self.cfg
+        with torch.no_grad():
+            next_action, next_logp, _ = self.actor(next_obs, noise)
+            target_v = self.critic_target(next_obs, next_action).min(0).values - self.log_alpha.exp() * next_logp
+            target_q = reward + c.discount * (1.0 - terminated.float()) * target_v
+        q = self.critic(obs, action)                                 # (2, B)
+        return (q - target_q).square().mean(1).sum(), q[0].detach().mean()   # MSE of Q1 + MSE of Q2
+
+    def _actor_losses(self, obs, noise):
+        """Actor loss (critic weights as constants) and temperature loss; they share no
+        parameters, so one backward of their sum gives each its own gradients."""
+        new_action, logp, _ = self.actor(obs, noise)
+        q_new = self.critic(obs, new_action, detach_params=True).min(0).values
+        alpha = self.log_alpha.exp()
+        actor_loss = (alpha.detach() * logp - q_new).mean()
+        # temperature: push the policy entropy towards the target entropy
+        alpha_loss = (alpha * (-logp.detach() - self.target_entropy)).mean()
+        return actor_loss, alpha_loss, -logp.detach().mean()
+
     def _update_step(self, batch: dict, update_actor: bool, update_target: bool) -> dict:
         """One SAC update on ``batch`` without any host synchronisation (capturable)."""
         c = self.cfg
-        obs, action, reward = batch["obs"], batch["action"], batch["reward"]
-        next_obs, terminated = batch["next_obs"], batch["terminated"]
-
-        # critic: soft Bellman target with the min of the twin targets
-        with torch.no_grad():
-            alpha = self.log_alpha.exp()
-            next_action, next_logp, _ = self.actor(next_obs)
-            target_v = self.critic_target(next_obs, next_action).min(0).values - alpha * next_logp
-            target_q = reward + c.discount * (1.0 - terminated.float()) * target_v
-        q = self.critic(obs, action)                               # (2, B)
-        critic_loss = (q - target_q).square().mean(1).sum()        # MSE of Q1 + MSE of Q2
+        obs = batch["obs"]
+        b = obs.shape[0]
+        noise_next = torch.randn(b, self.act_dim, device=obs.device)
+        noise = torch.randn(b, self.act_dim, device=obs.device) if update_actor else None
+        critic_loss, q1_mean = self._critic_fn(obs, batch["action"], batch["reward"], batch["next_obs"],
+                                               batch["terminated"], noise_next)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip, foreach=True)
         self.critic_opt.step()
-        info = {"critic_loss": critic_loss.detach(), "q": q[0].detach().mean()}
+        info = {"critic_loss": critic_loss.detach(), "q": q1_mean}
 
         if update_actor:
-            new_action, logp, _ = self.actor(obs)
-            q_new = self.critic(obs, new_action, detach_params=True).min(0).values
-            actor_loss = (alpha * logp - q_new).mean()
+            actor_loss, alpha_loss, entropy = self._actor_fn(obs, noise)
             self.actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
+            self.alpha_opt.zero_grad(set_to_none=True)
+            (actor_loss + alpha_loss).backward()
             nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip, foreach=True)
             self.actor_opt.step()
-            # temperature: push the policy entropy towards the target entropy
-            alpha_loss = (self.log_alpha.exp() * (-logp.detach() - self.target_entropy)).mean()
-            self.alpha_opt.zero_grad(set_to_none=True)
-            alpha_loss.backward()
             self.alpha_opt.step()
-            info.update(actor_loss=actor_loss.detach(), alpha=self.log_alpha.detach().exp(),
-                        entropy=-logp.detach().mean())
+            info.update(actor_loss=actor_loss.detach(), alpha=self.log_alpha.detach().exp(), entropy=entropy)
 
         if update_target:
             with torch.no_grad():
@@ -569,7 +598,8 @@ def main(argv=None) -> dict:
     eval_env = make_vec_env(args.env, min(args.eval_episodes, 10), backend=backend, device=device)
     obs_dim = env.single_observation_space.shape[0]
     act_dim = env.single_action_space.shape[0]
-    agent = SAC(obs_dim, act_dim, sac_config_from_args(args), device, cuda_graphs=args.cuda_graphs)
+    agent = SAC(obs_dim, act_dim, sac_config_from_args(args), device, cuda_graphs=args.cuda_graphs,
+                         compile=args.compile)
     buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim, image_shape=None, device=device)
     schedule = UpdatesPerTransition(args.updates_per_step)
     logger = common.ScalarLogger(run.path)
