@@ -3,7 +3,8 @@
     import gymnasium, franka_pref_envs
     envs = gymnasium.make_vec("FrankaSoccer-v0", num_envs=50, render_mode="rgb_array")
     obs, info = envs.reset(seed=0)
-    frames = envs.render()            # (50, 128, 128, 3) uint8, one call for all envs
+    frames = envs.unwrapped.render_batch()   # (50, 128, 128, 3) uint8, one call for all envs
+    views = envs.render()                    # gymnasium's convention: a tuple of 50 frames (views)
 
 Rewards are always 0: the reward is what you learn (from images and preferences).
 ``info["success"]`` and ``info["progress"]`` are privileged, for evaluation and scripted oracles.

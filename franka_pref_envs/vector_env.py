@@ -363,8 +363,13 @@ class FrankaVectorEnv(VectorEnv):
 
     # ------------------------------------------------------------------------------ render
     def render(self):
-        """Frames of every env, (num_envs, height, width, 3) uint8, or None without render_mode."""
-        return self.render_batch()
+        """Frames of every env in gymnasium's vector convention: a tuple of ``num_envs`` frames
+        (height, width, 3) uint8, one per env, or None without render_mode. The frames are views
+        of the one array that ``render_batch()`` fills (one render call, no per-env copies), so
+        gymnasium's vector wrappers (``gymnasium.wrappers.vector.RecordVideo``) work. For the
+        whole batch as one array, call ``render_batch()``."""
+        batch = self.render_batch()
+        return None if batch is None else tuple(batch)
 
     def render_batch(self):
         """Frames of every env in one array, (num_envs, height, width, 3) uint8 (numpy here, a
@@ -427,7 +432,8 @@ class FrankaEnv(gym.Env):
         }
 
     def render(self):
-        frames = self._venv.render()
+        """The env's frame, (height, width, 3) uint8, or None without render_mode."""
+        frames = self._venv.render_batch()
         return None if frames is None else frames[0]
 
     def close(self):

@@ -327,7 +327,18 @@ class WarpVectorEnv(FrankaVectorEnv):
         self._rgb_t = wp.to_torch(self._rgb_wp)  # (N, H, W, 3) float32 view
         self._cam_index = 0
 
+    def render(self):
+        """gymnasium's vector convention (see ``FrankaVectorEnv.render``): a tuple of
+        ``num_envs`` numpy frames (height, width, 3) uint8. Here they are views of one host copy
+        of the batch (one device-to-host transfer per call), because gymnasium's wrappers turn
+        frames into numpy arrays; ``render_batch()`` keeps the batch on the device, no copy."""
+        batch = self.render_batch()
+        return None if batch is None else tuple(batch.cpu().numpy())
+
     def render_batch(self):
+        """Frames of every world, (num_envs, height, width, 3) uint8 torch tensor on the env's
+        device, or None without render_mode. What train/ reads: one ray-tracing call, no copy to
+        the host."""
         if self.render_mode is None:
             import gymnasium as gym
 

@@ -11,7 +11,7 @@ from franka_pref_envs.render import grid_shape, gl_backend
 def test_render_batch_shape_and_not_blank():
     env = gym.make_vec("FrankaOpenDrawer-v0", num_envs=5, render_mode="rgb_array")
     env.reset(seed=0)
-    frames = env.render()
+    frames = env.unwrapped.render_batch()
     assert frames.shape == (5, 128, 128, 3) and frames.dtype == np.uint8
     for f in frames:
         assert f.std() > 10, "a frame is blank"
@@ -21,14 +21,31 @@ def test_render_batch_shape_and_not_blank():
     env.close()
 
 
+def test_render_follows_gymnasium_vector_convention():
+    """render(): a tuple with one (H, W, 3) frame per env, each a view of one batch array (no
+    copies), with the pixels render_batch() gives for the same state."""
+    env = gym.make_vec("FrankaPushButton-v0", num_envs=3, render_mode="rgb_array", width=64, height=48)
+    env.reset(seed=0)
+    frames = env.render()
+    assert isinstance(frames, tuple) and len(frames) == 3
+    base = frames[0].base
+    assert base is not None and base.shape == (3, 48, 64, 3) and base.dtype == np.uint8
+    for i, f in enumerate(frames):
+        assert f.shape == (48, 64, 3) and f.dtype == np.uint8
+        assert f.base is base and np.shares_memory(f, base[i])
+    batch = env.unwrapped.render_batch()
+    np.testing.assert_array_equal(np.stack(frames), batch)
+    env.close()
+
+
 def test_render_size_configurable_and_none_without_mode():
     env = gym.make_vec("FrankaOpenDrawer-v0", num_envs=2, render_mode="rgb_array", width=64, height=48)
     env.reset(seed=0)
-    assert env.render().shape == (2, 48, 64, 3)
+    assert env.unwrapped.render_batch().shape == (2, 48, 64, 3)
     env.close()
     env = gym.make_vec("FrankaOpenDrawer-v0", num_envs=2)
     env.reset(seed=0)
-    assert env.render() is None
+    assert env.render() is None and env.unwrapped.render_batch() is None
     env.close()
 
 
@@ -36,7 +53,7 @@ def test_tiles_equal_individual_renders():
     """Each tile of the shared buffer is exactly the frame of that env drawn alone."""
     big = gym.make_vec("FrankaOpenDrawer-v0", num_envs=4, render_mode="rgb_array")
     big.reset(seed=3)
-    frames = big.render()
+    frames = big.unwrapped.render_batch()
     for i in (0, 3):
         one = gym.make_vec("FrankaOpenDrawer-v0", num_envs=1, render_mode="rgb_array")
         one.reset(seed=0)
@@ -45,7 +62,7 @@ def test_tiles_equal_individual_renders():
         import mujoco
 
         mujoco.mj_forward(one.unwrapped.model, dst)
-        assert np.abs(one.render()[0].astype(int) - frames[i].astype(int)).mean() < 1.0
+        assert np.abs(one.unwrapped.render_batch()[0].astype(int) - frames[i].astype(int)).mean() < 1.0
         one.close()
     big.close()
 
@@ -61,7 +78,7 @@ def test_frames_differ_when_drawer_is_open():
     venv._datas[1].qpos[adr] = 0.16  # drawer fully out
     for d in venv._datas:
         mujoco.mj_forward(venv.model, d)
-    frames = env.render().astype(int)
+    frames = env.unwrapped.render_batch().astype(int)
     diff = np.abs(frames[0] - frames[1]).max(axis=-1)
     assert (diff > 30).mean() > 0.01, "an open drawer must be visible"
     env.close()
@@ -75,7 +92,7 @@ def test_many_envs_use_several_framebuffer_chunks():
     try:
         env = gym.make_vec("FrankaOpenDrawer-v0", num_envs=6, render_mode="rgb_array", width=32, height=32)
         env.reset(seed=0)
-        frames = env.render()
+        frames = env.unwrapped.render_batch()
         assert frames.shape == (6, 32, 32, 3)
         assert all(f.std() > 5 for f in frames)
         env.close()
@@ -117,7 +134,7 @@ def test_osmesa_backend_renders_same_frames():
     code = (
         "import gymnasium as gym, numpy as np, franka_pref_envs;"
         "e=gym.make_vec('FrankaOpenDrawer-v0', num_envs=2, render_mode='rgb_array'); e.reset(seed=0);"
-        "np.save(sys.argv[1], e.render())"
+        "np.save(sys.argv[1], e.unwrapped.render_batch())"
     )
     out = {}
     for backend in ("osmesa", "egl"):

@@ -59,12 +59,18 @@ def test_parity_with_cpu_backend(pair):
         np.testing.assert_allclose(iw["progress"].numpy(), ic["progress"], atol=1e-3)
         assert iw["success"].tolist() == ic["success"].tolist()
         assert torch.all(rw == 0) and not tw.any()
-    # frames: the same scene, drawn by the ray tracer and by OpenGL
-    fw, fc = w.render(), c.render()
+    # frames: the same scene from the same task camera, drawn by the ray tracer and by OpenGL
+    fw, fc = w.unwrapped.render_batch(), c.unwrapped.render_batch()
     assert fw.shape == (N, 128, 128, 3) and fw.dtype == torch.uint8
     mad = np.abs(fw.numpy().astype(int) - fc.astype(int)).mean()
     assert mad < FRAME_MAD_BOUND, mad
     assert fw.numpy().std() > 10
+    # render(): gymnasium's vector convention, numpy frames that view one host copy of the batch
+    views = w.render()
+    assert isinstance(views, tuple) and len(views) == N
+    assert all(isinstance(v, np.ndarray) and v.shape == (128, 128, 3) and v.dtype == np.uint8 for v in views)
+    assert all(v.base is views[0].base for v in views)
+    np.testing.assert_array_equal(np.stack(views), fw.numpy())
 
 
 def test_autoreset_final_obs_and_reset_step(pair):

@@ -240,7 +240,7 @@ def collect_frames(task: str, num_envs: int, episodes: int, frame_every: int, se
                 act[is_random] = rng.uniform(-1, 1, (int(is_random.sum()), act.shape[1]))
                 _, _, _, _, info = env.step(np.clip(act, -1, 1).astype(np.float32))
                 if t % frame_every == frame_every - 1:
-                    frames.append(np.asarray(env.render()).copy())
+                    frames.append(np.array(env.unwrapped.render_batch()))
                     progress.append(np.asarray(info["progress"], np.float64).copy())
                     success.append(np.asarray(info["success"], bool).copy())
     finally:

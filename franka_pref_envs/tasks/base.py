@@ -83,25 +83,77 @@ class State:
 
 @dataclass
 class Camera:
-    """A fixed camera: position and the point it looks at (world frame), vertical field of view."""
+    """A fixed camera: position and the point it looks at (world frame), vertical field of view
+    (degrees). The image's horizontal axis stays level (no roll)."""
 
     pos: tuple
     lookat: tuple
     fovy: float = 45.0
 
-    def xml(self, name="task_cam") -> str:
+    def axes(self):
+        """World-frame unit vectors (right, up, forward) of the camera."""
         p = np.asarray(self.pos, dtype=float)
-        t = np.asarray(self.lookat, dtype=float)
-        fwd = t - p
+        fwd = np.asarray(self.lookat, dtype=float) - p
         fwd /= np.linalg.norm(fwd)
         right = np.cross(fwd, [0.0, 0.0, 1.0])
         right /= np.linalg.norm(right)
-        up = np.cross(right, fwd)
+        return right, np.cross(right, fwd), fwd
+
+    def xml(self, name="task_cam") -> str:
+        right, up, _ = self.axes()
         xy = " ".join(f"{v:.5f}" for v in np.concatenate([right, up]))
         return (
-            f'<camera name="{name}" mode="fixed" pos="{" ".join(f"{v:.4f}" for v in p)}" '
+            f'<camera name="{name}" mode="fixed" pos="{" ".join(f"{v:.4f}" for v in self.pos)}" '
             f'xyaxes="{xy}" fovy="{self.fovy}"/>'
         )
+
+    def project(self, points, width: int = 128, height: int = 128):
+        """Pinhole projection of world points (..., 3) into a ``width x height`` image of this
+        camera, as MuJoCo draws it (square pixels, ``fovy`` spans the image height). Returns
+        ``(col, row, depth)``: pixel coordinates from the top-left corner of the image (the
+        centre of pixel (r, c) is at (c + 0.5, r + 0.5)) and the distance along the view axis
+        (> 0 in front of the camera)."""
+        right, up, fwd = self.axes()
+        rel = np.asarray(points, dtype=float) - np.asarray(self.pos, dtype=float)
+        depth = rel @ fwd
+        f = 0.5 * height / np.tan(np.deg2rad(self.fovy) / 2)
+        return width / 2 + f * (rel @ right) / depth, height / 2 - f * (rel @ up) / depth, depth
+
+    def margin(self, points, width: int = 128, height: int = 128):
+        """Pixels between each point's projection and the nearest image border (negative
+        outside the image or behind the camera)."""
+        col, row, depth = self.project(points, width, height)
+        m = np.minimum(np.minimum(col, width - col), np.minimum(row, height - row))
+        return np.where(depth > 0, m, -np.inf)
+
+
+def geoms_of(model, bodies=(), exclude=(), prefixes=()) -> np.ndarray:
+    """Ids of the drawn geoms (groups 0-2) that belong to the named bodies or their descendants,
+    leaving out the subtrees of the bodies in ``exclude``, plus the geoms whose names start with
+    one of ``prefixes``. (Used to say which pixels show a task's object, goal and evidence.)"""
+    import mujoco
+
+    def bid(name):
+        i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if i < 0:
+            raise ValueError(f"no body {name!r} in the model")
+        return i
+
+    want, skip = {bid(b) for b in bodies}, {bid(b) for b in exclude}
+    out = []
+    for g in range(model.ngeom):
+        if model.geom_group[g] > 2:
+            continue
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
+        if prefixes and name.startswith(tuple(prefixes)):
+            out.append(g)
+            continue
+        b = int(model.geom_bodyid[g])
+        while b != 0 and b not in want and b not in skip:
+            b = int(model.body_parentid[b])
+        if b in want:
+            out.append(g)
+    return np.array(out, dtype=int)
 
 
 @dataclass
@@ -159,6 +211,13 @@ class Task:
     def expert_targets(self, s: State):
         """Per env: desired gripper-centre position (N, 3) and gripper command (N,) in {-1, 1}
         (1 closes) for a scripted expert; the env's IK turns them into joint targets."""
+        raise NotImplementedError
+
+    # -- what the camera must show ----------------------------------------------------------
+    def view_geoms(self, model) -> dict:
+        """Geom ids (arrays) of what the camera must show: ``object`` (the thing the robot
+        moves), ``goal`` (where it goes, or what it moves relative to) and ``evidence`` (what shows
+        success, which the arm must not hide once the task is solved). See ``geoms_of``."""
         raise NotImplementedError
 
 

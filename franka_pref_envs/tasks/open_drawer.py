@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .base import Camera, State, Task, tolerance, xp_clip, xp_concat, xp_norm
+from .base import Camera, State, Task, geoms_of, tolerance, xp_clip, xp_concat, xp_norm
 
 TRAVEL = 0.16  # m, drawer slide range
 SUCCESS_DIST = 0.03  # m, handle to fully-open goal
@@ -29,7 +29,7 @@ HANDLE_Z = 0.075
 class OpenDrawer(Task):
     name: str = "open_drawer"
     goal_phrase: str = "open the drawer"
-    camera: Camera = field(default_factory=lambda: Camera((0.62, 0.28, 0.42), (0.0, 0.60, 0.06), 50.0))
+    camera: Camera = field(default_factory=lambda: Camera((0.586, 0.325, 0.615), (-0.024, 0.677, 0.122), 45.0))
     joints: tuple = ("drawer_slide",)
     sites: tuple = ("drawer_handle",)
     mocap_bodies: tuple = ("cabinet",)
@@ -117,3 +117,11 @@ class OpenDrawer(Task):
         done = s.qpos[:, 0] > TRAVEL - 0.01
         target[done] = ee[done]
         return target, np.ones(len(ee))
+
+    # -- what the camera must show ---------------------------------------------------------
+    def view_geoms(self, model):
+        return {
+            "object": geoms_of(model, ["drawer"]),
+            "goal": geoms_of(model, ["cabinet"], exclude=["drawer"]),
+            "evidence": geoms_of(model, ["drawer"]),
+        }

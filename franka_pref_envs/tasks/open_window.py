@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .base import Camera, State, Task, tolerance, xp_clip, xp_concat, xp_norm
+from .base import Camera, State, Task, geoms_of, tolerance, xp_clip, xp_concat, xp_norm
 
 TRAVEL = 0.20  # m, sash slide range (along +x)
 SUCCESS_DIST = 0.05  # m, handle x to its fully-open x
@@ -53,7 +53,7 @@ REACH_SLACK = 0.04  # m, gripper-to-handle distance that counts as reached
 class OpenWindow(Task):
     name: str = "open_window"
     goal_phrase: str = "slide the window open as much as possible"
-    camera: Camera = field(default_factory=lambda: Camera((0.15, 1.36, 0.50), (0.0, 0.66, 0.12), 50.0))
+    camera: Camera = field(default_factory=lambda: Camera((0.217, 1.254, 0.824), (-0.006, 0.641, 0.172), 45.0))
     joints: tuple = ("window_slide",)
     sites: tuple = ("window_handle",)
     mocap_bodies: tuple = ("window",)
@@ -151,3 +151,11 @@ class OpenWindow(Task):
         done = s.qpos[:, 0] > TRAVEL - 0.005
         target[done] = ee[done]
         return target, -np.ones(len(ee))
+
+    # -- what the camera must show ---------------------------------------------------------
+    def view_geoms(self, model):
+        return {
+            "object": geoms_of(model, ["sash"]),
+            "goal": geoms_of(model, ["window"], exclude=["sash"]),
+            "evidence": geoms_of(model, ["sash"]),
+        }

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .base import Camera, State, Task, tolerance, xp_clip, xp_concat, xp_norm
+from .base import Camera, State, Task, geoms_of, tolerance, xp_clip, xp_concat, xp_norm
 
 TRAVEL = 0.04  # m, button slide range (down)
 SUCCESS_DEPTH = 0.03  # m, pressed at least this far
@@ -46,7 +46,7 @@ PRESS_PAST = 0.01  # the expert aims the fingertips this far below the button's 
 class PushButton(Task):
     name: str = "push_button"
     goal_phrase: str = "push the button down"
-    camera: Camera = field(default_factory=lambda: Camera((0.42, 0.40, 0.25), (0.0, 0.65, 0.11), 40.0))
+    camera: Camera = field(default_factory=lambda: Camera((0.421, 0.049, 0.484), (-0.117, 0.588, 0.207), 45.0))
     joints: tuple = ("button_slide",)
     sites: tuple = ("button_top",)
     mocap_bodies: tuple = ("button_box",)
@@ -115,3 +115,12 @@ class PushButton(Task):
         press[:, 2] = np.maximum(s.goal[:, 2] - PRESS_PAST, top[:, 2] - 0.02) + FINGER_BELOW
         target[pressing] = press[pressing]
         return target, np.ones(len(ee))
+
+    # -- what the camera must show ---------------------------------------------------------
+    def view_geoms(self, model):
+        import mujoco
+
+        cap = geoms_of(model, ["button"])
+        box = geoms_of(model, ["button_box"], exclude=["button"])
+        bezel = box[model.geom_type[box] == mujoco.mjtGeom.mjGEOM_CYLINDER]
+        return {"object": cap, "goal": box, "evidence": np.concatenate([cap, bezel])}

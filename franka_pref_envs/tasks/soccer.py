@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .base import Camera, State, Task, tolerance, xp_clip, xp_concat, xp_norm
+from .base import Camera, State, Task, geoms_of, tolerance, xp_clip, xp_concat, xp_norm
 
 BALL_R = 0.026  # m, ball radius (MetaWorld)
 BALL_MASS = 0.04  # kg (MetaWorld)
@@ -69,7 +69,7 @@ HAND_FRONT = 0.022  # m, front of the hand ahead of the gripper centre (kept out
 class Soccer(Task):
     name: str = "soccer"
     goal_phrase: str = "move the soccer ball into the goal"
-    camera: Camera = field(default_factory=lambda: Camera((0.58, 0.63, 0.47), (0.0, 0.62, 0.03), 45.0))
+    camera: Camera = field(default_factory=lambda: Camera((0.605, 0.609, 0.68), (-0.012, 0.501, 0.155), 45.0))
     sites: tuple = ("ball_center",)
     mocap_bodies: tuple = ("goal",)
     free_joints: tuple = ("ball_free",)
@@ -203,3 +203,11 @@ class Soccer(Task):
         done = self.success(s)
         target[done] = (ball[done] + np.array([0.0, -0.15, 0.0])) * (1, 1, 0) + (0, 0, HOVER_Z + 0.05)
         return target, np.ones(n)
+
+    # -- what the camera must show ---------------------------------------------------------
+    def view_geoms(self, model):
+        return {
+            "object": geoms_of(model, ["ball"]),
+            "goal": geoms_of(model, ["goal"]),
+            "evidence": geoms_of(model, ["ball"]),
+        }

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .base import Camera, State, Task, tolerance, xp_clip, xp_concat, xp_norm
+from .base import Camera, State, Task, geoms_of, tolerance, xp_clip, xp_concat, xp_norm
 
 CUBE_HALF = 0.02  # m, cube half-size (MetaWorld)
 CUBE_MASS = 0.01  # kg (MetaWorld)
@@ -55,7 +55,7 @@ PUSH_LEAD = 0.04  # m the sweep target leads the contact point (sets the sweep s
 class SweepInto(Task):
     name: str = "sweep_into"
     goal_phrase: str = "sweep the cube into the hole in the table"
-    camera: Camera = field(default_factory=lambda: Camera((0.24, 0.96, 0.44), (0.0, 0.55, 0.0), 42.0))
+    camera: Camera = field(default_factory=lambda: Camera((0.162, 1.075, 0.726), (-0.132, 0.567, 0.139), 45.0))
     sites: tuple = ("cube_center",)
     free_joints: tuple = ("cube_free",)
 
@@ -178,3 +178,11 @@ class SweepInto(Task):
         lift[:, 2] = HOVER_Z + 0.05
         target[done] = lift[done]
         return target, np.ones(n)
+
+    # -- what the camera must show ---------------------------------------------------------
+    def view_geoms(self, model):
+        return {
+            "object": geoms_of(model, ["cube"]),
+            "goal": geoms_of(model, prefixes=["pocket_", "rim_"]),
+            "evidence": geoms_of(model, ["cube"]),
+        }
