@@ -8,6 +8,13 @@ would put it relative to the Sawyer, which keeps the pull inside the Panda's com
 
 Success (MetaWorld): the handle within 0.03 m of its fully-open position, i.e. the drawer pulled
 out at least 0.13 m. Progress: reaching the handle (a quarter) and the opening (the rest).
+
+Camera: to the robot's right and on its side of the cabinet, 35 degrees above the table, so the
+drawer front, its sides coming out of the cabinet and the gripper (from the home pose, which is
+in view with its hand, to the pull) are all seen. In a 128x128 frame (min / mean over 50 seeded
+resets, ``python -m franka_pref_envs.bench --camera``): the drawer (front and handle) covers
+500 / 634 pixels, the cabinet 1514 / 1815; at success the pulled-out drawer covers 1322 / 1734
+pixels, of which the arm at the handle leaves at least 84% (mean 89%) visible.
 """
 
 from __future__ import annotations

@@ -19,10 +19,13 @@ the sash slid at least 0.15 m of its 0.2 m (three quarters; MetaWorld measures f
 offsets make it demand nearly the full travel, which here would leave no margin short of the
 joint limit). Progress: reaching the handle (a quarter) and the sliding (the rest), 1 at success.
 
-Camera: from behind the window, above and to the right, looking back at the robot. From the
-robot's side the arm, which works in front of the sash, would hide the part of the frame that
-opens; from behind, the sash and the opening are always in full view and the arm is seen
-through the glass and the opening.
+Camera: from behind the window, to the right and 45 degrees above the table, looking back at
+the robot. From the robot's side the arm, which works in front of the sash, would hide the part
+of the frame that opens; from behind, the sash and the opening are always in full view and the
+arm is seen above the frame, through the glass and through the opening (the gripper, hand
+included, is in view from the home pose on). In a 128x128 frame (min / mean over 50 seeded
+resets, ``python -m franka_pref_envs.bench --camera``): the sash covers 516 / 552 pixels, the
+frame with the fixed pane 1254 / 1485; at success the arm hides none of the sash.
 """
 
 from __future__ import annotations

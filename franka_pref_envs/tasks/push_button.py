@@ -14,9 +14,13 @@ the base, inside the Panda's comfortable top-down reach.
 
 Progress: reaching the button top (a quarter) and the pressing (the rest), 1 at success.
 
-Camera: low, from the robot's right and a little in front, at about the height of the box top,
-so the button's height above its bezel (4.5 cm up, 0.5 cm when fully pressed) reads as a side
-profile, and the hand, which comes from above, never covers the bezel line.
+Camera: beside the robot's base on its right, 20 degrees above the table, looking past the
+arm at the box: the gripper is large in the frame from the home pose on, and the button's height
+above its bezel (4.5 cm up, 0.5 cm when fully pressed) reads as a side profile. In a 128x128
+frame (min / mean over 50 seeded resets, ``python -m franka_pref_envs.bench --camera``): the red
+button covers 85 / 108 pixels, the box with its bezel 580 / 731. At success the closed fingers
+rest on the button, so they cover part of it: of the button and bezel (56 / 79 pixels) at least
+65% (mean 74%) stay visible, a yellow ring with no red cylinder above it.
 """
 
 from __future__ import annotations

@@ -23,6 +23,14 @@ is adapted, and why:
   crossbar and nets; the robot touches them too.
 
 Progress: reaching the ball (a quarter) and the ball's approach to the goal point (the rest).
+
+Camera: from the robot's right, between the ball's and the goal's y ranges, 40 degrees above
+the table: the push runs across the frame, the ball in the goal is seen through
+the side net, and the arm, which pushes from the robot's side and then backs off, never comes
+between the camera and the goal mouth. In a 128x128 frame (min / mean over 50 seeded resets,
+``python -m franka_pref_envs.bench --camera``): the ball covers 51 / 62 pixels, the goal 848 /
+1071; at success the ball covers 22 / 39 pixels (posts and net strings hide part of it) and the
+arm hides none of it.
 """
 
 from __future__ import annotations

@@ -21,6 +21,13 @@ adapted, and why:
   Panda's comfortable reach. The hole is fixed (as in MetaWorld); the cube's x and y are random.
 
 Progress: reaching the cube (a quarter) and the cube's approach to the hole (the rest).
+
+Camera: from behind the hole and to the right, 45 degrees above the table, looking back at the
+robot: the cube is always between the camera and the paddle that sweeps it, the inside of the
+pocket is in view, and the gripper is in view from the home pose on. In a 128x128 frame (min /
+mean over 50 seeded resets, ``python -m franka_pref_envs.bench --camera``): the cube covers 63 /
+71 pixels, the hole with its rim 498; at success the cube covers 61 / 82 pixels, of which the
+arm leaves at least 98% visible.
 """
 
 from __future__ import annotations
