@@ -144,3 +144,95 @@ def test_cli_and_factory(tmp_path):
 def test_labeling_stopped_carries_labels():
     e = labelers.LabelingStopped("no credits", np.array([0, -1, 1]), np.array([True, False, True]))
     assert e.labels.dtype == np.int8 and e.done.tolist() == [True, False, True] and "credits" in str(e)
+
+
+# --------------------------------------------------------------------------------------------
+# --oracle-like: the oracle standing in for a VLM; the VLM API calls it would have made
+# --------------------------------------------------------------------------------------------
+PAPER = __import__("json").loads((pathlib.Path(__file__).resolve().parents[1] / "analysis" / "paper_numbers.json").read_text())
+
+
+def _paper_accuracy(model, prompt):
+    (e,) = [e for e in PAPER["entries"] if e["table"] == "vlm_benchmark" and e["metric"] == "accuracy_clear_pct"
+            and e["model"] == model and e["prompt"] == prompt]
+    return e["value"] / 100
+
+
+def test_oracle_like_presets_are_the_papers_accuracies_solved_for_the_flip_rate():
+    """Gemma 3 12B: 65.1% single request, 70.9% two-stage; GPT-4.1 mini: 74.0% / 72.0% (the paper's
+    offline benchmark). The noiseless oracle answers every clear pair correctly (correct 1, wrong 0),
+    so the flip rate is 1 - accuracy: 0.349 and 0.291 for Gemma."""
+    for name, model in (("gemma-3-12b", "Gemma 3 12B"), ("gpt-4.1-mini", "GPT-4.1 mini")):
+        preset = labelers.ORACLE_LIKE[name]
+        assert preset["model"] in {e.get("model_id") for e in PAPER["entries"]}
+        for prompt in ("one", "two"):
+            acc = _paper_accuracy(model, prompt)
+            assert preset["accuracy"][prompt] == pytest.approx(acc)
+            assert preset["mistake"][prompt] == pytest.approx(labelers.mistake_rate_for(acc, 1.0, 0.0), abs=5e-4)
+    assert labelers.ORACLE_LIKE["gemma-3-12b"]["mistake"] == {"one": pytest.approx(0.349), "two": pytest.approx(0.291)}
+
+
+def test_mistake_rate_formula_with_abstentions_and_errors():
+    # accuracy(eps) = correct (1 - eps) + wrong eps, solved for eps
+    assert labelers.mistake_rate_for(0.7, 0.9, 0.05) == pytest.approx(0.2 / 0.85)
+    assert labelers.mistake_rate_for(0.9, 0.9, 0.05) == 0.0
+    with pytest.raises(ValueError):
+        labelers.mistake_rate_for(0.95, 0.9, 0.05)      # flips cannot raise accuracy
+    with pytest.raises(ValueError):
+        labelers.mistake_rate_for(0.5, 0.4, 0.5)
+    # with a real oracle whose 'equal' threshold makes it abstain on some pairs: the solved rate
+    # gives the target accuracy (binomial check over many pairs)
+    n = 40000
+    rng = np.random.default_rng(4)
+    pa = rng.random(n)
+    pb = np.clip(pa + rng.choice([-1, 1], n) * rng.uniform(0.0, 0.3, n), 0, 1)
+    truth = np.where(pb > pa, 1, 0)
+    base = _label(OracleLabeler(equal=0.05), pa, pb)
+    correct, wrong = np.mean(base == truth), np.mean((base >= 0) & (base != truth))
+    assert 0.1 < 1 - correct < 0.3 and wrong == 0
+    eps = labelers.mistake_rate_for(0.6, correct, wrong)
+    noisy = _label(OracleLabeler(equal=0.05, mistake=eps, seed=9), pa, pb)
+    assert _binomial_ok(int(np.sum(noisy == truth)), n, 0.6)
+
+
+def _args(*argv):
+    p = argparse.ArgumentParser()
+    p.add_argument("--seed", type=int, default=0)
+    add_labeler_args(p)
+    return p.parse_args(list(argv))
+
+
+def test_oracle_like_flag_picks_the_rate_by_prompt(tmp_path):
+    for prompt, rate in (("one", 0.349), ("two", 0.291)):
+        lab = make_labeler(_args("--oracle-like", "gemma-3-12b", "--prompt", prompt), "open the drawer", tmp_path)
+        assert isinstance(lab, OracleLabeler) and lab.mistake == pytest.approx(rate) and lab.oracle_like == "gemma-3-12b"
+        s = lab.stats()
+        assert s["oracle_like"] == "gemma-3-12b" and s["mistake"] == pytest.approx(rate) and s["prompt"] == prompt
+    with pytest.raises(ValueError, match="drop --oracle-mistake"):
+        make_labeler(_args("--oracle-like", "gemma-3-12b", "--oracle-mistake", "0.1"), "g", tmp_path)
+    with pytest.raises(ValueError, match="--oracle-beta"):
+        make_labeler(_args("--oracle-like", "gemma-3-12b", "--oracle-beta", "1"), "g", tmp_path)
+    with pytest.raises(ValueError, match="scripted oracle"):
+        make_labeler(_args("--oracle-like", "gemma-3-12b", "--labeler", "vlm"), "g", tmp_path)
+    with pytest.raises(SystemExit):
+        _args("--oracle-like", "no-such-model")
+    with pytest.raises(ValueError, match="unknown preset"):
+        labelers.oracle_like_mistake("no-such-model", "one")
+    # without the preset the plain flags work as before
+    assert make_labeler(_args("--oracle-mistake", "0.2"), "g", tmp_path).mistake == 0.2
+
+
+def test_oracle_counts_the_vlm_calls_a_vlm_would_have_made():
+    n = 30
+    rng = np.random.default_rng(0)
+    for prompt, per in (("one", 1), ("two", 2)):
+        lab = OracleLabeler(prompt=prompt, mistake=0.3, seed=1)
+        _label(lab, rng.random(n), rng.random(n))
+        _label(lab, rng.random(10), rng.random(10))
+        assert lab.calls == n + 10                       # the oracle's own calls: one per pair
+        assert lab.vlm_calls == per * (n + 10)          # what a VLM would have made
+        s = lab.stats()
+        assert s["requests"] == n + 10 and s["vlm_calls"] == per * (n + 10) and s["vlm_calls_per_comparison"] == per
+        assert lab.last_batch["vlm_calls"] == per * 10
+    with pytest.raises(ValueError):
+        OracleLabeler(prompt="three")

@@ -149,6 +149,7 @@ def test_two_stage_two_calls_per_pair(tmp_path):
             out = label(lab, a, b)
     assert out.tolist() == [0, 1, 0]
     assert len(srv.requests) == 6 and lab.calls == 6
+    assert lab.vlm_calls == 6 and lab.stats()["vlm_calls"] == 6   # a VLM's API calls are its own requests
     first = [r["body"] for r in srv.requests if request_images(r["body"])]
     second = [r["body"] for r in srv.requests if not request_images(r["body"])]
     assert len(first) == 3 and len(second) == 3

@@ -134,3 +134,75 @@ def test_build_from_real_env_frames(tmp_path):
     res_path = tmp_path / "res.json"
     vb.main(["run", "--pairs", str(out), "--labeler", "oracle", "--out", str(res_path)])
     assert json.loads(res_path.read_text())["overall"]["accuracy_clear"] == 1.0
+
+
+def _twin_task_pairs(path, n=200):
+    """Two tasks with the very same pairs (images and progress), all of them clear."""
+    rng = np.random.default_rng(2)
+    frames = vb.synthetic_frames(4, seed=2)
+    pa = rng.random(n)
+    pb = np.where(pa > 0.5, pa - rng.uniform(0.2, 0.5, n), pa + rng.uniform(0.2, 0.5, n))
+    sa = sb = np.zeros(n, bool)
+    parts = {"images_a": np.repeat(frames[:1], 2 * n, 0), "images_b": np.repeat(frames[1:2], 2 * n, 0),
+             "progress_a": np.concatenate([pa, pa]), "progress_b": np.concatenate([pb, pb]),
+             "success_a": np.zeros(2 * n, bool), "success_b": np.zeros(2 * n, bool),
+             "oracle_label": np.concatenate([vb.oracle_label(pa, pb, sa, sb)] * 2), "clear": np.ones(2 * n, bool),
+             "task": np.array(["FrankaOpenDrawer-v0"] * n + ["FrankaSoccer-v0"] * n),
+             "goal": np.array(["open the drawer"] * n + ["move the soccer ball into the goal"] * n)}
+    np.savez_compressed(path, meta=np.array(json.dumps({"fake": True})), **parts)
+    return vb.load_pairs(path)
+
+
+def test_oracle_like_run_and_calibration(tmp_path):
+    """The paper's metric (share of the clear pairs answered with the oracle's label, -1 counting as
+    wrong); the oracle-like preset labels them with its flip rate per prompt and counts the VLM API
+    calls of that prompt; calibrate solves the rates and measures them over seeds."""
+    data = _twin_task_pairs(tmp_path / "pairs.npz")
+    assert set(data["oracle_label"].tolist()) == {0, 1}
+    res = {}
+    for prompt in ("one", "two"):
+        out = tmp_path / f"like_{prompt}.json"
+        assert vb.main(["run", "--pairs", str(tmp_path / "pairs.npz"), "--labeler", "oracle", "--oracle-like",
+                        "gemma-3-12b", "--prompt", prompt, "--out", str(out)]) == 0
+        res[prompt] = json.loads(out.read_text())
+        ov = res[prompt]["overall"]
+        assert res[prompt]["config"]["oracle_like"] == "gemma-3-12b" and res[prompt]["config"]["prompt"] == prompt
+        assert ov["requests_per_comparison"] == 1.0 and ov["vlm_calls_per_comparison"] == (2.0 if prompt == "two" else 1.0)
+        rate = {"one": 0.349, "two": 0.291}[prompt]
+        assert abs(ov["accuracy_clear"] * 400 - 400 * (1 - rate)) <= 5 * (400 * rate * (1 - rate)) ** 0.5
+    # each task its own random stream: the very same pairs of two tasks are not flipped alike (with
+    # one stream for all tasks, as before, both tasks would score exactly the same)
+    assert vb.task_seed(0, 0) != vb.task_seed(0, 1)
+    for prompt in ("one", "two"):
+        per = [r["accuracy_clear"] for r in res[prompt]["per_task"].values()]
+        assert len(per) == 2 and per[0] != per[1]
+
+    cal_out = tmp_path / "cal.json"
+    assert vb.main(["calibrate", "--pairs", str(tmp_path / "pairs.npz"), "--seeds", "4", "--check",
+                    "--out", str(cal_out)]) == 0
+    cal = json.loads(cal_out.read_text())
+    assert cal["oracle_at_mistake_0"] == {"clear_pairs": 400, "correct": 1.0, "wrong": 0.0, "no_preference": 0.0}
+    g = cal["presets"]["gemma-3-12b"]
+    assert g["one"]["mistake_solved"] == pytest.approx(1 - 0.651) and g["two"]["mistake_solved"] == pytest.approx(1 - 0.709)
+    assert len(g["one"]["accuracy_per_seed"]) == 4 and cal["mismatch"] == []
+    # seed 0 of calibrate is exactly what `run --seed 0` reports
+    assert g["one"]["accuracy_per_seed"][0] == pytest.approx(res["one"]["overall"]["accuracy_clear"])
+    # an oracle that abstains on some clear pairs needs other rates than the table's: --check says so
+    assert vb.main(["calibrate", "--pairs", str(tmp_path / "pairs.npz"), "--seeds", "0", "--check",
+                    "--oracle-equal", "0.3", "--out", str(cal_out)]) == 2
+    cal = json.loads(cal_out.read_text())
+    z = cal["oracle_at_mistake_0"]
+    assert z["correct"] < 1 and z["no_preference"] > 0 and cal["mismatch"]
+    solved = cal["presets"]["gemma-3-12b"]["one"]["mistake_solved"]
+    assert solved == pytest.approx((z["correct"] - 0.651) / (z["correct"] - z["wrong"]))
+
+
+def test_abstaining_vlm_scores_zero_on_clear_pairs(tmp_path):
+    _fake_pairs(tmp_path / "pairs.npz")
+    out = tmp_path / "res.json"
+    with LocalChatServer(lambda b, i, h: Reply(body=chat_body("Image 1: same.\nImage 2: same.\nLABEL: -1"))) as srv:
+        assert vb.main(["run", "--pairs", str(tmp_path / "pairs.npz"), "--labeler", "vlm", "--base-url", srv.base_url,
+                        "--api-key-env", "UNSET_TEST_KEY", "--concurrency", "2", "--out", str(out)]) == 0
+    ov = json.loads(out.read_text())["overall"]
+    assert ov["accuracy_clear"] == 0.0 and ov["accuracy_clear_answered"] is None and ov["no_preference_share"] == 1.0
+    assert ov["vlm_calls"] == ov["requests"] == 16

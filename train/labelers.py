@@ -5,7 +5,9 @@ Two labellers share one small interface (:class:`Labeler`):
 * :class:`OracleLabeler` - a scripted teacher that reads the privileged ``success`` and
   ``progress`` of the two states (success first, then progress), with the optional noise models of
   the BPref scripted teacher (skip, equal, Boltzmann-rational, mistake) and an optional simulated
-  latency, so that runs and timing studies work without any network.
+  latency, so that runs and timing studies work without any network. ``--oracle-like MODEL``
+  picks a preset from :data:`ORACLE_LIKE`: the oracle with the mistake rate, per prompt format,
+  that gives it a published VLM's accuracy on the offline benchmark's clear pairs.
 * :class:`VLMLabeler` - a vision-language model behind an OpenAI-compatible chat-completions API
   (OpenRouter by default; vLLM, Ollama, llama.cpp or any compatible server by base URL), with a
   single-request prompt (RAPID) or a two-stage prompt (RL-VLM-F), many requests in flight, retries,
@@ -26,6 +28,11 @@ The training loop uses three entry points::
     labeler = make_labeler(args, goal_phrase, run_dir)
     labels = labeler.label(img_a, img_b, prog_a, prog_b, succ_a, succ_b)
     labeler.stats(); labeler.close()
+
+Two counters: :attr:`Labeler.calls` (the labeller's own requests: HTTP requests of a VLM, retries
+included; one per pair for the oracle) and :attr:`Labeler.vlm_calls` (the API calls a VLM makes for
+these comparisons: the VLM's own request count; for the oracle, the requests a VLM *would* have made:
+two per comparison under ``--prompt two``, one under ``--prompt one``).
 """
 
 from __future__ import annotations
@@ -60,6 +67,10 @@ __all__ = [
     "OracleLabeler",
     "VLMLabeler",
     "LabelingStopped",
+    "ORACLE_LIKE",
+    "mistake_rate_for",
+    "oracle_like_mistake",
+    "vlm_requests_per_comparison",
     "add_labeler_args",
     "make_labeler",
 ]
@@ -99,7 +110,8 @@ class Labeler:
 
     Subclasses implement :meth:`_label`; the base class validates inputs, keeps the accounting
     and exposes :attr:`calls` (labeller requests made so far: HTTP requests for a VLM, retries
-    included; one per pair for the oracle).
+    included; one per pair for the oracle) and :attr:`vlm_calls` (API calls a VLM made, or would
+    have made, for the comparisons so far).
     """
 
     name = "base"
@@ -115,6 +127,12 @@ class Labeler:
     # -- public API ------------------------------------------------------------------------
     @property
     def calls(self) -> int:
+        return self._requests
+
+    @property
+    def vlm_calls(self) -> int:
+        """API calls a VLM made for the comparisons so far (here: the labeller's own requests;
+        the oracle overrides this with the calls a VLM would have made)."""
         return self._requests
 
     @property
@@ -150,6 +168,7 @@ class Labeler:
             "labeler": self.name,
             "comparisons": self._comparisons,
             "requests": self._requests,
+            "vlm_calls": self.vlm_calls,
             "labels": {str(k): v for k, v in self._label_counts.items()},
             "unparseable": 0,
             "failed": 0,
@@ -200,6 +219,73 @@ class Labeler:
 
 
 # --------------------------------------------------------------------------------------------
+# Oracle-like presets: the scripted oracle tuned to a published VLM's benchmark accuracy
+# --------------------------------------------------------------------------------------------
+
+
+def vlm_requests_per_comparison(prompt: str) -> int:
+    """HTTP requests a VLM makes per comparison: 2 for the two-stage prompt, 1 for the single one."""
+    if prompt not in ("one", "two"):
+        raise ValueError(f"--prompt must be 'one' or 'two', got {prompt!r}")
+    return 2 if prompt == "two" else 1
+
+
+def mistake_rate_for(target: float, correct: float, wrong: float) -> float:
+    """The flip probability that moves a labeller's clear-pair accuracy to ``target``.
+
+    ``correct`` and ``wrong`` are the shares of the clear pairs that the labeller answers
+    correctly and wrongly at mistake 0 (the rest are -1 answers, which a flip leaves alone and
+    which count as wrong). Flipping each 0/1 answer with probability eps gives the expected
+    accuracy ``correct * (1 - eps) + wrong * eps``; solved for eps::
+
+        eps = (correct - target) / (correct - wrong)
+
+    For the privileged oracle on the benchmark's clear pairs (correct 1, wrong 0) this is
+    ``1 - target``.
+    """
+    if not (0.0 <= wrong < correct <= 1.0 and correct + wrong <= 1.0 + 1e-12):
+        raise ValueError(f"need 0 <= wrong < correct <= 1 and correct + wrong <= 1, got correct={correct}, wrong={wrong}")
+    if not wrong <= target <= correct:
+        raise ValueError(f"target accuracy {target} is outside what flips can reach ([{wrong}, {correct}])")
+    return (correct - target) / (correct - wrong)
+
+
+# Presets of ``--oracle-like NAME``. Each one stands in for a VLM: ``accuracy`` is the VLM's
+# published accuracy on the clear pairs of the paper's offline benchmark, per prompt format
+# (``one`` = single request, ``two`` = two-stage), and ``mistake`` the oracle's flip rate that
+# gives the same expected accuracy on our benchmark's clear pairs:
+# mistake_rate_for(accuracy, correct, wrong) with ``correct``/``wrong`` the shares measured with
+# ``python train/vlm_benchmark.py calibrate`` (the noiseless oracle answers all 750 clear pairs of
+# ``build --seed 0`` correctly: correct 1.0, wrong 0.0, measured 2026-12-14 on the pairs rebuilt
+# after the camera change). tests/test_labelers.py checks the rates against the paper's numbers.
+# To add a model: its published accuracies, then run `calibrate` and copy the rates it prints.
+ORACLE_LIKE: dict[str, dict] = {
+    "gemma-3-12b": {
+        "model": "google/gemma-3-12b-it",
+        "accuracy": {"one": 0.651, "two": 0.709},
+        "mistake": {"one": 0.349, "two": 0.291},
+        "source": "the paper's offline VLM benchmark: Gemma 3 12B, 65.1% single request, 70.9% two-stage "
+                  "(accuracy on the 750 clear pairs of 1,000)",
+    },
+    "gpt-4.1-mini": {
+        "model": "openai/gpt-4.1-mini",
+        "accuracy": {"one": 0.740, "two": 0.720},
+        "mistake": {"one": 0.260, "two": 0.280},
+        "source": "the paper's offline VLM benchmark: GPT-4.1 mini, 74.0% single request, 72.0% two-stage "
+                  "(accuracy on the 750 clear pairs of 1,000)",
+    },
+}
+
+
+def oracle_like_mistake(name: str, prompt: str) -> float:
+    """The flip rate of preset ``name`` (see :data:`ORACLE_LIKE`) for prompt format ``prompt``."""
+    if name not in ORACLE_LIKE:
+        raise ValueError(f"--oracle-like: unknown preset {name!r} (known: {', '.join(sorted(ORACLE_LIKE))})")
+    vlm_requests_per_comparison(prompt)  # validates the prompt
+    return float(ORACLE_LIKE[name]["mistake"][prompt])
+
+
+# --------------------------------------------------------------------------------------------
 # Scripted oracle (BPref-style noisy teacher on privileged success/progress)
 # --------------------------------------------------------------------------------------------
 
@@ -222,13 +308,24 @@ class OracleLabeler(Labeler):
 
     ``latency`` (seconds per request, 0 = none) simulates a remote labeller: a batch of B pairs
     sleeps ``ceil(B / concurrency) * latency``, as B requests ``concurrency`` at a time would.
+
+    ``prompt`` is the prompt format a VLM in the oracle's place would use; it changes no label,
+    only :attr:`vlm_calls` (two requests per comparison for ``"two"``, one for ``"one"``).
+    ``oracle_like`` names the :data:`ORACLE_LIKE` preset the mistake rate came from (recorded in
+    :meth:`stats`); :func:`make_labeler` resolves it.
     """
 
     name = "oracle"
 
     def __init__(self, equal: float = 0.0, mistake: float = 0.0, beta: float | None = None, skip: float = 0.0,
-                 latency: float = 0.0, concurrency: int = 40, seed: int | None = 0):
+                 latency: float = 0.0, concurrency: int = 40, seed: int | None = 0, prompt: str = "one",
+                 oracle_like: str | None = None):
         super().__init__()
+        self.prompt = prompt
+        self.requests_per_comparison = vlm_requests_per_comparison(prompt)
+        if oracle_like is not None and oracle_like not in ORACLE_LIKE:
+            raise ValueError(f"--oracle-like: unknown preset {oracle_like!r} (known: {', '.join(sorted(ORACLE_LIKE))})")
+        self.oracle_like = oracle_like
         if equal < 0:
             raise ValueError(f"--oracle-equal must be >= 0, got {equal}")
         if not 0.0 <= mistake <= 1.0:
@@ -284,9 +381,18 @@ class OracleLabeler(Labeler):
             self.noise_counts["flipped"] += int((flip & ~no_pref).sum())
         return labels
 
+    @property
+    def vlm_calls(self) -> int:
+        """The API calls a VLM would have made for the comparisons so far (2 per comparison under
+        the two-stage prompt, 1 under the single request); the oracle itself made :attr:`calls`."""
+        return self._comparisons * self.requests_per_comparison
+
     def stats(self) -> dict:
         s = super().stats()
         s.update(self.noise_counts)
+        s.update({"prompt": self.prompt, "vlm_calls_per_comparison": self.requests_per_comparison,
+                  "oracle_like": self.oracle_like, "mistake": self.mistake, "beta": self.beta,
+                  "equal": self.equal, "skip": self.skip})
         return s
 
 
@@ -309,25 +415,52 @@ def add_labeler_args(parser: argparse.ArgumentParser) -> None:
                    help="oracle: -1 when neither state succeeded and both progress values are below this (BPref 'skip')")
     g.add_argument("--oracle-latency", type=float, default=0.0,
                    help="oracle: simulated seconds per request (requests overlap --vlm-concurrency at a time)")
+    g.add_argument("--oracle-like", choices=sorted(ORACLE_LIKE), default=None,
+                   help="oracle: stand in for a VLM: the mistake rate that gives the oracle this VLM's published "
+                        "clear-pair accuracy on the offline benchmark, for the --prompt format "
+                        "(gemma-3-12b: 0.349 with --prompt one, 0.291 with two); not combined with other --oracle-* noise")
     _add_vlm_args(g)
 
 
 def make_labeler(args, goal_phrase: str, run_dir: pathlib.Path | str | None) -> Labeler:
     """Build the labeller that ``args`` (from :func:`add_labeler_args`) asks for."""
     kind = getattr(args, "labeler", "oracle")
+    like = getattr(args, "oracle_like", None)
+    prompt = getattr(args, "prompt", "one")
     if kind == "oracle":
         return OracleLabeler(
             equal=getattr(args, "oracle_equal", 0.0),
-            mistake=getattr(args, "oracle_mistake", 0.0),
+            mistake=oracle_mistake(args),
             beta=getattr(args, "oracle_beta", None),
             skip=getattr(args, "oracle_skip", 0.0),
             latency=getattr(args, "oracle_latency", 0.0),
             concurrency=getattr(args, "vlm_concurrency", 40),
             seed=getattr(args, "seed", 0),
+            prompt=prompt,
+            oracle_like=like,
         )
     if kind == "vlm":
+        if like is not None:
+            raise ValueError("--oracle-like is a setting of the scripted oracle; drop it with --labeler vlm")
         return _make_vlm_labeler(args, goal_phrase, run_dir)
     raise ValueError(f"unknown labeller {kind!r} (choose oracle or vlm)")
+
+
+def oracle_mistake(args) -> float:
+    """The oracle's flip rate that ``args`` ask for: the ``--oracle-like`` preset's rate for
+    ``--prompt``, else ``--oracle-mistake``. A preset with other noise flags is refused (the
+    preset's accuracy holds for the plain flip model only)."""
+    like = getattr(args, "oracle_like", None)
+    if like is None:
+        return float(getattr(args, "oracle_mistake", 0.0) or 0.0)
+    clash = [flag for flag, key, off in (("--oracle-mistake", "oracle_mistake", (0, 0.0, None)),
+                                         ("--oracle-beta", "oracle_beta", (None,)),
+                                         ("--oracle-equal", "oracle_equal", (0, 0.0, None)),
+                                         ("--oracle-skip", "oracle_skip", (0, 0.0, None)))
+             if getattr(args, key, None) not in off]
+    if clash:
+        raise ValueError(f"--oracle-like {like} sets the oracle's noise itself; drop {', '.join(clash)}")
+    return oracle_like_mistake(like, getattr(args, "prompt", "one"))
 
 
 def _add_vlm_args(g) -> None:
@@ -335,7 +468,8 @@ def _add_vlm_args(g) -> None:
                    help="VLM: base URL of an OpenAI-compatible API (OpenRouter; vLLM http://localhost:8000/v1; Ollama http://localhost:11434/v1)")
     g.add_argument("--vlm-model", default=DEFAULT_MODEL, help="VLM: model id, e.g. google/gemma-3-12b-it or openai/gpt-4.1-mini")
     g.add_argument("--prompt", choices=["one", "two"], default="one",
-                   help="VLM: 'one' = one request per comparison ending in 'LABEL: <0|1|-1>' (RAPID); 'two' = analysis call then label call (RL-VLM-F)")
+                   help="VLM: 'one' = one request per comparison ending in 'LABEL: <0|1|-1>' (RAPID); 'two' = analysis call then label call (RL-VLM-F); "
+                        "the oracle counts the calls a VLM would make with it (vlm_calls) and --oracle-like picks its rate by it")
     g.add_argument("--vlm-concurrency", type=int, default=40, help="VLM: requests in flight at once (also the oracle's simulated concurrency)")
     g.add_argument("--vlm-timeout", type=float, default=20.0, help="VLM: seconds to wait for a response (connect and each read)")
     g.add_argument("--vlm-retries", type=int, default=3, help="VLM: retries of a request after 408/429/5xx/timeouts/connection errors/error bodies")

@@ -13,12 +13,21 @@ Three sub-commands::
     # 3. the labeller's own overhead per comparison against a local, instantly answering server
     python train/vlm_benchmark.py overhead --comparisons 400 --concurrency 40 --out overhead.json
 
+    # 4. the oracle's flip rates that match published VLM accuracies (train/labelers.py ORACLE_LIKE)
+    python train/vlm_benchmark.py calibrate --pairs pairs.npz --seeds 20 --out calibration.json
+    python train/vlm_benchmark.py run --pairs pairs.npz --labeler oracle --oracle-like gemma-3-12b --prompt two --out g2.json
+
 `build` stores, per pair: both 128x128 frames, the task, its goal phrase, the privileged
 progress/success of both states, the oracle label (success first, then progress) and whether the
 pair is *clear* or *ambiguous* (near-equal by the oracle). Three quarters are clear, one quarter
 ambiguous. `run` reports, per task and overall: accuracy on the clear pairs, share of -1 answers
 (on clear and on ambiguous pairs), latency per comparison (mean, p50, p95), requests and cost per
-comparison.
+comparison (and the API calls a VLM makes, or would make in the oracle's place, per comparison).
+
+`calibrate` measures the noiseless oracle's shares of correct and wrong answers on the clear
+pairs, solves for the flip rate that gives each :data:`labelers.ORACLE_LIKE` preset its published
+accuracy per prompt format, and labels the pairs with that rate under ``--seeds`` seeds (mean,
+std, range of the accuracy a run of ``run`` would report).
 
 This file also holds :class:`LocalChatServer`, a small chat-completions server on 127.0.0.1 that
 the tests and the `overhead` command use (it never calls a real VLM).
@@ -363,6 +372,8 @@ def score(pred, truth, clear, stats: dict, latencies) -> dict:
         "latency_p95_s": float(np.percentile(lat, 95)) if lat.size else None,
         "requests": stats.get("requests", 0),
         "requests_per_comparison": stats.get("requests", 0) / comparisons,
+        "vlm_calls": stats.get("vlm_calls", stats.get("requests", 0)),
+        "vlm_calls_per_comparison": stats.get("vlm_calls", stats.get("requests", 0)) / comparisons,
         "cost_usd": stats.get("cost_usd", 0.0),
         "cost_per_comparison_usd": stats.get("cost_usd", 0.0) / comparisons,
         "prompt_tokens": stats.get("prompt_tokens", 0),
@@ -378,10 +389,11 @@ def cmd_run(args) -> dict:
     pred = np.full(n, -1, np.int8)
     per_task, all_lat, totals, stopped = {}, [], {}, None
     t_start = time.perf_counter()
-    for task in tasks:
+    for t, task in enumerate(tasks):
         idx = sel[data["task"][sel] == task]
         goal = str(data["goal"][idx[0]])
-        lab = labelers.make_labeler(args, goal, None)
+        # each task its own random stream (a noisy oracle must not flip the same positions in every task)
+        lab = labelers.make_labeler(argparse.Namespace(**{**vars(args), "seed": task_seed(args.seed, t)}), goal, None)
         t0 = time.perf_counter()
         try:
             for s in range(0, len(idx), args.batch):
@@ -397,7 +409,8 @@ def cmd_run(args) -> dict:
         per_task[task]["goal"] = goal
         per_task[task]["wall_s"] = time.perf_counter() - t0
         all_lat += lat
-        for k in ("comparisons", "requests", "unparseable", "failed", "cost_usd", "prompt_tokens", "completion_tokens"):
+        for k in ("comparisons", "requests", "vlm_calls", "unparseable", "failed", "cost_usd", "prompt_tokens",
+                  "completion_tokens"):
             totals[k] = totals.get(k, 0) + st.get(k, 0)
         print(f"{task}: accuracy on clear pairs {_fmt(per_task[task]['accuracy_clear'])}, "
               f"-1 share {_fmt(per_task[task]['no_preference_share'])}, "
@@ -415,6 +428,98 @@ def cmd_run(args) -> dict:
     out.write_text(json.dumps(result, indent=2, default=str) + "\n")
     print(f"overall: accuracy on clear pairs {_fmt(overall['accuracy_clear'])}, -1 share {_fmt(overall['no_preference_share'])}, "
           f"{overall['requests_per_comparison']:.2f} requests and ${overall['cost_per_comparison_usd']:.5f} per comparison; wrote {out}")
+    return result
+
+
+def task_seed(seed: int, task_index: int) -> int:
+    """The labeller seed of the ``task_index``-th task of a benchmark run with ``--seed seed``."""
+    return int(seed) * 1000 + int(task_index)
+
+
+# --------------------------------------------------------------------------------------------
+# calibrate: the oracle's flip rate that matches a published accuracy
+# --------------------------------------------------------------------------------------------
+
+
+def oracle_shares(data: dict, args) -> dict:
+    """Shares of the clear pairs that the oracle answers correctly, wrongly and with -1, at
+    mistake 0 (the other --oracle-* flags of ``args`` apply)."""
+    clear = np.asarray(data["clear"], bool)
+    ns = argparse.Namespace(**{**vars(args), "oracle_like": None, "oracle_mistake": 0.0, "labeler": "oracle"})
+    lab = labelers.make_labeler(ns, "calibration", None)
+    pred = lab.label(data["images_a"], data["images_b"], data["progress_a"], data["progress_b"],
+                     data["success_a"], data["success_b"])
+    truth = data["oracle_label"]
+    nc = int(clear.sum())
+    if not nc:
+        raise SystemExit("calibrate: the pairs file has no clear pairs")
+    return {"clear_pairs": nc, "correct": float(np.mean(pred[clear] == truth[clear])),
+            "wrong": float(np.mean((pred[clear] >= 0) & (pred[clear] != truth[clear]))),
+            "no_preference": float(np.mean(pred[clear] < 0))}
+
+
+def realised_accuracy(data: dict, mistake: float, seeds, args) -> list[float]:
+    """Clear-pair accuracy of the oracle with flip rate ``mistake``, one value per seed, labelled
+    exactly as ``run`` labels them (per task, with :func:`task_seed`)."""
+    clear = np.asarray(data["clear"], bool)
+    tasks = list(dict.fromkeys(data["task"].tolist()))
+    out = []
+    for seed in seeds:
+        pred = np.full(len(clear), -1, np.int8)
+        for t, task in enumerate(tasks):
+            idx = np.flatnonzero(data["task"] == task)
+            ns = argparse.Namespace(**{**vars(args), "oracle_like": None, "oracle_mistake": mistake, "labeler": "oracle",
+                                       "seed": task_seed(seed, t)})
+            lab = labelers.make_labeler(ns, "calibration", None)
+            for s in range(0, len(idx), args.batch):
+                b = idx[s:s + args.batch]
+                pred[b] = lab.label(data["images_a"][b], data["images_b"][b], data["progress_a"][b], data["progress_b"][b],
+                                    data["success_a"][b], data["success_b"][b])
+        out.append(float(np.mean(pred[clear] == data["oracle_label"][clear])))
+    return out
+
+
+def cmd_calibrate(args) -> dict:
+    data = load_pairs(args.pairs)
+    shares = oracle_shares(data, args)
+    print(f"noiseless oracle on {shares['clear_pairs']} clear pairs: correct {shares['correct']:.4f}, "
+          f"wrong {shares['wrong']:.4f}, -1 {shares['no_preference']:.4f}")
+    presets = args.presets or sorted(labelers.ORACLE_LIKE)
+    seeds = list(range(args.seeds))
+    result = {"pairs": str(args.pairs), "pairs_meta": data["meta"], "oracle_at_mistake_0": shares, "seeds": seeds,
+              "presets": {}, "mismatch": []}
+    for name in presets:
+        preset = labelers.ORACLE_LIKE[name]
+        rows = {}
+        for prompt, target in preset["accuracy"].items():
+            try:
+                rate = labelers.mistake_rate_for(target, shares["correct"], shares["wrong"])
+            except ValueError as e:      # e.g. an oracle that abstains on more clear pairs than the target allows
+                rate, why = None, str(e)
+            stored = preset["mistake"][prompt]
+            acc = realised_accuracy(data, stored, seeds, args) if seeds else []
+            rows[prompt] = {"published_accuracy": target, "mistake_solved": rate, "mistake_in_table": stored,
+                            "expected_accuracy_with_table_rate": shares["correct"] * (1 - stored) + shares["wrong"] * stored,
+                            "accuracy_per_seed": acc,
+                            "accuracy_mean": float(np.mean(acc)) if acc else None,
+                            "accuracy_std": float(np.std(acc, ddof=1)) if len(acc) > 1 else None}
+            if rate is None:
+                result["mismatch"].append(f"{name} / {prompt}: no flip rate reaches {target:.1%} ({why})")
+            elif abs(rate - stored) > args.tolerance:
+                result["mismatch"].append(f"{name} / {prompt}: solved {rate:.4f}, table {stored:.4f}")
+            spread = (f", over seeds {seeds[0]}..{seeds[-1]}: {rows[prompt]['accuracy_mean']:.1%} ± "
+                      f"{rows[prompt]['accuracy_std'] or 0:.1%} (min {min(acc):.1%}, max {max(acc):.1%})") if acc else ""
+            solved = "unreachable" if rate is None else f"{rate:.4f}"
+            print(f"{name} prompt {prompt}: published {target:.1%} -> mistake {solved} (table {stored:.4f}){spread}")
+        result["presets"][name] = rows
+    if result["mismatch"]:
+        print("the ORACLE_LIKE table in train/labelers.py differs from the solved rates: " + "; ".join(result["mismatch"]),
+              file=sys.stderr)
+    if args.out:
+        out = pathlib.Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
+    result["stopped"] = "mismatch" if (result["mismatch"] and args.check) else None
     return result
 
 
@@ -522,6 +627,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--base-url", dest="vlm_base_url", default=argparse.SUPPRESS, help="alias of --vlm-base-url")
     r.add_argument("--concurrency", dest="vlm_concurrency", type=int, default=argparse.SUPPRESS, help="alias of --vlm-concurrency")
     r.set_defaults(func=cmd_run)
+
+    c = sub.add_parser("calibrate", help="the oracle's flip rates that give the ORACLE_LIKE presets their published accuracy")
+    c.add_argument("--pairs", required=True)
+    c.add_argument("--presets", nargs="+", choices=sorted(labelers.ORACLE_LIKE), default=None,
+                   help="presets to calibrate (default: all)")
+    c.add_argument("--seeds", type=int, default=20, help="label the pairs under seeds 0..N-1 with each preset's rate")
+    c.add_argument("--batch", type=int, default=200, help="pairs per label() call (as in run)")
+    c.add_argument("--tolerance", type=float, default=5e-4, help="largest |solved - table| rate that counts as equal")
+    c.add_argument("--check", action="store_true", help="exit with status 2 when the table differs from the solved rates")
+    c.add_argument("--out", default=None, help="calibration JSON")
+    c.add_argument("--seed", type=int, default=0)
+    labelers.add_labeler_args(c)
+    c.set_defaults(func=cmd_calibrate)
 
     o = sub.add_parser("overhead", help="time the labeller against a local server that answers at once")
     o.add_argument("--comparisons", type=int, default=400)
