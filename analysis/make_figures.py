@@ -1,24 +1,34 @@
 """Regenerate the paper's figures from the run directories on disk (matplotlib, Agg backend).
 
     python analysis/make_figures.py                               # runs/ -> runs/analysis/
-    python analysis/make_figures.py --runs runs/sweep --out paper/figures --paper
+    python analysis/make_figures.py --runs results/study --out results/study/figures --formats png
 
-Figures (each as PNG and PDF, with the numbers drawn in a CSV beside it):
+Figures (PNG and PDF by default, ``--formats``; the numbers drawn are in a CSV beside each):
 
   success_vs_time   success rate vs wall-clock time, one panel per task, one line per configuration:
                     each seed's evaluations (metrics.jsonl: wall_s, success) linearly interpolated on a
                     5-minute grid (``--grid-min``) over the time range all seeds of the configuration
                     share, then mean +- sample std over seeds (a band where there are two or more).
                     Runs shorter than two grid steps get a grid of 20 steps over their shared range
-                    (said in the CSV and on the axis).
-  freeze_success    per run whose reward model froze: success at the last evaluation before the
-                    freeze, the first after it, the lowest after it, and the mean of the final 10.
-  vlm_benchmark     the offline VLM benchmark: accuracy on clear pairs, p50 latency and cost per
-                    comparison, per model and prompt format.
-  summary_vs_paper  (--paper) success, wall time and labeller calls per configuration, ours (mean +-
-                    sample std over task-seed runs) beside the paper's published numbers.
+                    (said in the CSV and on the axis). With the paper's numbers: a hollow marker per
+                    configuration at the paper's final success on that task and its mean run time.
+  freeze_success    success around the reward freeze: (a) success vs env steps since the freeze, per
+                    configuration, mean +- sample std over its frozen runs (each run interpolated on a
+                    common offset grid, inside its own range only); (b) per configuration, the mean over
+                    its frozen runs of the last evaluation before the freeze, the first after it, the
+                    lowest after it and the final success (mean of the last 10), with how many dipped.
+                    The CSV has the per-run numbers.
+  calls_per_config  (a) per configuration: the labeller's own calls and the VLM API calls (made, or that
+                    a VLM would have made in the oracle's place; two per comparison under the two-stage
+                    prompt), mean +- sample std over task-seed runs, beside the paper's API calls;
+                    (b) VLM API calls vs env steps, mean over the runs of a configuration.
+  summary_vs_paper  success, wall time and VLM API calls per configuration, ours (mean +- sample std over
+                    task-seed runs) beside the paper's published numbers.
+  vlm_benchmark     the offline VLM benchmark: accuracy on clear pairs (ours and the paper's), p50
+                    latency and cost per comparison, per model and prompt format.
 
-A figure with nothing to show (no run froze, no benchmark results) is still written, and says so.
+The paper's numbers (analysis/paper_numbers.json) are drawn by default (``--no-paper`` leaves them
+out). A figure with nothing of ours to show is still written, and says so.
 """
 
 from __future__ import annotations
@@ -40,6 +50,7 @@ import rundata  # noqa: E402
 from rundata import Run, stat  # noqa: E402
 
 FALLBACK_STEPS = 20
+OURS_COLOR, VLM_COLOR, PAPER_COLOR = "tab:blue", "tab:orange", "0.55"
 
 
 # --------------------------------------------------------------------------------------------
@@ -105,21 +116,99 @@ def freeze_numbers(run: Run) -> dict | None:
             "final10": run.final_success}
 
 
+def _nan_mean_std(ys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Column mean, sample std (NaN below two values) and count of a 2-D array with NaN gaps."""
+    n = np.sum(~np.isnan(ys), axis=0)
+    total = np.nansum(ys, axis=0)
+    mean = np.where(n > 0, total / np.maximum(n, 1), np.nan)
+    dev = np.where(np.isnan(ys), 0.0, ys - mean) ** 2
+    std = np.where(n >= 2, np.sqrt(np.sum(dev, axis=0) / np.maximum(n - 1, 1)), np.nan)
+    return mean, std, n
+
+
+def offset_grid(series, points: int = 41) -> np.ndarray:
+    """A common grid over the union of the series' x ranges: the median spacing of their points
+    (``points`` equal steps when that is unknown)."""
+    series = [x for x, _ in series if len(x)]
+    if not series:
+        return np.zeros(0)
+    lo, hi = min(float(x[0]) for x in series), max(float(x[-1]) for x in series)
+    gaps = np.concatenate([np.diff(x) for x in series if len(x) >= 2]) if any(len(x) >= 2 for x in series) else []
+    step = float(np.median(gaps)) if len(gaps) and np.median(gaps) > 0 else (hi - lo) / (points - 1) if hi > lo else 0.0
+    if step <= 0:
+        return np.array([lo])
+    return np.arange(math.floor(lo / step) * step, hi + 1e-9, step)
+
+
+def on_grid(series, grid: np.ndarray) -> np.ndarray:
+    """Each (x, y) series interpolated on ``grid`` inside its own x range, NaN outside it."""
+    rows = []
+    for x, y in series:
+        row = np.full(len(grid), np.nan)
+        if len(x):
+            inside = (grid >= x[0] - 1e-9) & (grid <= x[-1] + 1e-9)
+            row[inside] = np.interp(grid[inside], x, y)
+        rows.append(row)
+    return np.stack(rows) if rows else np.zeros((0, len(grid)))
+
+
+def freeze_aligned(runs: list[Run]) -> dict:
+    """Success vs env steps since the freeze of the frozen runs: their mean, std and count on one
+    offset grid (each run only inside its own range)."""
+    series = []
+    for r in runs:
+        fs = r.freeze_step
+        if fs is None:
+            continue
+        pts = sorted((float(m["env_steps"]) - fs, float(m["success"])) for m in r.metrics
+                     if rundata._number(m.get("env_steps")) is not None and rundata._number(m.get("success")) is not None)
+        if pts:
+            series.append((np.array([p[0] for p in pts]), np.array([p[1] for p in pts])))
+    grid = offset_grid(series)
+    if not series or not len(grid):
+        return {"offset": np.zeros(0), "mean": np.zeros(0), "std": np.zeros(0), "count": np.zeros(0, int), "runs": 0}
+    mean, std, n = _nan_mean_std(on_grid(series, grid))
+    return {"offset": grid, "mean": mean, "std": std, "count": n, "runs": len(series)}
+
+
+def calls_curve(run: Run) -> tuple[np.ndarray, np.ndarray]:
+    """(env_steps, VLM API calls so far) of a run's evaluation lines."""
+    pts = sorted((float(m["env_steps"]), v) for m in run.metrics
+                 if rundata._number(m.get("env_steps")) is not None and (v := run.vlm_calls_of(m)) is not None)
+    if not pts:
+        return np.zeros(0), np.zeros(0)
+    return np.array([p[0] for p in pts]), np.array([p[1] for p in pts])
+
+
+def calls_over_steps(runs: list[Run]) -> dict:
+    series = [calls_curve(r) for r in runs]
+    series = [s for s in series if len(s[0])]
+    grid = offset_grid(series)
+    if not series or not len(grid):
+        return {"env_steps": np.zeros(0), "mean": np.zeros(0), "std": np.zeros(0), "count": np.zeros(0, int)}
+    mean, std, n = _nan_mean_std(on_grid(series, grid))
+    return {"env_steps": grid, "mean": mean, "std": std, "count": n}
+
+
 # --------------------------------------------------------------------------------------------
 # figures
 # --------------------------------------------------------------------------------------------
-def _save(fig, out: pathlib.Path, name: str) -> list[pathlib.Path]:
-    paths = []
-    for ext in ("png", "pdf"):
-        p = out / f"{name}.{ext}"
-        fig.savefig(p, dpi=150, bbox_inches="tight")
-        paths.append(p)
-    plt.close(fig)
-    return paths
+class Saver:
+    def __init__(self, out: pathlib.Path, formats, dpi: int):
+        self.out, self.formats, self.dpi = out, list(formats), dpi
+
+    def __call__(self, fig, name: str) -> list[pathlib.Path]:
+        paths = []
+        for ext in self.formats:
+            p = self.out / f"{name}.{ext}"
+            fig.savefig(p, dpi=self.dpi, bbox_inches="tight", **({"metadata": {"Software": None}} if ext == "png" else {}))
+            paths.append(p)
+        plt.close(fig)
+        return paths
 
 
 def _empty(ax, text: str) -> None:
-    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=11)
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=10)
     ax.set_xticks([])
     ax.set_yticks([])
 
@@ -134,114 +223,296 @@ def _write_csv(path: pathlib.Path, rows: list[dict], fields: list[str]) -> pathl
     return path
 
 
-def fig_success_vs_time(runs: list[Run], out: pathlib.Path, grid_min: float) -> list[pathlib.Path]:
-    tasks = rundata.task_order(r.env for r in runs)
-    labels = rundata.label_order(r.label for r in runs)
-    colors = {c: plt.get_cmap("tab10")(i % 10) for i, c in enumerate(labels)}
+def _labels(runs: list[Run], paper: dict | None) -> list[str]:
+    labels = {r.label for r in runs}
+    if paper is not None:
+        bases = {rundata.base_config(lab) for lab in labels}
+        labels |= {c for c in rundata.PRESETS if c not in bases}
+    return rundata.label_order(labels)
+
+
+def _colors(labels) -> dict:
+    return {c: plt.get_cmap("tab10")(i % 10) for i, c in enumerate(labels)}
+
+
+def fig_success_vs_time(runs: list[Run], save: Saver, grid_min: float, paper: dict | None = None) -> list[pathlib.Path]:
+    tasks = rundata.task_order({r.env for r in runs} | (set(rundata.TASKS) if paper is not None else set()))
+    labels = _labels(runs, paper)
+    colors = _colors(labels)
     n = max(1, len(tasks))
     cols = min(n, 3)
     fig, axes = plt.subplots(math.ceil(n / cols), cols, figsize=(4.2 * cols, 3.2 * math.ceil(n / cols)),
                              squeeze=False)
     rows = []
     longest = max((float(curve(r)[0][-1]) for r in runs if len(curve(r)[0])), default=0.0)
+    if paper is not None:
+        longest = max([longest] + [3600.0 * e["value"] for e in rundata.paper_entries(paper, "components", metric="time_h")])
     unit, scale = ("h", 3600.0) if longest > 3600 else ("min", 60.0)
     for ax, task in zip(axes.flat, tasks):
-        fallback = False
+        fallback, drawn = False, 0
         for c in labels:
             g = [r for r in runs if r.env == task and r.label == c]
-            if not g:
-                continue
-            d = interpolated(g, grid_min * 60)
-            for i, t in enumerate(d["t"]):
-                rows.append({"task": task, "config": c, "t_s": float(t), "success_mean": float(d["mean"][i]),
-                             "success_std": float(d["std"][i]), "seeds": d["n"], "grid_step_s": d["step_s"]})
-            if not len(d["t"]):
-                continue
-            fallback |= d["step_s"] != grid_min * 60
-            x = d["t"] / scale
-            ax.plot(x, 100 * d["mean"], color=colors[c], label=f"{c} (n={d['n']})", marker="." if len(x) < 30 else None)
-            if d["n"] >= 2:
-                ax.fill_between(x, 100 * (d["mean"] - d["std"]), 100 * (d["mean"] + d["std"]), color=colors[c], alpha=0.2)
+            if g:
+                d = interpolated(g, grid_min * 60)
+                for i, t in enumerate(d["t"]):
+                    rows.append({"task": task, "config": c, "source": "ours", "t_s": float(t),
+                                 "success_mean": float(d["mean"][i]), "success_std": float(d["std"][i]),
+                                 "seeds": d["n"], "grid_step_s": d["step_s"]})
+                if len(d["t"]):
+                    drawn += 1
+                    fallback |= d["step_s"] != grid_min * 60
+                    x = d["t"] / scale
+                    ax.plot(x, 100 * d["mean"], color=colors[c], label=f"{c} (n={d['n']})",
+                            marker="." if len(x) < 30 else None)
+                    if d["n"] >= 2:
+                        ax.fill_between(x, 100 * (d["mean"] - d["std"]), 100 * (d["mean"] + d["std"]),
+                                        color=colors[c], alpha=0.2)
+            if paper is not None:
+                base = rundata.base_config(c)
+                s = rundata.paper_value(paper, "success_by_task", "success_pct", task=task, config=base)
+                h = rundata.paper_value(paper, "components", "time_h", config=base)
+                if s is not None and h is not None and c == base:
+                    ax.plot([3600.0 * h["value"] / scale], [s["value"]], marker="o", mfc="none", ms=7,
+                            color=colors[c], linestyle="none", label=f"{c} paper")
+                    rows.append({"task": task, "config": c, "source": "paper", "t_s": 3600.0 * h["value"],
+                                 "success_mean": s["value"] / 100.0, "success_std": (s.get("std") or 0) / 100.0,
+                                 "seeds": s.get("n")})
+        if not drawn:
+            ax.text(0.5, 0.5, "no runs of ours yet", ha="center", va="center", transform=ax.transAxes, fontsize=9,
+                    color="0.3")
         ax.set_title(rundata.TASK_SHORT.get(task, task))
         ax.set_xlabel(f"wall-clock time ({unit})" + (" [short runs: 20-step grid]" if fallback else ""))
         ax.set_ylabel("success (%)")
         ax.set_ylim(-3, 103)
+        ax.set_xlim(left=0)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6, ncol=2)
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
     if not tasks:
         _empty(axes.flat[0], "no runs found")
-    fig.suptitle("Success vs wall-clock time (mean ± sample std over seeds)")
+    fig.suptitle("Success vs wall-clock time (mean ± sample std over seeds)"
+                 + ("; hollow: the paper's final success at its mean run time" if paper is not None else ""), fontsize=10)
     fig.tight_layout()
-    paths = _save(fig, out, "success_vs_time")
-    paths.append(_write_csv(out / "success_vs_time.csv", rows,
-                            ["task", "config", "t_s", "success_mean", "success_std", "seeds", "grid_step_s"]))
+    paths = save(fig, "success_vs_time")
+    paths.append(_write_csv(save.out / "success_vs_time.csv", rows,
+                            ["task", "config", "source", "t_s", "success_mean", "success_std", "seeds", "grid_step_s"]))
     return paths
 
 
-def fig_freeze(runs: list[Run], out: pathlib.Path) -> list[pathlib.Path]:
+def fig_freeze(runs: list[Run], save: Saver, paper: dict | None = None) -> list[pathlib.Path]:
     items = [x for x in (freeze_numbers(r) for r in runs) if x is not None]
     items.sort(key=lambda x: (rundata.task_order([x["run"].env]), x["run"].label, str(x["run"].seed)))
     keys = [("before", "last before freeze"), ("first_after", "first after"), ("lowest_after", "lowest after"),
             ("final10", "mean of final 10")]
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.2 * len(items) + 2), 3.6))
+    labels = rundata.label_order({it["run"].label for it in items})
+    colors = _colors(labels)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 3.8))
+    aligned_rows = []
+    for c in labels:
+        d = freeze_aligned([it["run"] for it in items if it["run"].label == c])
+        if not len(d["offset"]):
+            continue
+        x = d["offset"] / 1000.0
+        ax1.plot(x, 100 * d["mean"], color=colors[c], label=f"{c} ({d['runs']} frozen runs)",
+                 marker="." if len(x) < 30 else None)
+        ok = d["count"] >= 2
+        if ok.any():
+            ax1.fill_between(x, 100 * (d["mean"] - np.nan_to_num(d["std"])), 100 * (d["mean"] + np.nan_to_num(d["std"])),
+                             where=ok, color=colors[c], alpha=0.2)
+        for i in range(len(d["offset"])):
+            aligned_rows.append({"config": c, "offset_env_steps": float(d["offset"][i]), "success_mean": float(d["mean"][i]),
+                                 "success_std": float(d["std"][i]), "runs": int(d["count"][i])})
     if items:
+        ax1.axvline(0, color="k", lw=0.8, ls="--")
+        ax1.set_xlabel("env steps since the freeze (K)")
+        ax1.set_ylabel("success (%)")
+        ax1.set_ylim(-3, 103)
+        ax1.grid(alpha=0.3)
+        ax1.legend(fontsize=7)
         width = 0.8 / len(keys)
-        x = np.arange(len(items))
+        x = np.arange(len(labels))
         for k, (key, name) in enumerate(keys):
-            vals = [np.nan if it[key] is None else 100 * it[key] for it in items]
-            bars = ax.bar(x + (k - 1.5) * width, vals, width, label=name)
-            ax.bar_label(bars, labels=["-" if np.isnan(v) else f"{v:.0f}" for v in vals], fontsize=6)
-        ax.set_xticks(x, [f"{rundata.TASK_SHORT.get(it['run'].env, it['run'].env)}\n{it['run'].label} s{it['run'].seed}\n"
-                          f"froze at {it['freeze_step']}" for it in items], fontsize=7)
-        ax.set_ylabel("success (%)")
-        ax.set_ylim(0, 105)
-        ax.legend(fontsize=7)
-        ax.grid(axis="y", alpha=0.3)
+            vals = []
+            for c in labels:
+                v = [it[key] for it in items if it["run"].label == c and it[key] is not None]
+                vals.append(100 * float(np.mean(v)) if v else np.nan)
+            bars = ax2.bar(x + (k - 1.5) * width, vals, width, label=name)
+            ax2.bar_label(bars, labels=["-" if np.isnan(v) else f"{v:.0f}" for v in vals], fontsize=6)
+        ticks = []
+        for c in labels:
+            g = [it for it in items if it["run"].label == c and it["before"] is not None and it["first_after"] is not None]
+            dips = sum(it["first_after"] < it["before"] for it in g)
+            ticks.append(f"{c}\n{dips}/{len(g)} dipped")
+        ax2.set_xticks(x, ticks, fontsize=7)
+        ax2.set_ylabel("success (%), mean over frozen runs")
+        ax2.set_ylim(0, 112)
+        ax2.legend(fontsize=6, ncol=2)
+        ax2.grid(axis="y", alpha=0.3)
     else:
-        _empty(ax, f"no run froze ({len(runs)} runs found)")
-    ax.set_title("Success before and after the reward freeze")
+        _empty(ax1, f"no run of ours froze yet ({len(runs)} runs found)")
+        _empty(ax2, "")
+    ax1.set_title("Success around the freeze", fontsize=10)
+    ax2.set_title("Before and after the freeze", fontsize=10)
+    if paper is not None:
+        p = {e["metric"]: e["value"] for e in rundata.paper_entries(paper, "stability", config="C5", task="all tasks")}
+        if {"froze_runs", "freeze_step_min", "freeze_step_max", "freeze_step_mean", "dip_after_freeze_runs"} <= set(p):
+            fig.text(0.5, -0.04, f"Paper, C5: froze in {p['froze_runs']}/15 runs at {p['freeze_step_min'] / 1000:.0f}K-"
+                     f"{p['freeze_step_max'] / 1000:.0f}K env steps (mean {p['freeze_step_mean'] / 1000:.1f}K); "
+                     f"{p['dip_after_freeze_runs']} of 15 dip right after the freeze; all end at "
+                     f"{p.get('final_success_min_pct', float('nan')):.0f}-{p.get('final_success_max_pct', float('nan')):.0f}%.",
+                     ha="center", fontsize=8, color="0.25")
     fig.tight_layout()
-    paths = _save(fig, out, "freeze_success")
+    paths = save(fig, "freeze_success")
     rows = [{"task": it["run"].env, "config": it["run"].label, "seed": it["run"].seed, "freeze_step": it["freeze_step"],
              **{k: it[k] for k, _ in keys}} for it in items]
-    paths.append(_write_csv(out / "freeze_success.csv", rows,
+    paths.append(_write_csv(save.out / "freeze_success.csv", rows,
                             ["task", "config", "seed", "freeze_step"] + [k for k, _ in keys]))
+    paths.append(_write_csv(save.out / "freeze_aligned.csv", aligned_rows,
+                            ["config", "offset_env_steps", "success_mean", "success_std", "runs"]))
     return paths
 
 
-def fig_vlm_benchmark(bench: list[dict], out: pathlib.Path) -> list[pathlib.Path]:
+def fig_calls(runs: list[Run], save: Saver, paper: dict | None = None) -> list[pathlib.Path]:
+    labels = _labels(runs, paper)
+    colors = _colors(labels)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.0))
+    x = np.arange(len(labels))
+    rows = []
+    series = [("labeller calls (ours)", lambda r: r.labeler_calls, OURS_COLOR, None),
+              ("VLM API calls (ours: made, or a VLM would have made)", lambda r: r.vlm_calls, VLM_COLOR, None)]
+    width = 0.27
+    for k, (name, getter, color, _) in enumerate(series):
+        st = [stat([r for r in runs if r.label == c], getter) for c in labels]
+        mean = [np.nan if s.mean is None else s.mean for s in st]
+        err = [0 if s.std is None else s.std for s in st]
+        bars = ax1.bar(x + (k - 1) * width, mean, width, yerr=err, capsize=2, color=color, label=name)
+        ax1.bar_label(bars, labels=["" if np.isnan(v) else f"{v:,.0f}" for v in mean], fontsize=6, rotation=90, padding=2)
+        for c, s in zip(labels, st):
+            rows.append({"config": c, "source": "ours", "metric": "labeller_calls" if k == 0 else "vlm_calls",
+                         "mean": s.mean, "std": s.std, "n": s.n})
+    if paper is not None:
+        ent = [rundata.paper_value(paper, "components", "api_calls", config=c) if c == rundata.base_config(c) else None
+               for c in labels]
+        vals = [np.nan if e is None else e["value"] for e in ent]
+        err = [0 if e is None or e.get("std") is None else e["std"] for e in ent]
+        bars = ax1.bar(x + width, vals, width, yerr=err, capsize=2, color=PAPER_COLOR, hatch="//",
+                       label="API calls (paper)")
+        ax1.bar_label(bars, labels=["" if np.isnan(v) else f"{v:,.0f}" for v in vals], fontsize=6, rotation=90, padding=2)
+        for c, e in zip(labels, ent):
+            if e is not None:
+                rows.append({"config": c, "source": "paper", "metric": "api_calls", "mean": e["value"], "std": e.get("std"),
+                             "n": e.get("n")})
+    if any(not np.isnan(r["mean"]) and r["mean"] > 0 for r in rows if r["mean"] is not None):
+        ax1.set_yscale("log")
+        lo, hi = ax1.get_ylim()
+        ax1.set_ylim(lo, hi * 4)          # room for the value labels above the bars
+    if not any(r["source"] == "ours" and r["n"] for r in rows):
+        ax1.text(0.5, 0.92, "no runs of ours yet", ha="center", transform=ax1.transAxes, fontsize=9, color="0.3")
+    ax1.set_xticks(x, labels, fontsize=7, rotation=20)
+    ax1.set_ylabel("calls per run (mean ± std)")
+    ax1.set_title("API calls per configuration", fontsize=10)
+    ax1.grid(axis="y", alpha=0.3)
+    ax1.legend(fontsize=6)
+    drawn = 0
+    for c in labels:
+        d = calls_over_steps([r for r in runs if r.label == c])
+        if not len(d["env_steps"]):
+            continue
+        drawn += 1
+        ax2.plot(d["env_steps"] / 1000.0, d["mean"], color=colors[c], label=c)
+        for i in range(len(d["env_steps"])):
+            rows.append({"config": c, "source": "ours", "metric": "vlm_calls_vs_env_steps", "env_steps": float(d["env_steps"][i]),
+                         "mean": float(d["mean"][i]), "std": float(d["std"][i]), "n": int(d["count"][i])})
+    if drawn:
+        ax2.set_xlabel("env steps (K)")
+        ax2.set_ylabel("VLM API calls so far (mean over runs)")
+        ax2.grid(alpha=0.3)
+        ax2.legend(fontsize=7)
+    else:
+        _empty(ax2, "no runs of ours yet")
+    ax2.set_title("VLM API calls over a run", fontsize=10)
+    fig.tight_layout()
+    paths = save(fig, "calls_per_config")
+    paths.append(_write_csv(save.out / "calls_per_config.csv", rows,
+                            ["config", "source", "metric", "env_steps", "mean", "std", "n"]))
+    return paths
+
+
+def _seed_spread(b: dict, calibrations: list[dict]) -> tuple[float, float] | None:
+    """(mean, std) of an oracle-like row's accuracy over labeller seeds, from a calibration file."""
+    if b.get("source") != "ours" or not str(b.get("model", "")).startswith("oracle-like "):
+        return None
+    name = b["model"][len("oracle-like "):]
+    for cal in calibrations:
+        c = cal.get("presets", {}).get(name, {}).get(b.get("prompt"))
+        if c and c.get("accuracy_std") is not None:
+            return c["accuracy_mean"], c["accuracy_std"]
+    return None
+
+
+def fig_vlm_benchmark(bench: list[dict], save: Saver, paper: dict | None = None,
+                      calibrations: list[dict] | None = None) -> list[pathlib.Path]:
     panels = [("accuracy_clear", "accuracy on clear pairs (%)", 100.0), ("latency_p50_s", "latency p50 (s)", 1.0),
               ("cost_per_comparison_usd", "cost per comparison (USD)", 1.0)]
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6 + 0.15 * len(bench)))
-    names = [f"{b['model']}\n{'prompt ' + b['prompt'] if b['prompt'] != '-' else ''}".strip() for b in bench]
+    rows_in = [dict(b, source="ours") for b in bench]
+    if paper is not None:
+        for e in rundata.paper_entries(paper, "vlm_benchmark", metric="accuracy_clear_pct"):
+            rows_in.append({"model": e["model"], "prompt": e["prompt"], "source": "paper", "accuracy_clear": e["value"] / 100.0,
+                            "family": e.get("family")})
+    for b in rows_in:
+        b.setdefault("family", rundata.labeller_family(b["model"], paper))
+    rows_in.sort(key=lambda b: (b.get("family") is None, b.get("family") or "", b["prompt"], b["source"] != "paper",
+                                b["model"]))
+    fig, axes = plt.subplots(1, 3, figsize=(12, 2.6 + 0.3 * len(rows_in)))
+    names = [f"{b['model']}{' (paper)' if b['source'] == 'paper' else ''}"
+             f"{', prompt ' + b['prompt'] if b['prompt'] != '-' else ''}" for b in rows_in]
     for ax, (key, title, scale) in zip(axes, panels):
-        if not bench:
+        if not rows_in:
             _empty(ax, "no benchmark results found")
         else:
-            vals = [np.nan if b.get(key) is None else scale * b[key] for b in bench]
-            y = np.arange(len(bench))
-            ax.barh(y, vals, color=[plt.get_cmap("tab10")(i % 10) for i in range(len(bench))])
+            vals = [np.nan if b.get(key) is None else scale * b[key] for b in rows_in]
+            y = np.arange(len(rows_in))
+            bars = ax.barh(y, vals, color=[PAPER_COLOR if b["source"] == "paper" else OURS_COLOR for b in rows_in],
+                           hatch=None)
+            for bar, b in zip(bars, rows_in):
+                if b["source"] == "paper":
+                    bar.set_hatch("//")
+            ax.bar_label(bars, labels=["" if np.isnan(v) else f"{v:.1f}" if key == "accuracy_clear" else f"{v:.3g}"
+                                       for v in vals], fontsize=6, padding=2)
+            for yi, (v, b) in enumerate(zip(vals, rows_in)):
+                if np.isnan(v):
+                    ax.text(0, yi, " n/p" if b["source"] == "paper" else " -", va="center", fontsize=6, color="0.3")
+            if key == "accuracy_clear":
+                for yi, b in enumerate(rows_in):
+                    spread = _seed_spread(b, calibrations or [])
+                    if spread is not None:
+                        ax.errorbar([100 * spread[0]], [yi], xerr=[100 * spread[1]], fmt="o", color="k", ms=3,
+                                    capsize=2, lw=0.8, label="mean ± std over labeller seeds" if yi == min(
+                                        i for i, bb in enumerate(rows_in) if _seed_spread(bb, calibrations or []))
+                                    else None)
+                if ax.get_legend_handles_labels()[0]:
+                    ax.legend(fontsize=6, loc="lower right")
             ax.set_yticks(y, names, fontsize=7)
             ax.invert_yaxis()
             ax.grid(axis="x", alpha=0.3)
+            if key == "accuracy_clear":
+                ax.set_xlim(0, 110)
         ax.set_title(title, fontsize=10)
-    fig.suptitle("Offline VLM benchmark")
+    fig.suptitle("Offline VLM benchmark (hatched: the paper's published numbers)" if paper is not None
+                 else "Offline VLM benchmark", fontsize=10)
     fig.tight_layout()
-    paths = _save(fig, out, "vlm_benchmark")
-    paths.append(_write_csv(out / "vlm_benchmark.csv", bench, ["model", "prompt", "path"] + [k for k, _, _ in panels]))
+    paths = save(fig, "vlm_benchmark")
+    paths.append(_write_csv(save.out / "vlm_benchmark.csv", rows_in,
+                            ["model", "prompt", "source", "path"] + [k for k, _, _ in panels]))
     return paths
 
 
-def fig_summary_vs_paper(runs: list[Run], paper: dict, out: pathlib.Path) -> list[pathlib.Path]:
-    pap: dict = {}
-    for e in paper.get("entries", []):
-        if e.get("table") == "components":
-            pap.setdefault(e["config"], {})[e["metric"]] = e["value"]
-    labels = rundata.label_order(list({r.label for r in runs}) + list(pap))
+def fig_summary_vs_paper(runs: list[Run], paper: dict, save: Saver) -> list[pathlib.Path]:
+    labels = _labels(runs, paper)
     panels = [("success (%)", lambda r: None if r.final_success is None else 100 * r.final_success, "success_pct"),
-              ("wall time (h)", lambda r: r.wall_h, "time_h"), ("API calls", lambda r: r.labeler_calls, "api_calls")]
+              ("wall time (h)", lambda r: r.wall_h, "time_h"), ("VLM API calls", lambda r: r.vlm_calls, "api_calls")]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     x = np.arange(len(labels))
     rows = []
@@ -249,9 +520,13 @@ def fig_summary_vs_paper(runs: list[Run], paper: dict, out: pathlib.Path) -> lis
         ours = [stat([r for r in runs if r.label == c], getter) for c in labels]
         mean = [np.nan if s.mean is None else s.mean for s in ours]
         err = [0 if s.std is None else s.std for s in ours]
-        paper_vals = [pap.get(c, {}).get(key, np.nan) for c in labels]
-        b1 = ax.bar(x - 0.2, mean, 0.4, yerr=err, capsize=2, label="ours (this project)")
-        b2 = ax.bar(x + 0.2, paper_vals, 0.4, hatch="//", alpha=0.7, label="paper (published)")
+        ent = [rundata.paper_value(paper, "components", key, config=c) if c == rundata.base_config(c) else None
+               for c in labels]
+        paper_vals = [np.nan if e is None else e["value"] for e in ent]
+        paper_err = [0 if e is None or e.get("std") is None else e["std"] for e in ent]
+        b1 = ax.bar(x - 0.2, mean, 0.4, yerr=err, capsize=2, color=OURS_COLOR, label="ours (this project)")
+        b2 = ax.bar(x + 0.2, paper_vals, 0.4, yerr=paper_err, capsize=2, hatch="//", color=PAPER_COLOR,
+                    label="paper (published)")
         for bars, vals in ((b1, mean), (b2, paper_vals)):
             ax.bar_label(bars, labels=["" if np.isnan(v) else f"{v:.3g}" for v in vals], fontsize=6)
         if key != "success_pct":   # hours and calls of short CPU runs and of the paper differ by decades
@@ -259,15 +534,16 @@ def fig_summary_vs_paper(runs: list[Run], paper: dict, out: pathlib.Path) -> lis
         ax.set_xticks(x, labels, fontsize=7, rotation=30)
         ax.set_title(title, fontsize=10)
         ax.grid(axis="y", alpha=0.3)
-        for c, s in zip(labels, ours):
+        for c, s, e in zip(labels, ours, ent):
             rows.append({"metric": key, "config": c, "ours_mean": s.mean, "ours_std": s.std, "ours_n": s.n,
-                         "paper": pap.get(c, {}).get(key)})
+                         "paper": None if e is None else e["value"], "paper_std": None if e is None else e.get("std")})
     axes[0].legend(fontsize=7)
-    fig.suptitle("Ours vs the paper's published numbers (" + paper.get("cite", "analysis/paper_numbers.json") + ")",
-                 fontsize=9)
+    fig.suptitle("Ours vs the paper's published numbers (mean ± sample std over task-seed runs; "
+                 + paper.get("cite", "analysis/paper_numbers.json") + ")", fontsize=9)
     fig.tight_layout()
-    paths = _save(fig, out, "summary_vs_paper")
-    paths.append(_write_csv(out / "summary_vs_paper.csv", rows, ["metric", "config", "ours_mean", "ours_std", "ours_n", "paper"]))
+    paths = save(fig, "summary_vs_paper")
+    paths.append(_write_csv(save.out / "summary_vs_paper.csv", rows,
+                            ["metric", "config", "ours_mean", "ours_std", "ours_n", "paper", "paper_std"]))
     return paths
 
 
@@ -278,8 +554,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="VLM-benchmark result files or directories (default: the --runs directories)")
     p.add_argument("--out", default="runs/analysis", help="where the figures go (default runs/analysis)")
     p.add_argument("--grid-min", type=float, default=5.0, help="interpolation grid step in minutes (default 5)")
-    p.add_argument("--paper", action="store_true", help="also draw the paper's published numbers beside ours")
+    p.add_argument("--paper", action=argparse.BooleanOptionalAction, default=True,
+                   help="draw the paper's published numbers beside ours (default on)")
     p.add_argument("--paper-file", default=str(rundata.PAPER_FILE), help=argparse.SUPPRESS)
+    p.add_argument("--formats", default="png,pdf", help="comma-separated image formats (default png,pdf)")
+    p.add_argument("--dpi", type=int, default=150, help="PNG resolution (default 150)")
     p.add_argument("--complete-only", action="store_true", help="leave out runs that did not finish")
     return p
 
@@ -288,16 +567,23 @@ def main(argv=None) -> list[pathlib.Path]:
     args = build_parser().parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    formats = [f.strip() for f in args.formats.split(",") if f.strip()]
+    if not formats or set(formats) - {"png", "pdf", "svg"}:
+        raise SystemExit(f"--formats: choose from png, pdf, svg (got {args.formats!r})")
+    save = Saver(out, formats, args.dpi)
     runs = rundata.load_runs(args.runs)
     if args.complete_only:
         runs = [r for r in runs if r.complete]
         rundata.assign_labels(runs)
     bench = rundata.load_benchmarks(rundata.find_benchmark_files(args.runs if args.bench is None else args.bench))
-    paths = fig_success_vs_time(runs, out, args.grid_min)
-    paths += fig_freeze(runs, out)
-    paths += fig_vlm_benchmark(bench, out)
-    if args.paper:
-        paths += fig_summary_vs_paper(runs, rundata.load_paper(args.paper_file), out)
+    paper = rundata.load_paper(args.paper_file) if args.paper else None
+    paths = fig_success_vs_time(runs, save, args.grid_min, paper)
+    paths += fig_freeze(runs, save, paper)
+    paths += fig_calls(runs, save, paper)
+    calibrations = rundata.load_calibrations(rundata.find_calibration_files(args.runs if args.bench is None else args.bench))
+    paths += fig_vlm_benchmark(bench, save, paper, calibrations)
+    if paper is not None:
+        paths += fig_summary_vs_paper(runs, paper, save)
     print(f"{len(runs)} runs, {len(bench)} benchmark results; wrote {', '.join(map(str, paths))}", file=sys.stderr)
     return paths
 

@@ -214,36 +214,119 @@ def _yes_no(v):
 
 
 # --------------------------------------------------------------------------------------------
+# the paper's cells
+# --------------------------------------------------------------------------------------------
+NOT_PUBLISHED = "n/p"
+PAPER_LEGEND = ("Rows marked 'paper' are the paper's published numbers (analysis/paper_numbers.json, from its "
+                "tables: 1M env steps, 3 seeds per task, IsaacLab on one RTX 5090; mean ± sample std over seeds, "
+                "over the 15 task-seed runs for an aggregate); 'n/p' = not published. Rows marked 'ours' are the "
+                "runs found; '- (k runs)' = no value yet (k runs in the group).")
+PAPER_SHORT = "'paper' rows: the paper's published numbers (analysis/paper_numbers.json); n/p = not published."
+
+
+def fmt_paper(entry: dict | None, fmt) -> str:
+    """A published number with its std when the paper gives one; 'n/p' when it gives none."""
+    if entry is None:
+        return NOT_PUBLISHED
+    v = entry["value"]
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, str):
+        return v
+    text = fmt(v)
+    if entry.get("std") is not None:
+        text += f" ± {fmt(entry['std'])}"
+    return text
+
+
+def _paper_num(entry: dict | None, key: str = "value"):
+    return None if entry is None else entry.get(key)
+
+
+def _pct1(x: float) -> str:
+    return f"{x:.1f}"
+
+
+def _thousands(x: float) -> str:
+    return f"{x:,.0f}"
+
+
+def _hours2(x: float) -> str:
+    return f"{x:.2f}"
+
+
+def _steps_k(x: float) -> str:
+    return f"{x / 1000:.1f}K" if abs(x) >= 1000 else f"{x:.0f}"
+
+
+# --------------------------------------------------------------------------------------------
 # the tables
 # --------------------------------------------------------------------------------------------
-def table_success_by_task(runs: list[Run]) -> Table:
-    labels = rundata.label_order(r.label for r in runs)
-    tasks = rundata.task_order(r.env for r in runs)
+def _last_of_base(ordered: list[str], label: str) -> bool:
+    """True when ``label`` is the last of the labels sharing its preset (where the paper's row goes)."""
+    i = ordered.index(label)
+    return i + 1 == len(ordered) or rundata.base_config(ordered[i + 1]) != rundata.base_config(label)
+
+
+def _labels_with_presets(runs: list[Run], paper: dict | None) -> list[str]:
+    """Our group labels, plus (with the paper) every preset of its tables that no group of ours
+    is named after, so that the paper's columns always show."""
+    labels = {r.label for r in runs}
+    if paper is not None:
+        bases = {rundata.base_config(lab) for lab in labels}
+        labels |= {c for c in rundata.PRESETS if c not in bases}
+    return rundata.label_order(labels)
+
+
+def _tasks_with_paper(runs: list[Run], paper: dict | None) -> list[str]:
+    tasks = {r.env for r in runs}
+    if paper is not None:
+        tasks |= set(rundata.TASKS)
+    return rundata.task_order(tasks)
+
+
+def table_success_by_task(runs: list[Run], paper: dict | None = None) -> Table:
+    labels = _labels_with_presets(runs, paper)
+    tasks = _tasks_with_paper(runs, paper)
     cells = group(runs, lambda r: (r.env, r.label))
-    expected = expected_count([cells.get((t, c), []) for t in tasks for c in labels])
+    expected = expected_count([cells.get((t, c), []) for t in tasks for c in labels if cells.get((t, c))])
+    by_label = group(runs, lambda r: r.label)
+    cols = ["task"] + (["source"] if paper is not None else []) + labels
     rows, records = [], []
+
+    def ours_row(name, getter_runs, exp):
+        row = [name] + (["ours"] if paper is not None else [])
+        for c in labels:
+            st = stat(getter_runs(c), lambda r: r.final_success)
+            row.append(fmt_stat(st, fmt_pct, exp))
+            records.append({"task": name, "config": c, "source": "ours", "runs": st.runs, "n": st.n,
+                            "success_pct_mean": _pct(st.mean), "success_pct_std": _pct(st.std)})
+        rows.append(row)
+
+    def paper_row(name, task_key):
+        row = [name, "paper"]
+        for c in labels:
+            e = rundata.paper_value(paper, "success_by_task", "success_pct", task=task_key, config=rundata.base_config(c))
+            row.append(fmt_paper(e, _pct1))
+            records.append({"task": name, "config": c, "source": "paper", "runs": _paper_num(e, "n"),
+                            "n": _paper_num(e, "n"), "success_pct_mean": _paper_num(e), "success_pct_std": _paper_num(e, "std")})
+        rows.append(row)
+
     for t in tasks:
-        row = [t]
-        for c in labels:
-            st = stat(cells.get((t, c), []), lambda r: r.final_success)
-            row.append(fmt_stat(st, fmt_pct, expected))
-            records.append({"task": t, "config": c, "runs": st.runs, "n": st.n,
-                            "success_pct_mean": _pct(st.mean), "success_pct_std": _pct(st.std)})
-        rows.append(row)
+        ours_row(t, lambda c, t=t: cells.get((t, c), []), expected)
+        if paper is not None:
+            paper_row(t, t)
     if tasks:
-        row = ["Aggregate"]
-        by_label = group(runs, lambda r: r.label)
-        for c in labels:
-            st = stat(by_label.get(c, []), lambda r: r.final_success)
-            row.append(fmt_stat(st, fmt_pct))
-            records.append({"task": "Aggregate", "config": c, "runs": st.runs, "n": st.n,
-                            "success_pct_mean": _pct(st.mean), "success_pct_std": _pct(st.std)})
-        rows.append(row)
+        ours_row("Aggregate", lambda c: by_label.get(c, []), None)
+        if paper is not None:
+            paper_row("Aggregate", "Aggregate")
     notes = with_footnotes(incomplete_notes(cells, lambda k: f"{k[0]} / {k[1]}"))
-    notes += coverage_note(group(runs, lambda r: r.label))
+    notes += coverage_note(by_label)
+    if paper is not None:
+        notes.append(PAPER_LEGEND + " The paper gives C3-two per task for Open Window and Push Button only.")
     return Table("success_by_task", "Final success (%) per task and configuration "
                  "(mean of the last 10 evaluations per run; mean ± sample std over seeds)",
-                 ["task"] + labels, rows, records, notes)
+                 cols, rows, records, notes)
 
 
 def _pct(x):
@@ -251,140 +334,367 @@ def _pct(x):
 
 
 def _component_cells(group_runs: list[Run]) -> dict:
-    return {"envs": _one([r.num_envs for r in group_runs]),
+    return {"labeller": _one([r.labeller for r in group_runs]),
+            "envs": _one([r.num_envs for r in group_runs]),
             "prompt": _one([r.prompt for r in group_runs]),
             "stability": _one([r.stability for r in group_runs]),
             "representative": _one([None if r.sampling is None else r.sampling == "representative" for r in group_runs])}
 
 
-def _paper_entries(paper: dict | None, table: str) -> dict:
-    """config -> metric -> (value, source) of the paper's numbers for one of our tables."""
-    out: dict = {}
-    for e in (paper or {}).get("entries", []):
-        if e.get("table") == table:
-            out.setdefault(e["config"], {})[e["metric"]] = (e["value"], e.get("source", "paper"))
-    return out
+def _derived_calls_note(runs: list[Run]) -> list[str]:
+    derived = [r for r in runs if not r.vlm_calls_recorded and r.vlm_calls is not None]
+    if not derived:
+        return []
+    two = sum(1 for r in derived if r.vlm_calls_factor == 2)
+    return [f"VLM API calls of {len(derived)} run(s) that do not record `vlm_calls` are derived: a VLM run's labeller "
+            f"calls, an oracle run's labeller calls (one per comparison) x 2 under the two-stage prompt ({two} run(s)) "
+            "or x 1 under the single request."]
 
 
 def table_components(runs: list[Run], paper: dict | None = None) -> Table:
     by_label = group(runs, lambda r: r.label)
-    labels = rundata.label_order(by_label)
-    expected = None     # the runs column says how many runs each row has
-    cols = ["config", "envs", "prompt", "stability", "representative", "runs", "success (%)", "time (h)", "API calls"]
-    pap = _paper_entries(paper, "components")
+    labels = _labels_with_presets(runs, paper) if paper is not None else rundata.label_order(by_label)
+    cols = ["config", "labeller", "envs", "prompt", "stability", "representative", "runs", "success (%)", "time (h)",
+            "labeller calls", "VLM API calls"]
     if paper is not None:
         cols.insert(1, "source")
     rows, records = [], []
     for c in labels:
-        g = by_label[c]
-        comp = _component_cells(g)
-        s, h, k = stat(g, lambda r: r.final_success), stat(g, lambda r: r.wall_h), stat(g, lambda r: r.labeler_calls)
-        row = [c, comp["envs"], comp["prompt"], comp["stability"], comp["representative"], str(len(g)),
-               fmt_stat(s, fmt_pct, expected), fmt_stat(h, fmt_hours, expected), fmt_stat(k, fmt_int, expected)]
-        rec = {"config": c, "source": "ours", **comp, "runs": len(g),
-               "success_pct_mean": _pct(s.mean), "success_pct_std": _pct(s.std), "success_n": s.n,
-               "time_h_mean": h.mean, "time_h_std": h.std, "time_n": h.n,
-               "api_calls_mean": k.mean, "api_calls_std": k.std, "api_calls_n": k.n}
+        g = by_label.get(c, [])
+        comp = _component_cells(g) if g else {k: MISSING for k in ("labeller", "envs", "prompt", "stability", "representative")}
+        s, h = stat(g, lambda r: r.final_success), stat(g, lambda r: r.wall_h)
+        k, v = stat(g, lambda r: r.labeler_calls), stat(g, lambda r: r.vlm_calls)
+        row = [c, comp["labeller"], comp["envs"], comp["prompt"], comp["stability"], comp["representative"], str(len(g)),
+               fmt_stat(s, fmt_pct), fmt_stat(h, fmt_hours), fmt_stat(k, fmt_int), fmt_stat(v, fmt_int)]
         if paper is not None:
             row.insert(1, "ours")
         rows.append(row)
-        records.append(rec)
-    if paper is not None:
-        for c in rundata.label_order(pap):
-            m = pap[c]
-            val = lambda key, f: fmt_plain(m[key][0], f) if key in m else MISSING  # noqa: E731
-            src = sorted({v[1] for v in m.values()})
-            rows.append([f"{c} (paper)", "paper", MISSING, MISSING, MISSING, MISSING, MISSING,
-                         val("success_pct", lambda x: f"{x:.1f}"), val("time_h", lambda x: f"{x:.2f}"),
-                         val("api_calls", lambda x: f"{x:,.0f}")])
-            records.append({"config": c, "source": "; ".join(src),
-                            "success_pct_mean": m.get("success_pct", (None,))[0],
-                            "time_h_mean": m.get("time_h", (None,))[0], "api_calls_mean": m.get("api_calls", (None,))[0]})
+        records.append({"config": c, "source": "ours", **comp, "runs": len(g),
+                        "success_pct_mean": _pct(s.mean), "success_pct_std": _pct(s.std), "success_n": s.n,
+                        "time_h_mean": h.mean, "time_h_std": h.std, "time_n": h.n,
+                        "labeller_calls_mean": k.mean, "labeller_calls_std": k.std, "labeller_calls_n": k.n,
+                        "vlm_calls_mean": v.mean, "vlm_calls_std": v.std, "vlm_calls_n": v.n})
+        base = rundata.base_config(c)
+        if paper is not None and _last_of_base(labels, c) and rundata.paper_entries(paper, "components", config=base):
+            rows.append(_paper_component_row(paper, base))
+            records.append(_paper_component_record(paper, base))
     notes = with_footnotes(incomplete_notes(by_label, str, compare_counts=False)) + coverage_note(by_label)
+    notes += _derived_calls_note(runs)
     if paper is not None:
-        notes.append("Rows marked 'paper' are the paper's published numbers (analysis/paper_numbers.json: "
-                     + paper.get("cite", "see the file") + "); the paper ran on a GPU (IsaacLab), "
-                     "so its hours are not comparable with CPU runs.")
-    return Table("components", "Component ablation (mean ± sample std over task-seed runs)", cols, rows, records, notes)
+        notes.append(PAPER_SHORT + " Labeller calls are the labeller's own requests (an oracle answers each "
+                     "comparison with one); VLM API calls are what a VLM made, or would have made in the oracle's "
+                     "place (two per comparison under the two-stage prompt); the paper's labeller was a VLM, so its "
+                     "API calls fill both columns. The paper's per-task time: "
+                     + "; ".join(f"{c} {_hours2(lo['value'])}-{_hours2(hi['value'])} h" for c in rundata.PRESETS
+                                 if (lo := rundata.paper_value(paper, "components", "time_h_task_min", config=c))
+                                 and (hi := rundata.paper_value(paper, "components", "time_h_task_max", config=c))) + ".")
+    return Table("components", "Ablation summary: the RAPID components (mean ± sample std over task-seed runs)",
+                 cols, rows, records, notes)
 
 
-def table_features(runs: list[Run]) -> Table:
+def _paper_component_row(paper: dict, c: str) -> list[str]:
+    get = lambda m: rundata.paper_value(paper, "components", m, config=c)  # noqa: E731
+    calls = fmt_paper(get("api_calls"), _thousands)
+    n = get("success_pct")
+    return [c, "paper", "VLM", fmt_paper(get("envs"), str), fmt_paper(get("prompt"), str),
+            fmt_paper(get("stability"), str), fmt_paper(get("representative"), str),
+            str(n["n"]) if n and n.get("n") else NOT_PUBLISHED, fmt_paper(get("success_pct"), _pct1),
+            fmt_paper(get("time_h"), _hours2), calls, calls]
+
+
+def _paper_component_record(paper: dict, c: str) -> dict:
+    get = lambda m: rundata.paper_value(paper, "components", m, config=c)  # noqa: E731
+    rec = {"config": c, "source": "paper", "labeller": "VLM"}
+    for m in ("envs", "prompt", "stability", "representative"):
+        rec[m] = _paper_num(get(m))
+    rec["runs"] = _paper_num(get("success_pct"), "n")
+    for m, key in (("success_pct", "success_pct"), ("time_h", "time_h"), ("api_calls", "vlm_calls")):
+        rec[f"{key}_mean"], rec[f"{key}_std"] = _paper_num(get(m)), _paper_num(get(m), "std")
+    rec["labeller_calls_mean"], rec["labeller_calls_std"] = rec["vlm_calls_mean"], rec["vlm_calls_std"]
+    return rec
+
+
+def table_features(runs: list[Run], paper: dict | None = None) -> Table:
     rep = [r for r in runs if r.sampling == "representative"]
     by_feat = group([r for r in rep if r.feature is not None], lambda r: r.feature)
     unknown = [r for r in rep if r.feature is None]
     feats = list(FEATURE_VARIANTS) + sorted(f for f in by_feat if f not in FEATURE_VARIANTS)
-    expected = None     # the runs column says how many runs each row has
+    cols = ["features", "configs", "runs", "success (%)", "time (h)", "labeller calls", "VLM API calls", "froze / runs"]
+    if paper is not None:
+        cols.insert(1, "source")
     rows, records = [], []
-    if rep:
+    if rep or paper is not None:
         for f in feats:
             g = by_feat.get(f, [])
-            s, h, k = stat(g, lambda r: r.final_success), stat(g, lambda r: r.wall_h), stat(g, lambda r: r.labeler_calls)
+            s, h = stat(g, lambda r: r.final_success), stat(g, lambda r: r.wall_h)
+            k, v = stat(g, lambda r: r.labeler_calls), stat(g, lambda r: r.vlm_calls)
+            froze = sum(r.freeze_step is not None for r in g)
             cfgs = ", ".join(rundata.label_order(r.config_name for r in g)) or MISSING
-            rows.append([f, cfgs, str(len(g)), fmt_stat(s, fmt_pct, expected), fmt_stat(h, fmt_hours, expected),
-                         fmt_stat(k, fmt_int, expected)])
-            records.append({"features": f, "configs": cfgs, "runs": len(g),
+            row = [f, cfgs, str(len(g)), fmt_stat(s, fmt_pct), fmt_stat(h, fmt_hours), fmt_stat(k, fmt_int),
+                   fmt_stat(v, fmt_int), f"{froze} / {len(g)}" if g else MISSING]
+            if paper is not None:
+                row.insert(1, "ours")
+            rows.append(row)
+            records.append({"features": f, "source": "ours", "configs": cfgs, "runs": len(g),
                             "success_pct_mean": _pct(s.mean), "success_pct_std": _pct(s.std), "success_n": s.n,
-                            "time_h_mean": h.mean, "time_h_std": h.std, "api_calls_mean": k.mean, "api_calls_std": k.std})
+                            "time_h_mean": h.mean, "time_h_std": h.std, "labeller_calls_mean": k.mean,
+                            "labeller_calls_std": k.std, "vlm_calls_mean": v.mean, "vlm_calls_std": v.std,
+                            "froze": froze if g else None})
+            if paper is not None and rundata.paper_entries(paper, "features", features=f):
+                get = lambda m, f=f: rundata.paper_value(paper, "features", m, features=f)  # noqa: E731
+                fr, n = get("froze_runs"), get("success_pct")
+                calls = fmt_paper(get("api_calls"), _thousands)
+                rows.append([f, "paper", "C5", str(n["n"]) if n and n.get("n") else NOT_PUBLISHED,
+                             fmt_paper(get("success_pct"), _pct1), fmt_paper(get("time_h"), _hours2), calls, calls,
+                             f"{fr['value']} / {fr['n']}" if fr else NOT_PUBLISHED])
+                records.append({"features": f, "source": "paper", "configs": "C5", "runs": _paper_num(n, "n"),
+                                "success_pct_mean": _paper_num(get("success_pct")),
+                                "success_pct_std": _paper_num(get("success_pct"), "std"),
+                                "time_h_mean": _paper_num(get("time_h")), "labeller_calls_mean": _paper_num(get("api_calls")),
+                                "vlm_calls_mean": _paper_num(get("api_calls")), "froze": _paper_num(fr)})
     notes = with_footnotes(incomplete_notes(by_feat, str, compare_counts=False)) + coverage_note(by_feat)
     if unknown:
         notes.append(f"{len(unknown)} representative-sampling run(s) do not record their features and are left out.")
-    return Table("features", "Sampling features of representative sampling (mean ± sample std over task-seed runs)",
-                 ["features", "configs", "runs", "success (%)", "time (h)", "API calls"], rows, records, notes)
+    if paper is not None:
+        notes.append(PAPER_SHORT + " Features: 16/32/64 px = grayscale thumbnails of that side (16 px is C5's "
+                     "default); encoder = the reward ensemble's conv features (6,144 dims in the paper).")
+    return Table("features", "Sampling-feature ablation of representative sampling (mean ± sample std over task-seed runs)",
+                 cols, rows, records, notes)
 
 
-def table_stability(runs: list[Run]) -> Table:
-    """Runs with stability stopping on (or that froze): how many froze, and when."""
+def freeze_facts(run: Run) -> dict:
+    """Around the freeze of one run: froze?, success at the last evaluation before it and the first
+    after it (a dip = the first after is lower), final success."""
+    fs = run.freeze_step
+    if fs is None:
+        return {"froze": False, "freeze_step": None, "before": None, "first_after": None, "dip": None,
+                "final": run.final_success}
+    evals = [m for m in run.metrics if rundata._number(m.get("success")) is not None]
+    has_flag = evals and all(isinstance(m.get("frozen"), bool) for m in evals)
+    after_freeze = (lambda m: m["frozen"]) if has_flag else (lambda m: m.get("env_steps", -1) >= fs)
+    before = [float(m["success"]) for m in evals if not after_freeze(m)]
+    after = [float(m["success"]) for m in evals if after_freeze(m)]
+    b, a = (before[-1] if before else None), (after[0] if after else None)
+    return {"froze": True, "freeze_step": fs, "before": b, "first_after": a,
+            "lowest_after": min(after) if after else None,
+            "dip": None if a is None or b is None else a < b, "final": run.final_success}
+
+
+def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
+    """Runs with stability stopping on (or that froze): how many froze, when, and what followed."""
     stab = [r for r in runs if r.stability is True or r.freeze_step is not None]
     by_label = group(stab, lambda r: r.label)
+    labels = set(by_label)
+    if paper is not None:
+        bases = {rundata.base_config(lab) for lab in labels}
+        labels |= {e["config"] for e in rundata.paper_entries(paper, "stability") if e["config"] not in bases}
+    cols = ["config", "task", "froze / runs", "freeze step min", "mean", "max", "dip right after the freeze",
+            "final success of frozen runs (%)"]
+    if paper is not None:
+        cols.insert(2, "source")
     rows, records = [], []
-    for c in rundata.label_order(by_label):
-        g = by_label[c]
+    ordered = rundata.label_order(labels)
+    for c in ordered:
+        g = by_label.get(c, [])
         by_task = group(g, lambda r: r.env)
-        for t in rundata.task_order(by_task) + (["all tasks"] if len(by_task) > 1 else []):
+        keys = rundata.task_order(by_task) + (["all tasks"] if len(by_task) > 1 or not g else [])
+        for t in keys:
             gg = g if t == "all tasks" else by_task[t]
+            facts = [freeze_facts(r) for r in gg]
             fs = stat(gg, lambda r: r.freeze_step)
-            rows.append([c, t, f"{fs.n} / {len(gg)}", fmt_plain(fs.min, fmt_int), fmt_plain(fs.mean, fmt_int),
-                         fmt_plain(fs.max, fmt_int)])
-            records.append({"config": c, "task": t, "runs": len(gg), "froze": fs.n, "freeze_step_min": fs.min,
-                            "freeze_step_mean": fs.mean, "freeze_step_max": fs.max})
+            frozen = [f for f in facts if f["froze"]]
+            dips = [f for f in frozen if f["dip"] is not None]
+            finals = [f["final"] for f in frozen if f["final"] is not None]
+            row = [c, t, f"{fs.n} / {len(gg)}" if gg else MISSING + " (0 runs)", fmt_plain(fs.min, _steps_k),
+                   fmt_plain(fs.mean, _steps_k), fmt_plain(fs.max, _steps_k),
+                   f"{sum(f['dip'] for f in dips)} / {len(dips)}" if dips else MISSING,
+                   f"{100 * min(finals):.1f}-{100 * max(finals):.1f}" if finals else MISSING]
+            if paper is not None:
+                row.insert(2, "ours")
+            rows.append(row)
+            records.append({"config": c, "task": t, "source": "ours", "runs": len(gg), "froze": fs.n,
+                            "freeze_step_min": fs.min, "freeze_step_mean": fs.mean, "freeze_step_max": fs.max,
+                            "dip_after_freeze": sum(f["dip"] for f in dips) if dips else None,
+                            "dip_checked": len(dips),
+                            "final_success_min_pct": _pct(min(finals)) if finals else None,
+                            "final_success_max_pct": _pct(max(finals)) if finals else None})
+        base = rundata.base_config(c)
+        if paper is not None and _last_of_base(ordered, c) and rundata.paper_entries(paper, "stability", config=base):
+            get = lambda m: rundata.paper_value(paper, "stability", m, config=base, task="all tasks")  # noqa: E731
+            fr, dip = get("froze_runs"), get("dip_after_freeze_runs")
+            lo, hi = get("final_success_min_pct"), get("final_success_max_pct")
+            rows.append([base, "all tasks", "paper", f"{fr['value']} / {fr['n']}" if fr else NOT_PUBLISHED,
+                         fmt_paper(get("freeze_step_min"), _steps_k), fmt_paper(get("freeze_step_mean"), _steps_k),
+                         fmt_paper(get("freeze_step_max"), _steps_k),
+                         f"{dip['value']} / {fr['value']}" if dip and fr else NOT_PUBLISHED,
+                         f"{lo['value']:.0f}-{hi['value']:.0f}" if lo and hi else NOT_PUBLISHED])
+            records.append({"config": base, "task": "all tasks", "source": "paper", "runs": _paper_num(fr, "n"),
+                            "froze": _paper_num(fr), "freeze_step_min": _paper_num(get("freeze_step_min")),
+                            "freeze_step_mean": _paper_num(get("freeze_step_mean")),
+                            "freeze_step_max": _paper_num(get("freeze_step_max")),
+                            "dip_after_freeze": _paper_num(dip), "final_success_min_pct": _paper_num(lo),
+                            "final_success_max_pct": _paper_num(hi)})
     notes = with_footnotes(incomplete_notes(group(stab, lambda r: (r.env, r.label)), lambda k: f"{k[0]} / {k[1]}"))
-    return Table("stability", "Stability stopping: runs whose reward model froze, and the freeze step (env steps)",
-                 ["config", "task", "froze / runs", "freeze step min", "mean", "max"], rows, records, notes)
+    notes.append("Freeze step: the env step at which the reward model froze (no more VLM queries). A dip: the first "
+                 "evaluation after the freeze has lower success than the last one before it (out of the frozen runs "
+                 "with evaluations on both sides).")
+    if paper is not None:
+        notes.append(PAPER_SHORT + " The paper's C5 row: all 15 frozen runs end at 92-100% success.")
+    return Table("stability", "Stability stopping: runs whose reward model froze, the freeze step (env steps) and "
+                 "success around it", cols, rows, records, notes)
 
 
-def table_vlm_benchmark(rows_in: list[dict]) -> Table:
+def _bench_family(b: dict, paper: dict | None) -> str:
+    return rundata.labeller_family(b["model"], paper) or ""
+
+
+def table_vlm_benchmark(rows_in: list[dict], paper: dict | None = None, calibrations: list[dict] | None = None) -> Table:
     def pct(x):
         return fmt_plain(x, fmt_pct)
 
     def sec(x):
         return fmt_plain(x, lambda v: f"{v:.2f}")
 
-    rows, records = [], []
+    cols = ["model", "prompt", "pairs", "accuracy (%)", "accuracy answered (%)", "-1 share (%)", "latency p50 (s)",
+            "latency p95 (s)", "requests / comparison", "VLM API calls / comparison", "cost / comparison (USD)"]
+    if paper is not None:
+        cols.insert(1, "source")
+    items = []   # (sort key, row, record)
     for b in rows_in:
-        rows.append([b["model"], b["prompt"], str(b.get("pairs", MISSING)), pct(b.get("accuracy_clear")),
-                     pct(b.get("accuracy_clear_answered")), pct(b.get("no_preference_share")),
-                     sec(b.get("latency_p50_s")), sec(b.get("latency_p95_s")),
-                     fmt_plain(b.get("requests_per_comparison"), lambda v: f"{v:.2f}"),
-                     fmt_plain(b.get("cost_per_comparison_usd"), lambda v: f"{v:.6f}")])
-        records.append({k: b.get(k) for k in ("model", "prompt", "path", "pairs", "clear_pairs", "accuracy_clear",
-                                              "accuracy_clear_answered", "no_preference_share", "latency_mean_s",
-                                              "latency_p50_s", "latency_p95_s", "requests_per_comparison",
-                                              "cost_per_comparison_usd", "cost_usd", "stopped")})
+        vlm_per = b.get("vlm_calls_per_comparison", b.get("requests_per_comparison"))
+        row = [b["model"], b["prompt"], str(b.get("pairs", MISSING)), pct(b.get("accuracy_clear")),
+               pct(b.get("accuracy_clear_answered")), pct(b.get("no_preference_share")),
+               sec(b.get("latency_p50_s")), sec(b.get("latency_p95_s")),
+               fmt_plain(b.get("requests_per_comparison"), lambda v: f"{v:.2f}"),
+               fmt_plain(vlm_per, lambda v: f"{v:.2f}"),
+               fmt_plain(b.get("cost_per_comparison_usd"), lambda v: f"{v:.6f}")]
+        if paper is not None:
+            row.insert(1, "ours")
+        rec = {k: b.get(k) for k in ("model", "prompt", "path", "pairs", "clear_pairs", "accuracy_clear",
+                                     "accuracy_clear_answered", "no_preference_share", "latency_mean_s",
+                                     "latency_p50_s", "latency_p95_s", "requests_per_comparison",
+                                     "cost_per_comparison_usd", "cost_usd", "stopped")}
+        rec.update({"source": "ours", "vlm_calls_per_comparison": vlm_per})
+        fam = _bench_family(b, paper)
+        items.append(((0 if fam else 1, fam, b["prompt"], 1, b["model"]), row, rec))
+    if paper is not None:
+        seen = set()
+        for e in rundata.paper_entries(paper, "vlm_benchmark", metric="accuracy_clear_pct"):
+            key = (e["model"], e["prompt"])
+            if key in seen:
+                continue
+            seen.add(key)
+            get = lambda m: rundata.paper_value(paper, "vlm_benchmark", m, model=e["model"], prompt=e["prompt"])  # noqa: E731
+            per = get("requests_per_comparison")
+            per_text = fmt_plain(_paper_num(per), lambda v: f"{v:.2f}")
+            row = [e["model"], "paper", e["prompt"], fmt_plain(_paper_num(get("pairs")), fmt_int),
+                   f"{e['value']:.1f}", NOT_PUBLISHED, NOT_PUBLISHED, NOT_PUBLISHED, NOT_PUBLISHED, per_text, per_text,
+                   NOT_PUBLISHED]
+            rec = {"model": e["model"], "source": "paper", "prompt": e["prompt"], "pairs": _paper_num(get("pairs")),
+                   "clear_pairs": e.get("n"), "accuracy_clear": e["value"] / 100.0,
+                   "requests_per_comparison": _paper_num(per), "vlm_calls_per_comparison": _paper_num(per)}
+            items.append(((0, e.get("family") or "", e["prompt"], 0, e["model"]), row, rec))
+    items.sort(key=lambda x: x[0])
+    rows, records = [x[1] for x in items], [x[2] for x in items]
     notes = []
     stopped = [b for b in rows_in if b.get("stopped")]
     if stopped:
         notes.append("Stopped before all pairs were labelled: " + " | ".join(f"{b['model']} {b['prompt']}: {b['stopped']}"
                                                                             for b in stopped))
+    notes.append("Accuracy: share of the clear pairs answered with the privileged oracle's label (a -1 counts as "
+                 "wrong), as the paper's accuracy on its 750 clear pairs; 'answered' leaves the -1 answers out. "
+                 "'oracle-like NAME' is the scripted oracle with the flip rate that gives it NAME's published "
+                 "accuracy for that prompt format (`--oracle-like`, train/labelers.py ORACLE_LIKE); its prompt "
+                 "format changes only the flip rate and the API calls a VLM would make.")
+    for cal in calibrations or []:
+        parts = []
+        for name, by_prompt in sorted(cal.get("presets", {}).items()):
+            for prompt, c in sorted(by_prompt.items()):
+                acc = c.get("accuracy_per_seed") or []
+                if len(acc) >= 2:
+                    parts.append(f"oracle-like {name} prompt {prompt}: flip rate {c['mistake_in_table']:.3f}, "
+                                 f"{100 * c['accuracy_mean']:.1f} ± {100 * c['accuracy_std']:.1f}% "
+                                 f"(min {100 * min(acc):.1f}, max {100 * max(acc):.1f}; published "
+                                 f"{100 * c['published_accuracy']:.1f}%)")
+        if parts:
+            z = cal.get("oracle_at_mistake_0", {})
+            notes.append(f"Over {len(cal.get('seeds', []))} labeller seeds ({pathlib.Path(cal['path']).name}; the noiseless "
+                         f"oracle answers {100 * z.get('correct', float('nan')):.1f}% of the {z.get('clear_pairs')} clear "
+                         "pairs correctly, so the flip rate is 1 - the published accuracy): " + "; ".join(parts) + ".")
+    if paper is not None:
+        rel = {e["metric"]: e["value"] for e in rundata.paper_entries(paper, "vlm_benchmark", model="Gemma 3 12B", prompt="one")}
+        notes.append("Rows marked 'paper' are the paper's published numbers (analysis/paper_numbers.json; 1,000 pairs, "
+                     "200 per task, 150 clear and 50 ambiguous; latency and cost at 40 requests in flight); 'n/p' = not "
+                     "published." + (f" The paper gives Gemma 3 12B's costs and latencies only relative to each other: its "
+                                     f"single request is {abs(rel['cost_vs_two_stage_pct']):.1f}% cheaper and "
+                                     f"{abs(rel['latency_vs_two_stage_pct']):.1f}% faster than its two-stage prompt, and "
+                                     f"about {rel['cheaper_than_gpt_4_1_mini_one_x']:.1f}x cheaper per comparison than "
+                                     "GPT-4.1 mini's single request." if {"cost_vs_two_stage_pct", "latency_vs_two_stage_pct",
+                                                                         "cheaper_than_gpt_4_1_mini_one_x"} <= set(rel) else ""))
     return Table("vlm_benchmark", "Offline VLM benchmark (accuracy on clear pairs, a -1 counting as wrong; "
-                 "latency per comparison; cost in USD per comparison)",
-                 ["model", "prompt", "pairs", "accuracy (%)", "accuracy answered (%)", "-1 share (%)",
-                  "latency p50 (s)", "latency p95 (s)", "requests / comparison", "cost / comparison (USD)"],
-                 rows, records, notes, empty="no benchmark results found")
+                 "latency per comparison; cost in USD per comparison)", cols, rows, records, notes,
+                 empty="no benchmark results found")
 
 
-def make_all(runs: list[Run], bench: list[dict], paper: dict | None = None) -> list[Table]:
-    return [table_success_by_task(runs), table_components(runs, paper), table_features(runs), table_stability(runs),
-            table_vlm_benchmark(bench)]
+def table_differences(runs: list[Run], paper: dict | None) -> Table:
+    """Where ours and the paper's differ by more than the spread over seeds: every cell of the
+    success, ablation and freeze tables that both have, with the difference and the spread
+    (the larger of our and the paper's sample std; one of them when the other has none)."""
+    rows, records = [], []
+    if paper is None:
+        return Table("differences", "Ours vs the paper: differences beyond the spread over seeds", [], [], [], [],
+                     empty="(--no-paper)")
+    by_label = group(runs, lambda r: r.label)
+    cells = group(runs, lambda r: (r.env, r.label))
+    checks = []   # (where, metric, stat of ours (scaled), paper entry, formatter)
+    for (task, label), g in cells.items():
+        e = rundata.paper_value(paper, "success_by_task", "success_pct", task=task, config=rundata.base_config(label))
+        checks.append((f"{rundata.TASK_SHORT.get(task, task)} / {label}", "success (%)",
+                       stat(g, lambda r: None if r.final_success is None else 100 * r.final_success), e, _pct1))
+    for label, g in by_label.items():
+        base = rundata.base_config(label)
+        e = rundata.paper_value(paper, "success_by_task", "success_pct", task="Aggregate", config=base)
+        checks.append((f"Aggregate / {label}", "success (%)",
+                       stat(g, lambda r: None if r.final_success is None else 100 * r.final_success), e, _pct1))
+        checks.append((f"{label}", "VLM API calls", stat(g, lambda r: r.vlm_calls),
+                       rundata.paper_value(paper, "components", "api_calls", config=base), _thousands))
+        checks.append((f"{label}", "time (h)", stat(g, lambda r: r.wall_h),
+                       rundata.paper_value(paper, "components", "time_h", config=base), _hours2))
+        frozen = [r for r in g if r.freeze_step is not None]
+        if frozen:
+            checks.append((f"{label}", "freeze step", stat(frozen, lambda r: r.freeze_step),
+                           rundata.paper_value(paper, "stability", "freeze_step_mean", config=base, task="all tasks"),
+                           _steps_k))
+    compared = 0
+    for where, metric, st, e, fmt in sorted(checks, key=lambda x: (x[1], x[0])):
+        if e is None or st.mean is None:
+            continue
+        compared += 1
+        spreads = [x for x in (st.std, e.get("std")) if x is not None]
+        spread = max(spreads) if spreads else None
+        diff = st.mean - e["value"]
+        beyond = spread is not None and abs(diff) > spread
+        if not beyond:
+            continue
+        rows.append([where, metric, fmt(st.mean) + (f" ± {fmt(st.std)}" if st.std is not None else " (n=1)"),
+                     fmt_paper(e, fmt), ("+" if diff > 0 else "-") + fmt(abs(diff)), fmt(spread), str(st.n)])
+        records.append({"where": where, "metric": metric, "ours_mean": st.mean, "ours_std": st.std, "ours_n": st.n,
+                        "paper": e["value"], "paper_std": e.get("std"), "difference": diff, "spread": spread})
+    notes = [f"{compared} cells of ours have a published counterpart; {len(rows)} differ by more than the spread over "
+             "seeds (the larger of our and the paper's sample std). Cells without any spread (one run of ours and no "
+             "published std) are not judged. Hours depend on the hardware (the paper: one RTX 5090)."]
+    return Table("differences", "Ours vs the paper: differences beyond the spread over seeds",
+                 ["where", "metric", "ours", "paper", "difference", "spread", "our runs"], rows, records, notes,
+                 empty="none (no cell of ours differs beyond the spread)" if compared else "no runs to compare yet")
+
+
+def make_all(runs: list[Run], bench: list[dict], paper: dict | None = None,
+             calibrations: list[dict] | None = None) -> list[Table]:
+    tables = [table_success_by_task(runs, paper), table_components(runs, paper), table_features(runs, paper),
+              table_stability(runs, paper), table_vlm_benchmark(bench, paper, calibrations)]
+    if paper is not None:
+        tables.append(table_differences(runs, paper))
+    return tables
 
 
 # --------------------------------------------------------------------------------------------
@@ -410,24 +720,67 @@ def write(tables: list[Table], out: pathlib.Path, formats: set) -> list[pathlib.
     return written
 
 
-def results_section(tables: list[Table], runs: list[Run], command: str, roots, note: str | None = None) -> str:
+# the figures of make_figures.py that the Results section shows, in this order, with their captions
+FIGURES = (
+    ("success_vs_time", "Success vs wall-clock time per task (mean ± sample std over seeds; hollow markers: the "
+                        "paper's final success at its mean run time of that configuration)"),
+    ("freeze_success", "Success around the reward freeze: success vs env steps since the freeze (mean ± std over "
+                       "the frozen runs of a configuration), and per configuration the last evaluation before the "
+                       "freeze, the first after it, the lowest after it and the final success"),
+    ("calls_per_config", "API calls per configuration: the labeller's own calls and the VLM API calls (made, or "
+                         "that a VLM would have made in the oracle's place) beside the paper's, and VLM API calls "
+                         "over env steps"),
+    ("summary_vs_paper", "Success, wall time and VLM API calls per configuration, ours beside the paper's"),
+    ("vlm_benchmark", "The offline VLM benchmark: accuracy on clear pairs (ours and the paper's), latency and cost "
+                      "per comparison"),
+)
+
+
+def figures_markdown(figures_dir, readme: pathlib.Path | None) -> list[str]:
+    """Markdown image lines for the PNGs of ``figures_dir`` (paths relative to the README)."""
+    figures_dir = pathlib.Path(figures_dir)
+    base = (readme.parent if readme is not None else pathlib.Path(".")).resolve()
+    out = []
+    for stem, caption in FIGURES:
+        png = figures_dir / f"{stem}.png"
+        if not png.exists():
+            continue
+        try:
+            rel = png.resolve().relative_to(base)
+        except ValueError:
+            rel = png.resolve()
+        out += [f"![{stem}]({rel.as_posix()})", "", f"*{caption}.*", ""]
+    return out
+
+
+def results_section(tables: list[Table], runs: list[Run], command: str, roots, note: str | None = None,
+                    figures_dir=None, readme: pathlib.Path | None = None, figures_command: str | None = None) -> str:
     complete = sum(r.complete for r in runs)
     lines = ["## Results", "",
              f"Generated by `{command}` from {len(runs)} run director{'y' if len(runs) == 1 else 'ies'} "
              f"({complete} complete) under {', '.join(f'`{r}`' for r in roots)}; rerun it after new runs. "
-             "Success is the share of evaluation episodes that succeeded (at any step; `success` in metrics.jsonl), per run the mean of its last 10 "
-             "evaluations; time is the run's wall clock; API calls are labeller requests.", ""]
+             "Success is the share of evaluation episodes that succeeded (at any step; `success` in metrics.jsonl), "
+             "per run the mean of its last 10 evaluations; time is the run's wall clock; labeller calls are the "
+             "labeller's own requests, VLM API calls those a VLM made or would have made in the oracle's place.", ""]
     if runs:
         envs = Counter(r.env for r in runs)
         steps = sorted({int(r.env_steps) for r in runs if r.env_steps is not None})
         lines += [f"Runs found: {', '.join(f'{t} x{n}' for t, n in sorted(envs.items()))}; env steps per run: "
                   f"{', '.join(map(str, steps)) or '-'}.", ""]
+    else:
+        lines += ["No run has been found yet: every cell of ours is '- (0 runs)' and the tables show the paper's "
+                  "published numbers alone.", ""]
     if note:
-        lines += [note, ""]
-    lines += ["The figures (success vs wall-clock time per task, success around the reward freeze, the VLM "
-              "benchmark; PNG and PDF) come from `python analysis/make_figures.py "
-              + " ".join(f"--runs {r}" if i == 0 else str(r) for i, r in enumerate(roots)) + "`; `--paper` adds the "
-              "paper's published numbers (`analysis/paper_numbers.json`) to both scripts.", ""]
+        lines += [note.rstrip(), ""]
+    fig_cmd = figures_command or ("python analysis/make_figures.py --runs " + " ".join(str(r) for r in roots))
+    if figures_dir is not None:
+        shown = figures_markdown(figures_dir, readme)
+        lines += [f"The figures come from `{fig_cmd}` (PNG; the numbers drawn are in a CSV beside each)."
+                  + ("" if shown else " None has been generated yet."), ""]
+        lines += shown
+    else:
+        lines += [f"The figures (success vs wall-clock time per task, success around the reward freeze, calls per "
+                  f"configuration, the VLM benchmark) come from `{fig_cmd}`.", ""]
     for t in tables:
         lines += [t.markdown(), ""]
     return "\n".join(lines).rstrip() + "\n"
@@ -437,16 +790,22 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs", nargs="+", default=["runs"], help="directories searched for run directories (default runs/)")
     p.add_argument("--bench", nargs="*", default=None,
-                   help="VLM-benchmark result files or directories (default: the --runs directories)")
+                   help="VLM-benchmark (and calibration) result files or directories (default: the --runs directories)")
     p.add_argument("--out", default="runs/analysis", help="where the tables go (default runs/analysis)")
     p.add_argument("--format", default="md,tex,csv", help="comma-separated: md, tex, csv")
-    p.add_argument("--paper", action="store_true", help="add the paper's published numbers (analysis/paper_numbers.json)")
+    p.add_argument("--paper", action=argparse.BooleanOptionalAction, default=True,
+                   help="the paper's published numbers beside ours (analysis/paper_numbers.json; default on)")
     p.add_argument("--paper-file", default=str(rundata.PAPER_FILE), help=argparse.SUPPRESS)
     p.add_argument("--complete-only", action="store_true", help="leave out runs that did not finish")
     p.add_argument("--readme", default=None, metavar="FILE",
                    help="also write the README's Results section to FILE; a file that holds the markers "
                         f"{RESULTS_START} ... {RESULTS_END} (README.md) gets the section replaced between them")
+    p.add_argument("--figures", default=None, metavar="DIR",
+                   help="with --readme: show the PNGs of make_figures.py found in DIR in the Results section")
+    p.add_argument("--figures-command", default=None, help=argparse.SUPPRESS)
     p.add_argument("--note", default=None, help="a paragraph for --readme (e.g. the commands that made the runs)")
+    p.add_argument("--note-file", default=None, metavar="FILE",
+                   help="a Markdown file whose text goes into the Results section (after --note)")
     p.add_argument("--quiet", action="store_true", help="do not print the Markdown tables")
     return p
 
@@ -477,9 +836,11 @@ def main(argv=None) -> list[Table]:
     if args.complete_only:
         runs = [r for r in runs if r.complete]
         rundata.assign_labels(runs)
-    bench = rundata.load_benchmarks(rundata.find_benchmark_files(args.runs if args.bench is None else args.bench))
+    bench_roots = args.runs if args.bench is None else args.bench
+    bench = rundata.load_benchmarks(rundata.find_benchmark_files(bench_roots))
+    calibrations = rundata.load_calibrations(rundata.find_calibration_files(bench_roots))
     paper = rundata.load_paper(args.paper_file) if args.paper else None
-    tables = make_all(runs, bench, paper)
+    tables = make_all(runs, bench, paper, calibrations)
     written = write(tables, pathlib.Path(args.out), formats)
     if args.readme:
         shown = list(argv if argv is not None else sys.argv[1:])
@@ -487,8 +848,12 @@ def main(argv=None) -> list[Table]:
             i = shown.index("--note")
             shown[i:i + 2] = ["--note", "'...'"]
         cmd = "python analysis/make_tables.py " + " ".join(shown)
-        write_results(pathlib.Path(args.readme), results_section(tables, runs, cmd.strip(), args.runs, args.note))
-        written.append(pathlib.Path(args.readme))
+        note = "\n\n".join(x for x in (args.note, pathlib.Path(args.note_file).read_text().strip()
+                                         if args.note_file else None) if x)
+        readme = pathlib.Path(args.readme)
+        write_results(readme, results_section(tables, runs, cmd.strip(), args.runs, note or None, args.figures,
+                                              readme, args.figures_command))
+        written.append(readme)
     if not args.quiet:
         print("\n".join(t.markdown() for t in tables))
     print(f"{len(runs)} runs, {len(bench)} benchmark results; wrote {', '.join(map(str, written))}", file=sys.stderr)

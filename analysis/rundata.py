@@ -5,10 +5,17 @@ A run directory (written by ``train/rapid.py``; see DESIGN.md, "Run directory") 
     config.json    every resolved flag: ``config`` (preset name), ``env``, ``seed``, ``num_envs``,
                    ``prompt``, ``stability``, ``sampling``, ``sample_features``, ``feature_res``, ...
     metrics.jsonl  one line per evaluation: ``env_steps``, ``wall_s``, ``success``,
-                   ``labeler_calls``, ``labels``, ``frozen``, ...
+                   ``labeler_calls``, ``vlm_calls`` (newer runs), ``labels``, ``frozen``, ...
     events.jsonl   label rounds, ``{"event": "freeze", "env_steps": N}``, ...
     summary.json   at the end: ``final_success``, ``wall_s``, ``labeler_calls``, ``freeze_step``,
                    ``complete``, ...
+
+Two call counts: ``labeler_calls`` (the labeller's own requests: a VLM's HTTP requests, or one
+per pair for the scripted oracle) and ``vlm_calls`` (the API calls a VLM made, or would have made
+in the oracle's place: two per comparison under the two-stage prompt). Runs written before
+rapid.py recorded ``vlm_calls`` get it from what they do record: a VLM run's ``labeler_calls``, an
+oracle run's ``labeler_calls`` (one per comparison) times the requests per comparison of its
+``prompt`` (2 for ``two``, else 1).
 
 Nothing here invents a number: a key a run does not have is ``None`` and shows as a missing cell.
 A JSON-lines file whose last line is torn (a run killed mid-write) is read up to its last whole
@@ -206,6 +213,45 @@ class Run:
         return self._last("env_steps")
 
     @property
+    def labeller(self) -> str:
+        """Who labelled: the VLM's model id, 'oracle-like NAME', or 'oracle' with its noise flags."""
+        return labeller_name(self.config)
+
+    @property
+    def vlm_calls_factor(self) -> int:
+        """VLM API calls per labeller call, for runs that do not record ``vlm_calls``: 1 for a VLM
+        (its calls are API calls), the prompt's requests per comparison for the oracle."""
+        if self.config.get("labeler", "oracle") == "oracle":
+            return 2 if self.config.get("prompt", "one") == "two" else 1
+        return 1
+
+    def vlm_calls_of(self, record: dict | None) -> float | None:
+        """``vlm_calls`` of a metrics line or summary, else derived from its ``labeler_calls``."""
+        if record is None:
+            return None
+        if _number(record.get("vlm_calls")) is not None:
+            return _number(record["vlm_calls"])
+        calls = _number(record.get("labeler_calls"))
+        return None if calls is None else calls * self.vlm_calls_factor
+
+    @property
+    def vlm_calls(self) -> float | None:
+        """API calls a VLM made, or would have made in the oracle's place (see the module doc)."""
+        v = self.vlm_calls_of(self.summary)
+        if v is not None:
+            return v
+        for m in reversed(self.metrics):
+            v = self.vlm_calls_of(m)
+            if v is not None:
+                return v
+        return None
+
+    @property
+    def vlm_calls_recorded(self) -> bool:
+        """True when the run itself records ``vlm_calls`` (not derived)."""
+        return any(_number(r.get("vlm_calls")) is not None for r in [self.summary or {}, *self.metrics])
+
+    @property
     def freeze_step(self) -> int | None:
         """The env step of the reward freeze: summary.json's ``freeze_step``, else the freeze event."""
         if self.summary is not None and self.summary.get("freeze_step") is not None:
@@ -285,23 +331,33 @@ def assign_labels(runs: list[Run]) -> None:
     """The group name of each run: its preset name (C1..C5, C3-two); a C5-style run with other
     sampling features than the default gets them appended ("C5 (32 px)"); a run of no preset
     ("baseline", "custom", ...) keeps its name, with its component flags appended when runs of the
-    same name differ in them."""
+    same name differ in them. Runs of one name with different labellers are never pooled: each
+    gets its labeller appended ("C5 [oracle]", "C5 [oracle-like gemma-3-12b]")."""
     by_name: dict[str, set] = {}
+    labellers: dict[str, set] = {}
     for r in runs:
         by_name.setdefault(r.config_name, set()).add(_signature(r))
+        labellers.setdefault(r.config_name, set()).add(r.labeller)
     for r in runs:
         name = r.config_name
         if name not in PRESETS and len(by_name[name]) > 1:
             name = f"{name} [{_signature(r)}]"
+        if len(labellers[r.config_name]) > 1:
+            name = f"{name} [{r.labeller}]"
         feat = r.feature
         if feat is not None and feat != DEFAULT_FEATURE:
             name = f"{name} ({feat})"
         r.label = name
 
 
+def base_config(label: str) -> str:
+    """The preset (or config) name a group label starts with: 'C5 (32 px)' -> 'C5'."""
+    return label.split(" ")[0]
+
+
 def label_order(labels) -> list[str]:
     def key(label: str):
-        base = label.split(" ")[0]
+        base = base_config(label)
         if base in PRESETS:
             return (0, PRESETS.index(base), label)
         return (1, 0, label)
@@ -382,15 +438,67 @@ def find_benchmark_files(roots) -> list[pathlib.Path]:
     return sorted(out)
 
 
+def labeller_name(config: dict) -> str:
+    """Who labels, from a run's or benchmark's config: the VLM's model id; 'oracle-like NAME' (the
+    oracle standing in for a VLM, ``--oracle-like``); or 'oracle' with its noise flags."""
+    if config.get("labeler", "oracle") == "vlm":
+        return str(config.get("vlm_model", "?"))
+    if config.get("oracle_like"):
+        return f"oracle-like {config['oracle_like']}"
+    noise = [f"{name} {config[key]}" for key, name in (("oracle_mistake", "mistake"), ("oracle_beta", "beta"),
+                                                         ("oracle_equal", "equal"), ("oracle_skip", "skip"))
+             if config.get(key) not in (None, 0, 0.0)]
+    return "oracle" + (f" ({', '.join(noise)})" if noise else "")
+
+
 def benchmark_labeller(config: dict) -> tuple[str, str]:
-    """(model, prompt format) of a benchmark result: the VLM's model id and prompt, or 'oracle'
-    with its noise flags (the oracle has no prompt format)."""
-    if config.get("labeler") == "oracle":
-        noise = [f"{name} {config[key]}" for key, name in (("oracle_mistake", "mistake"), ("oracle_beta", "beta"),
-                                                             ("oracle_equal", "equal"), ("oracle_skip", "skip"))
-                 if config.get(key) not in (None, 0, 0.0)]
-        return ("oracle" + (f" ({', '.join(noise)})" if noise else ""), "-")
-    return (str(config.get("vlm_model", "?")), str(config.get("prompt", "?")))
+    """(model, prompt format) of a benchmark result: the VLM's model id and prompt; 'oracle-like
+    NAME' and the prompt whose flip rate it uses; or 'oracle' with its noise flags (a plain oracle
+    has no prompt format: '-')."""
+    name = labeller_name(config)
+    if config.get("labeler", "oracle") == "oracle" and not config.get("oracle_like"):
+        return (name, "-")
+    return (name, str(config.get("prompt", "?")))
+
+
+def labeller_family(name: str, paper: dict | None = None) -> str | None:
+    """The VLM a labeller is or stands for, as the key of the paper's benchmark rows
+    ('gemma-3-12b'): 'oracle-like NAME' -> NAME; a model id -> the family whose ``model_id`` in
+    paper_numbers.json it is; else None."""
+    if name.startswith("oracle-like "):
+        return name[len("oracle-like "):]
+    for e in (paper or {}).get("entries", []):
+        if e.get("table") == "vlm_benchmark" and e.get("model_id") == name:
+            return e.get("family")
+    return None
+
+
+def is_calibration_result(obj) -> bool:
+    """A ``vlm_benchmark.py calibrate --out FILE`` result."""
+    return isinstance(obj, dict) and isinstance(obj.get("presets"), dict) and "oracle_at_mistake_0" in obj
+
+
+def find_calibration_files(roots) -> list[pathlib.Path]:
+    out = set()
+    for root in roots:
+        root = pathlib.Path(root)
+        files = [root] if root.is_file() else (root.rglob("*.json") if root.exists() else [])
+        for p in files:
+            if p.name in RUN_FILES:
+                continue
+            try:
+                if p.stat().st_size > 5_000_000:
+                    continue
+                obj = json.loads(p.read_text())
+            except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+                continue
+            if is_calibration_result(obj):
+                out.add(p.resolve())
+    return sorted(out)
+
+
+def load_calibrations(paths) -> list[dict]:
+    return [dict(obj, path=str(p)) for p in paths if is_calibration_result(obj := read_json(p))]
 
 
 def load_benchmarks(paths) -> list[dict]:
@@ -409,3 +517,17 @@ def load_benchmarks(paths) -> list[dict]:
 
 def load_paper(path: pathlib.Path = PAPER_FILE) -> dict:
     return json.loads(pathlib.Path(path).read_text())
+
+
+def paper_entries(paper: dict | None, table: str, **match) -> list[dict]:
+    """The paper's entries of one table whose fields equal ``match`` (e.g. config="C5")."""
+    return [e for e in (paper or {}).get("entries", [])
+            if e.get("table") == table and all(e.get(k) == v for k, v in match.items())]
+
+
+def paper_value(paper: dict | None, table: str, metric: str, **match) -> dict | None:
+    """The one entry of ``table`` with this ``metric`` and fields, or None when unpublished."""
+    found = paper_entries(paper, table, metric=metric, **match)
+    if len(found) > 1:
+        raise ValueError(f"paper_numbers.json: {len(found)} entries for {table} {metric} {match}")
+    return found[0] if found else None

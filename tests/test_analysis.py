@@ -1,13 +1,17 @@
 """Tests of analysis/make_tables.py and analysis/make_figures.py on real run directories.
 
-A session fixture runs train/rapid.py at tiny scale (oracle labeller, CPU): two configurations x two
-seeds on one task, one more configuration variant and one run on a second task (so that a table has
-missing and partial cells), and the offline VLM benchmark (oracle, and a VLM on the local chat
-server with both prompt formats). Every table cell is then checked against numbers this file
-computes itself from metrics.jsonl, summary.json and events.jsonl with plain json.
+A session fixture runs train/rapid.py at tiny scale on the CPU with the study's labeller (the
+oracle standing in for Gemma 3 12B, ``--oracle-like gemma-3-12b``): two configurations x two seeds
+on one task, one more configuration variant, and a two-stage-prompt run (C3-two) on a second task
+(so that a table has missing and partial cells, and the oracle's VLM API calls are twice its own
+calls), and the offline VLM benchmark (oracle, oracle-like, and a VLM on the local chat server with
+both prompt formats). Every table cell is then checked against numbers this file computes itself
+from metrics.jsonl, summary.json and events.jsonl with plain json, and every paper cell against
+analysis/paper_numbers.json.
 """
 
 import json
+import math
 import os
 import pathlib
 import shutil
@@ -37,7 +41,8 @@ DRAWER, BUTTON = "FrankaOpenDrawer-v0", "FrankaPushButton-v0"
 TINY = ["--num-envs", "2", "--seed-steps", "200", "--query-every", "200", "--pairs-per-round", "8",
         "--query-pool", "200", "--eval-every", "40", "--eval-episodes", "2", "--eval-envs", "2",
         "--batch-size", "32", "--first-updates", "5", "--updates-per-step", "0.25", "--replay-capacity", "2000",
-        "--reward-epochs", "1", "--device", "cpu", "--no-progress-bar", "--no-tensorboard", "--labeler", "oracle"]
+        "--reward-epochs", "1", "--device", "cpu", "--no-progress-bar", "--no-tensorboard", "--labeler", "oracle",
+        "--oracle-like", "gemma-3-12b"]
 
 
 def _flags() -> dict:
@@ -46,7 +51,7 @@ def _flags() -> dict:
 
 def _presets_available() -> bool:
     a = _flags().get("--config")
-    return a is not None and a.choices is not None and {"C3", "C5"} <= set(a.choices)
+    return a is not None and a.choices is not None and {"C3", "C5", "C3-two"} <= set(a.choices)
 
 
 def _plan():
@@ -59,16 +64,18 @@ def _plan():
         a = ["--config", "C3"] + small
         b = ["--config", "C5"] + small + ["--stability-rho", "-1", "--stability-delta", "100", "--stability-patience", "1"]
         variant = b + ["--feature-res", "32"]
+        button = ["--config", "C3-two"] + small
     else:
         a = []
         b = ["--config", "custom", "--num-envs", "3"] if "--config" in flags else ["--num-envs", "3"]
         variant = (["--config", "variant"] if "--config" in flags else []) + ["--num-envs", "3", "--prompt", "two"]
+        button = a + ["--prompt", "two"]
     plan = []
     for seed in (0, 1):
         plan.append((f"a-s{seed}", ["--env", DRAWER, "--seed", str(seed), "--total-steps", "500"] + a))
         plan.append((f"b-s{seed}", ["--env", DRAWER, "--seed", str(seed), "--total-steps", "500"] + b))
     plan.append(("variant-s0", ["--env", DRAWER, "--seed", "0", "--total-steps", "400"] + variant))
-    plan.append(("button-a-s0", ["--env", BUTTON, "--seed", "0", "--total-steps", "300"] + a))
+    plan.append(("button-a-s0", ["--env", BUTTON, "--seed", "0", "--total-steps", "300"] + button))
     return plan
 
 
@@ -109,6 +116,10 @@ def runs_root(tmp_path_factory):
     bench.mkdir()
     _fake_pairs(bench / "pairs.npz")
     assert vb.main(["run", "--pairs", str(bench / "pairs.npz"), "--labeler", "oracle", "--out", str(bench / "oracle.json")]) == 0
+    assert vb.main(["run", "--pairs", str(bench / "pairs.npz"), "--labeler", "oracle", "--oracle-like", "gemma-3-12b",
+                    "--prompt", "two", "--out", str(bench / "like_two.json")]) == 0
+    assert vb.main(["calibrate", "--pairs", str(bench / "pairs.npz"), "--presets", "gemma-3-12b", "--seeds", "3",
+                    "--out", str(bench / "calibration.json")]) == 0
 
     def respond(body, index, headers):     # prefers image 2, reports a cost per request
         r = vb.default_responder(body, index, headers)
@@ -126,7 +137,7 @@ def runs_root(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tables_out(runs_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("tables")
-    tables = make_tables.main(["--runs", str(runs_root), "--out", str(out), "--paper", "--quiet",
+    tables = make_tables.main(["--runs", str(runs_root), "--out", str(out), "--quiet",
                                "--readme", str(out / "RESULTS.md")])
     return out, {t.name: t for t in tables}
 
@@ -152,11 +163,33 @@ def own_runs(root):
         if config.get("sampling") == "representative" and config.get("sample_features") == "pixels" \
                 and config.get("feature_res") != 16:
             name += f" ({config['feature_res']} px)"
+        factor = 2 if config.get("prompt") == "two" else 1        # the oracle: one call per comparison
+        vlm_calls = summary.get("vlm_calls", summary["labeler_calls"] * factor)
+        before = [m["success"] for m in metrics if not m["frozen"]]
+        after = [m["success"] for m in metrics if m["frozen"]]
         out.append({"dir": d, "env": config["env"], "label": name, "seed": config["seed"], "config": config,
-                    "final": sum(last) / len(last), "hours": summary["wall_s"] / 3600, "calls": summary["labeler_calls"],
+                    "summary": summary, "final": sum(last) / len(last), "hours": summary["wall_s"] / 3600,
+                    "calls": summary["labeler_calls"], "vlm_calls": vlm_calls,
                     "freeze": summary["freeze_step"], "freeze_event": freeze[0] if freeze else None,
+                    "dip": (after[0] < before[-1]) if freeze and before and after else None,
                     "n_metrics": len(metrics)})
     return out
+
+
+PAPER = json.loads((ANALYSIS / "paper_numbers.json").read_text())
+
+
+def paper_entry(table, metric, **match):
+    found = [e for e in PAPER["entries"] if e["table"] == table and e["metric"] == metric
+             and all(e.get(k) == v for k, v in match.items())]
+    assert len(found) <= 1
+    return found[0] if found else None
+
+
+def paper_cell(e, fmt):
+    if e is None:
+        return "n/p"
+    return fmt(e["value"]) + (f" ± {fmt(e['std'])}" if e.get("std") is not None else "")
 
 
 def _pm(values, scale, fmt):
@@ -197,6 +230,21 @@ def md_table(text: str, title_start: str) -> tuple[list[str], list[list[str]], l
 # --------------------------------------------------------------------------------------------
 # tests
 # --------------------------------------------------------------------------------------------
+PRESETS = ["C1", "C2", "C3", "C4", "C5", "C3-two"]
+TASKS = ["FrankaOpenDrawer-v0", "FrankaOpenWindow-v0", "FrankaPushButton-v0", "FrankaSoccer-v0", "FrankaSweepInto-v0"]
+
+
+def base(label):
+    return label.split(" ")[0]
+
+
+def ordered_labels(own):
+    """Our labels plus the presets without runs, in the paper's order (variants after their preset)."""
+    labels = {o["label"] for o in own}
+    labels |= {c for c in PRESETS if c not in {base(x) for x in labels}}
+    return sorted(labels, key=lambda x: (PRESETS.index(base(x)), x))
+
+
 def test_runs_are_real_and_grouped(runs_root):
     runs = rundata.load_runs([runs_root])
     own = own_runs(runs_root)
@@ -204,70 +252,104 @@ def test_runs_are_real_and_grouped(runs_root):
     assert sorted(r.label for r in runs) == sorted(o["label"] for o in own)
     for r in runs:
         assert not r.notes and r.complete and len(r.metrics) >= 6
+        assert r.labeller == "oracle-like gemma-3-12b"
+    # the study's labeller through rapid.py: the preset's flip rate for the run's prompt, and the
+    # VLM API calls the labeller counts (Labeler.vlm_calls, in the summary's labeler_stats)
+    for o in own:
+        st = o["summary"]["labeler_stats"]
+        two = o["config"]["prompt"] == "two"
+        assert o["config"]["oracle_like"] == "gemma-3-12b" and st["oracle_like"] == "gemma-3-12b"
+        assert st["mistake"] == (0.291 if two else 0.349)
+        assert st["vlm_calls"] == st["comparisons"] * (2 if two else 1) == o["calls"] * (2 if two else 1)
+    assert any(o["config"]["prompt"] == "two" for o in own) and any(o["config"]["prompt"] == "one" for o in own)
 
 
 def test_success_by_task_every_cell(runs_root, tables_out):
     out, tables = tables_out
     own = own_runs(runs_root)
     header, rows, notes = md_table((out / "tables.md").read_text(), "Final success")
-    labels = header[1:]
-    assert set(labels) == {o["label"] for o in own}
-    csv_rows = {(r["task"], r["config"]): r for r in tables["success_by_task"].records}
+    labels = header[2:]
+    assert header[:2] == ["task", "source"] and labels == ordered_labels(own)
+    assert [(r[0], r[1]) for r in rows] == [(t, s) for t in TASKS + ["Aggregate"] for s in ("ours", "paper")]
+    csv_rows = {(r["task"], r["config"], r["source"]): r for r in tables["success_by_task"].records}
     for row in rows:
-        task = row[0]
-        for label, cell in zip(labels, row[1:]):
+        task, source = row[0], row[1]
+        for label, cell in zip(labels, row[2:]):
+            if source == "paper":
+                e = paper_entry("success_by_task", "success_pct", task=task, config=base(label))
+                assert cell == paper_cell(e, pct), (task, label)
+                assert csv_rows[(task, label, "paper")]["success_pct_mean"] == (None if e is None else e["value"])
+                continue
             vals = [o["final"] for o in own if (o["env"] == task or task == "Aggregate") and o["label"] == label]
             if not vals:
                 assert cell == "- (0 runs)"
-                assert csv_rows[(task, label)]["n"] == 0 and csv_rows[(task, label)]["success_pct_mean"] is None
+                assert csv_rows[(task, label, "ours")]["n"] == 0 and csv_rows[(task, label, "ours")]["success_pct_mean"] is None
                 continue
             expect = _pm(vals, 100, pct)
             assert cell.split(" (n=")[0] == expect.split(" (n=")[0], (task, label)
             if len(vals) == 1:
                 assert cell.endswith("(n=1)")
-            rec = csv_rows[(task, label)]
+            rec = csv_rows[(task, label, "ours")]
             assert rec["n"] == len(vals)
             assert rec["success_pct_mean"] == pytest.approx(100 * statistics.mean(vals))
-    assert [r[0] for r in rows] == [DRAWER, BUTTON, "Aggregate"]
-    # the task with one run: a missing cell and a footnote about the short group
-    button = next(r for r in rows if r[0] == BUTTON)
-    assert sum(c == "- (0 runs)" for c in button[1:]) == len(labels) - 1
+    # the task with one run: a missing cell everywhere else and a footnote about the short group
+    button = next(r for r in rows if r[0] == BUTTON and r[1] == "ours")
+    assert sum(c == "- (0 runs)" for c in button[2:]) == len(labels) - 1
     assert any(f"{BUTTON} / " in n and "1 of 2 runs" in n for n in notes)
+    # a task without any run of ours: all cells missing, the paper's numbers beside them
+    soccer = next(r for r in rows if r[0] == "FrankaSoccer-v0" and r[1] == "ours")
+    assert set(soccer[2:]) == {"- (0 runs)"}
+    assert any("published numbers" in n and "n/p" in n for n in notes)
 
 
 def test_components_every_cell(runs_root, tables_out):
     out, tables = tables_out
     own = own_runs(runs_root)
-    header, rows, notes = md_table((out / "tables.md").read_text(), "Component ablation")
-    assert header == ["config", "source", "envs", "prompt", "stability", "representative", "runs",
-                      "success (%)", "time (h)", "API calls"]
+    header, rows, notes = md_table((out / "tables.md").read_text(), "Ablation summary")
+    assert header == ["config", "source", "labeller", "envs", "prompt", "stability", "representative", "runs",
+                      "success (%)", "time (h)", "labeller calls", "VLM API calls"]
     ours = [r for r in rows if r[1] == "ours"]
-    assert {r[0] for r in ours} == {o["label"] for o in own}
+    assert [r[0] for r in ours] == ordered_labels(own)
     for row in ours:
         g = [o for o in own if o["label"] == row[0]]
+        if not g:
+            assert row[2:7] == ["-"] * 5 and row[7] == "0" and row[8:] == ["- (0 runs)"] * 4
+            continue
         cfg = g[0]["config"]
 
         def flag(key, fn=lambda v: v):
             return "-" if cfg.get(key) is None else str(fn(cfg[key]))
-        assert row[2] == str(cfg["num_envs"]) and row[3] == cfg["prompt"]
-        assert row[4] == flag("stability", lambda v: "yes" if v else "no")
-        assert row[5] == flag("sampling", lambda v: "yes" if v == "representative" else "no")
-        assert row[6] == str(len(g))
-        assert row[7].split(" (n=")[0] == _pm([o["final"] for o in g], 100, pct).split(" (n=")[0]
-        assert row[8].split(" (n=")[0] == _pm([o["hours"] for o in g], 1, hours).split(" (n=")[0]
-        assert row[9].split(" (n=")[0] == _pm([o["calls"] for o in g], 1, whole).split(" (n=")[0]
+        assert row[2] == "oracle-like gemma-3-12b"
+        assert row[3] == str(cfg["num_envs"]) and row[4] == cfg["prompt"]
+        assert row[5] == flag("stability", lambda v: "yes" if v else "no")
+        assert row[6] == flag("sampling", lambda v: "yes" if v == "representative" else "no")
+        assert row[7] == str(len(g))
+        assert row[8].split(" (n=")[0] == _pm([o["final"] for o in g], 100, pct).split(" (n=")[0]
+        assert row[9].split(" (n=")[0] == _pm([o["hours"] for o in g], 1, hours).split(" (n=")[0]
+        assert row[10].split(" (n=")[0] == _pm([o["calls"] for o in g], 1, whole).split(" (n=")[0]
+        assert row[11].split(" (n=")[0] == _pm([o["vlm_calls"] for o in g], 1, whole).split(" (n=")[0]
         rec = next(r for r in tables["components"].records if r["config"] == row[0] and r["source"] == "ours")
-        assert rec["api_calls_mean"] == pytest.approx(statistics.mean(o["calls"] for o in g))
+        assert rec["labeller_calls_mean"] == pytest.approx(statistics.mean(o["calls"] for o in g))
+        assert rec["vlm_calls_mean"] == pytest.approx(statistics.mean(o["vlm_calls"] for o in g))
         assert rec["time_h_mean"] == pytest.approx(statistics.mean(o["hours"] for o in g))
-    # --paper: the paper's rows, exactly the numbers of the data file, clearly labelled
-    paper = json.loads((ANALYSIS / "paper_numbers.json").read_text())
-    prow = {r[0]: r for r in rows if r[1] == "paper"}
-    for e in paper["entries"]:
-        row = prow[f"{e['config']} (paper)"]
-        col = {"success_pct": 7, "time_h": 8, "api_calls": 9}[e["metric"]]
-        assert float(row[col].replace(",", "")) == pytest.approx(e["value"])
-        assert e["table"] and e["source"]
-    assert any("paper's published numbers" in n for n in notes)
+    two = next(r for r in ours if r[0] == "C3-two")                      # two VLM calls per comparison
+    assert int(two[11].split(" ")[0]) == 2 * int(two[10].split(" ")[0]) > 0
+    # the paper's rows: one per preset, right after the last of our rows of that preset, every number
+    # exactly the data file's
+    paper_rows = [(i, r) for i, r in enumerate(rows) if r[1] == "paper"]
+    assert [r[0] for _, r in paper_rows] == PRESETS
+    for i, row in paper_rows:
+        c = row[0]
+        assert base(rows[i - 1][0]) == c and (i + 1 == len(rows) or base(rows[i + 1][0]) != c)
+        get = lambda m: paper_entry("components", m, config=c)  # noqa: E731
+        assert row[3] == str(get("envs")["value"]) and row[4] == get("prompt")["value"]
+        assert row[5] == ("yes" if get("stability")["value"] else "no")
+        assert row[6] == ("yes" if get("representative")["value"] else "no")
+        assert row[7] == "15"
+        assert row[8] == paper_cell(get("success_pct"), pct)
+        assert row[9] == paper_cell(get("time_h"), lambda x: f"{x:.2f}")
+        assert row[10] == row[11] == paper_cell(get("api_calls"), lambda x: f"{x:,.0f}")
+    assert any("VLM API calls are what a VLM made" in n for n in notes)
 
 
 def test_features_and_stability_cells(runs_root, tables_out):
@@ -275,62 +357,126 @@ def test_features_and_stability_cells(runs_root, tables_out):
     own = own_runs(runs_root)
     text = (out / "tables.md").read_text()
     rep = [o for o in own if o["config"].get("sampling") == "representative"]
-    header, rows, _ = md_table(text, "Sampling features")
-    if not rep:                            # a rapid.py without the presets: no representative runs
-        assert rows == [["no runs", "", "", "", "", ""]]
-    else:
-        assert [r[0] for r in rows] == ["16 px", "32 px", "64 px", "encoder"]
-        for row in rows:
-            g = [o for o in rep if f"{o['config']['feature_res']} px" == row[0] and o["config"]["sample_features"] == "pixels"]
-            assert row[2] == str(len(g))
-            if not g:
-                assert row[3:] == ["- (0 runs)"] * 3
-                continue
-            assert row[3].split(" (n=")[0] == _pm([o["final"] for o in g], 100, pct).split(" (n=")[0]
-            assert row[4].split(" (n=")[0] == _pm([o["hours"] for o in g], 1, hours).split(" (n=")[0]
-            assert row[5].split(" (n=")[0] == _pm([o["calls"] for o in g], 1, whole).split(" (n=")[0]
+    assert rep
+    header, rows, _ = md_table(text, "Sampling-feature ablation")
+    assert header == ["features", "source", "configs", "runs", "success (%)", "time (h)", "labeller calls",
+                      "VLM API calls", "froze / runs"]
+    assert [(r[0], r[1]) for r in rows] == [(f, s) for f in ("16 px", "32 px", "64 px", "encoder") for s in ("ours", "paper")]
+    for row in rows:
+        if row[1] == "paper":
+            get = lambda m: paper_entry("features", m, features=row[0])  # noqa: E731
+            assert row[2] == "C5" and row[3] == "15" and row[4] == paper_cell(get("success_pct"), pct)
+            assert row[5] == f"{get('time_h')['value']:.2f}" and row[6] == row[7] == f"{get('api_calls')['value']:,.0f}"
+            fr = get("froze_runs")
+            assert row[8] == (f"{fr['value']} / 15" if fr else "n/p")
+            continue
+        g = [o for o in rep if f"{o['config']['feature_res']} px" == row[0] and o["config"]["sample_features"] == "pixels"]
+        assert row[3] == str(len(g))
+        if not g:
+            assert row[4:8] == ["- (0 runs)"] * 4 and row[8] == "-"
+            continue
+        assert row[4].split(" (n=")[0] == _pm([o["final"] for o in g], 100, pct).split(" (n=")[0]
+        assert row[5].split(" (n=")[0] == _pm([o["hours"] for o in g], 1, hours).split(" (n=")[0]
+        assert row[6].split(" (n=")[0] == _pm([o["calls"] for o in g], 1, whole).split(" (n=")[0]
+        assert row[7].split(" (n=")[0] == _pm([o["vlm_calls"] for o in g], 1, whole).split(" (n=")[0]
+        assert row[8] == f"{sum(o['freeze'] is not None for o in g)} / {len(g)}"
 
     header, rows, _ = md_table(text, "Stability stopping")
+    assert header == ["config", "task", "source", "froze / runs", "freeze step min", "mean", "max",
+                      "dip right after the freeze", "final success of frozen runs (%)"]
     stab = [o for o in own if o["config"].get("stability") is True or o["freeze"] is not None]
-    if not stab:
-        assert rows == [["no runs", "", "", "", "", ""]]
-        return
-    assert {r[0] for r in rows} == {o["label"] for o in stab}
+    assert {r[0] for r in rows if r[2] == "ours"} == {o["label"] for o in stab} | {"C4"}
+
+    def k(x):
+        return f"{x / 1000:.1f}K" if x >= 1000 else f"{x:.0f}"
     for row in rows:
+        if row[2] == "paper":
+            get = lambda m: paper_entry("stability", m, config=row[0], task="all tasks")  # noqa: E731
+            assert row[1] == "all tasks" and row[3] == f"{get('froze_runs')['value']} / 15"
+            assert row[4] == k(get("freeze_step_min")["value"]) and row[6] == k(get("freeze_step_max")["value"])
+            assert row[5] == (k(get("freeze_step_mean")["value"]) if get("freeze_step_mean") else "n/p")
+            if row[0] == "C5":
+                assert row[7] == "11 / 15" and row[8] == "92-100"
+            continue
         g = [o for o in stab if o["label"] == row[0] and (row[1] == "all tasks" or o["env"] == row[1])]
+        if not g:
+            assert row[0] == "C4" and row[3] == "- (0 runs)"
+            continue
         steps = [o["freeze"] for o in g if o["freeze"] is not None]
         assert all(o["freeze"] == o["freeze_event"] for o in g)          # summary and events agree
-        assert row[2] == f"{len(steps)} / {len(g)}"
-        assert row[3:] == ([whole(min(steps)), whole(statistics.mean(steps)), whole(max(steps))] if steps else ["-"] * 3)
+        assert row[3] == f"{len(steps)} / {len(g)}"
+        assert row[4:7] == ([k(min(steps)), k(statistics.mean(steps)), k(max(steps))] if steps else ["-"] * 3)
+        dips = [o["dip"] for o in g if o["dip"] is not None]
+        assert row[7] == (f"{sum(dips)} / {len(dips)}" if dips else "-")
+        finals = [o["final"] for o in g if o["freeze"] is not None]
+        assert row[8] == (f"{100 * min(finals):.1f}-{100 * max(finals):.1f}" if finals else "-")
     assert any(o["freeze"] is not None for o in stab)                   # the permissive C5 froze
+    # the paper's row of a preset follows our rows of it (and of its variants)
+    i = next(i for i, r in enumerate(rows) if r[0] == "C5" and r[2] == "paper")
+    assert all(base(r[0]) != "C5" for r in rows[i + 1:])
 
 
 def test_vlm_benchmark_cells(runs_root, tables_out):
     out, _ = tables_out
-    header, rows, _ = md_table((out / "tables.md").read_text(), "Offline VLM benchmark")
-    files = {"oracle": "oracle.json", "one": "vlm_one.json", "two": "vlm_two.json"}
-    assert len(rows) == 3
-    for row in rows:
-        res = json.loads((runs_root / "bench" / files["oracle" if row[0] == "oracle" else row[1]]).read_text())["overall"]
-        assert row[0] == ("oracle" if row[1] == "-" else "local/test-vlm")
-        assert row[2] == str(res["pairs"])
-        assert row[3] == pct(100 * res["accuracy_clear"]) and row[5] == pct(100 * res["no_preference_share"])
-        assert row[6] == f"{res['latency_p50_s']:.2f}" and row[8] == f"{res['requests_per_comparison']:.2f}"
-        assert row[9] == f"{res['cost_per_comparison_usd']:.6f}"
-    assert {r[1]: r[8] for r in rows} == {"-": "1.00", "one": "1.00", "two": "2.00"}
+    header, rows, notes = md_table((out / "tables.md").read_text(), "Offline VLM benchmark")
+    assert header == ["model", "source", "prompt", "pairs", "accuracy (%)", "accuracy answered (%)", "-1 share (%)",
+                      "latency p50 (s)", "latency p95 (s)", "requests / comparison", "VLM API calls / comparison",
+                      "cost / comparison (USD)"]
+    files = {("oracle", "-"): "oracle.json", ("oracle-like gemma-3-12b", "two"): "like_two.json",
+             ("local/test-vlm", "one"): "vlm_one.json", ("local/test-vlm", "two"): "vlm_two.json"}
+    ours = [r for r in rows if r[1] == "ours"]
+    assert {(r[0], r[2]) for r in ours} == set(files)
+    for row in ours:
+        res = json.loads((runs_root / "bench" / files[(row[0], row[2])]).read_text())["overall"]
+        assert row[3] == str(res["pairs"])
+        assert row[4] == pct(100 * res["accuracy_clear"]) and row[6] == pct(100 * res["no_preference_share"])
+        assert row[7] == f"{res['latency_p50_s']:.2f}" and row[9] == f"{res['requests_per_comparison']:.2f}"
+        assert row[10] == f"{res['vlm_calls_per_comparison']:.2f}" and row[11] == f"{res['cost_per_comparison_usd']:.6f}"
+    assert {(r[0], r[2]): (r[9], r[10]) for r in ours} == {
+        ("oracle", "-"): ("1.00", "1.00"), ("oracle-like gemma-3-12b", "two"): ("1.00", "2.00"),
+        ("local/test-vlm", "one"): ("1.00", "1.00"), ("local/test-vlm", "two"): ("2.00", "2.00")}
+    paper = [r for r in rows if r[1] == "paper"]
+    assert {(r[0], r[2]) for r in paper} == {(m, p) for m in ("Gemma 3 12B", "GPT-4.1 mini") for p in ("one", "two")}
+    for row in paper:
+        e = paper_entry("vlm_benchmark", "accuracy_clear_pct", model=row[0], prompt=row[2])
+        assert row[4] == f"{e['value']:.1f}" and row[3] == "1000" and row[9] == ("1.00" if row[2] == "one" else "2.00")
+        assert row[5] == row[7] == row[11] == "n/p"
+    # the stand-in sits right after the paper's row of the model and prompt it stands for
+    i = next(i for i, r in enumerate(rows) if r[0] == "oracle-like gemma-3-12b")
+    assert rows[i - 1][:3] == ["Gemma 3 12B", "paper", "two"]
+    cal = json.loads((runs_root / "bench" / "calibration.json").read_text())["presets"]["gemma-3-12b"]
+    assert any("Over 3 labeller seeds" in n and f"{100 * cal['one']['accuracy_mean']:.1f} ± " in n for n in notes)
+
+
+def test_differences_beyond_spread(runs_root, tables_out):
+    out, tables = tables_out
+    own = own_runs(runs_root)
+    want = set()
+    for key in {(o["env"], o["label"]) for o in own} | {("Aggregate", o["label"]) for o in own}:
+        vals = [100 * o["final"] for o in own if o["label"] == key[1] and key[0] in (o["env"], "Aggregate")]
+        e = paper_entry("success_by_task", "success_pct", task=key[0], config=base(key[1]))
+        if e is None:
+            continue
+        spread = max(([statistics.stdev(vals)] if len(vals) >= 2 else []) + [e["std"]])
+        if abs(statistics.mean(vals) - e["value"]) > spread:
+            want.add((rundata.TASK_SHORT.get(key[0], key[0]) + f" / {key[1]}"))
+    got = {r["where"] for r in tables["differences"].records if r["metric"] == "success (%)"}
+    assert got == want and want                                          # tiny runs learn nothing: far below the paper
+    header, rows, notes = md_table((out / "tables.md").read_text(), "Ours vs the paper")
+    assert len(rows) == len(tables["differences"].records) and "differ by more than the spread" in notes[0]
 
 
 def test_formats_written(tables_out):
     out, tables = tables_out
     tex = (out / "tables.tex").read_text()
-    assert tex.count("\\toprule") == 5 and tex.count("\\bottomrule") == 5 and "$\\pm$" in tex
+    assert tex.count("\\toprule") == 6 and tex.count("\\bottomrule") == 6 and "$\\pm$" in tex
     assert "±" not in tex and "success (\\%)" in tex and "paper\\_numbers.json" in tex
     for name in tables:
         csv_text = (out / f"{name}.csv").read_text()
         assert csv_text.splitlines()[0]
     readme = (out / "RESULTS.md").read_text()
     assert readme.startswith("## Results") and "python analysis/make_tables.py --runs" in readme
-    assert "**Component ablation" in readme
+    assert "**Ablation summary" in readme
 
 
 def test_truncated_metrics_read_to_last_whole_line(runs_root, tmp_path):
@@ -346,44 +492,103 @@ def test_truncated_metrics_read_to_last_whole_line(runs_root, tmp_path):
     assert len(run.metrics) == 5 and not run.complete
     expect = statistics.mean(json.loads(x)["success"] for x in kept)
     assert run.final_success == pytest.approx(expect)
-    assert run.wall_s == json.loads(kept[-1])["wall_s"] and run.labeler_calls == json.loads(kept[-1])["labeler_calls"]
+    last = json.loads(kept[-1])
+    assert run.wall_s == last["wall_s"] and run.labeler_calls == last["labeler_calls"]
+    assert run.vlm_calls == last.get("vlm_calls", last["labeler_calls"])        # C3: single request
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        tables = make_tables.main(["--runs", str(tmp_path / "killed"), "--out", str(tmp_path / "t"), "--quiet"])
+        tables = make_tables.main(["--runs", str(tmp_path / "killed"), "--out", str(tmp_path / "t"), "--quiet",
+                                   "--no-paper"])
     assert any(issubclass(w.category, rundata.TruncatedFileWarning) for w in caught)
     comp = {t.name: t for t in tables}["components"]
-    assert comp.rows[0][5] == "1" and comp.rows[0][6].startswith(pct(100 * expect))
+    assert comp.rows[0][6] == "1" and comp.rows[0][7].startswith(pct(100 * expect))
     assert any("no summary.json" in n for n in comp.notes)
     # --complete-only leaves the killed run out: every cell is then missing
     with pytest.warns(rundata.TruncatedFileWarning):
         tables = make_tables.main(["--runs", str(tmp_path / "killed"), "--out", str(tmp_path / "t2"), "--quiet",
-                                   "--complete-only"])
+                                   "--complete-only", "--no-paper"])
     assert {t.name: t for t in tables}["components"].rows == []
 
 
+def _hand_run(d, config, metrics, summary=None):
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps(config))
+    (d / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
+    if summary is not None:
+        (d / "summary.json").write_text(json.dumps(summary))
+
+
 def test_missing_keys_are_missing_cells(tmp_path):
-    d = tmp_path / "r"
-    d.mkdir()
-    (d / "config.json").write_text(json.dumps({"env": DRAWER, "config": "C2", "seed": 0}))
-    (d / "metrics.jsonl").write_text(json.dumps({"env_steps": 10, "success": 0.5}) + "\n")
-    tables = {t.name: t for t in make_tables.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet"])}
+    _hand_run(tmp_path / "r", {"env": DRAWER, "config": "C2", "seed": 0}, [{"env_steps": 10, "success": 0.5}])
+    tables = {t.name: t for t in make_tables.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet",
+                                                   "--no-paper"])}
     row = tables["components"].rows[0]
-    assert row[:5] == ["C2", "-", "-", "-", "-"] and row[6] == "50.0 (n=1)"
-    assert row[7] == "- (1 run)" and row[8] == "- (1 run)"     # no wall_s, no calls anywhere: nothing invented
+    assert row[:6] == ["C2", "oracle", "-", "-", "-", "-"] and row[7] == "50.0 (n=1)"
+    assert row[8:] == ["- (1 run)"] * 3     # no wall_s, no calls anywhere: nothing invented
+
+
+def test_labellers_are_never_pooled_and_vlm_calls_of_older_runs(tmp_path):
+    """Runs of one preset with different labellers form separate groups; runs written before
+    rapid.py recorded vlm_calls get them from labeler_calls and the prompt; a recorded value wins."""
+    m = [{"env_steps": 100, "wall_s": 10.0, "success": 0.0, "labeler_calls": 40}]
+    common = {"env": DRAWER, "config": "C1", "seed": 0, "prompt": "two", "num_envs": 1}
+    _hand_run(tmp_path / "oracle", {**common, "labeler": "oracle"}, m)
+    _hand_run(tmp_path / "like", {**common, "labeler": "oracle", "oracle_like": "gemma-3-12b"}, m)
+    _hand_run(tmp_path / "vlm", {**common, "labeler": "vlm", "vlm_model": "google/gemma-3-12b-it"}, m)
+    _hand_run(tmp_path / "new", {**common, "labeler": "oracle", "oracle_like": "gemma-3-12b", "seed": 1}, m,
+              {"labeler_calls": 40, "vlm_calls": 80, "wall_s": 10.0, "complete": True})
+    runs = {r.path.name: r for r in rundata.load_runs([tmp_path])}
+    assert runs["oracle"].label == "C1 [oracle]" and runs["vlm"].label == "C1 [google/gemma-3-12b-it]"
+    assert runs["like"].label == runs["new"].label == "C1 [oracle-like gemma-3-12b]"
+    assert runs["oracle"].vlm_calls == runs["like"].vlm_calls == 80        # two requests per comparison
+    assert runs["vlm"].vlm_calls == 40                                     # a VLM's calls are its API calls
+    assert runs["new"].vlm_calls_recorded and not runs["like"].vlm_calls_recorded
+    tables = {t.name: t for t in make_tables.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet"])}
+    comp = tables["components"]
+    ours = {r[0]: r for r in comp.rows if r[1] == "ours"}
+    assert ours["C1 [oracle-like gemma-3-12b]"][7] == "2" and ours["C1 [oracle-like gemma-3-12b]"][11] == "80 ± 0"
+    assert ours["C1 [google/gemma-3-12b-it]"][11] == "40 (n=1)"
+    assert [r[0] for r in comp.rows if r[1] == "paper"][0] == "C1"
+    assert any("derived" in n for n in comp.notes)
+
+
+def test_empty_results_directory_shows_the_paper(tmp_path):
+    """What is committed before any study run: every table with the paper's numbers and our cells
+    missing, every figure, and a README section that shows the figures."""
+    study = tmp_path / "study"
+    study.mkdir()
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n\n{make_tables.RESULTS_START}\nold\n{make_tables.RESULTS_END}\n")
+    paths = make_figures.main(["--runs", str(study), "--out", str(study / "figures"), "--formats", "png", "--dpi", "60"])
+    assert {p.name for p in paths if p.suffix == ".png"} == {f"{s}.png" for s, _ in make_tables.FIGURES}
+    tables = {t.name: t for t in make_tables.main(["--runs", str(study), "--out", str(study), "--format", "md,csv",
+                                                   "--quiet", "--readme", str(readme), "--figures",
+                                                   str(study / "figures")])}
+    rows = tables["success_by_task"].rows
+    assert [r[0] for r in rows[::2]] == TASKS + ["Aggregate"]
+    assert all(set(r[2:]) == {"- (0 runs)"} for r in rows if r[1] == "ours")
+    n_paper = sum(c != "n/p" for r in rows if r[1] == "paper" for c in r[2:])
+    assert n_paper == len([e for e in PAPER["entries"] if e["table"] == "success_by_task"])
+    assert [r[0] for r in tables["components"].rows if r[1] == "paper"] == PRESETS
+    text = readme.read_text()
+    assert "old" not in text and "No run has been found yet" in text
+    for stem, _ in make_tables.FIGURES:
+        assert f"![{stem}](study/figures/{stem}.png)" in text
+    assert (study / "tables.md").exists() and (study / "success_by_task.csv").exists()
 
 
 def test_figures_written_and_their_numbers(runs_root, tmp_path):
     out = tmp_path / "fig"
-    paths = make_figures.main(["--runs", str(runs_root), "--out", str(out), "--paper"])
-    for stem in ("success_vs_time", "freeze_success", "vlm_benchmark", "summary_vs_paper"):
+    paths = make_figures.main(["--runs", str(runs_root), "--out", str(out)])
+    for stem, _ in make_tables.FIGURES:
         png, pdf = out / f"{stem}.png", out / f"{stem}.pdf"
         assert png in paths and pdf in paths
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
         assert pdf.read_bytes()[:5] == b"%PDF-" and pdf.stat().st_size > 1000
-    # the interpolated curve of one configuration, computed here from metrics.jsonl
     import csv
-    rows = list(csv.DictReader(open(out / "success_vs_time.csv")))
     own = own_runs(runs_root)
+    # the interpolated curve of one configuration, computed here from metrics.jsonl
+    rows = [r for r in csv.DictReader(open(out / "success_vs_time.csv")) if r["source"] == "ours"]
     label = sorted({o["label"] for o in own if o["env"] == DRAWER})[0]
     group = [o for o in own if o["env"] == DRAWER and o["label"] == label]
     curves = []
@@ -398,19 +603,70 @@ def test_figures_written_and_their_numbers(runs_root, tmp_path):
     assert np.allclose([float(r["t_s"]) for r in mine], grid)
     assert np.allclose([float(r["success_mean"]) for r in mine], ys.mean(0))
     assert np.allclose([float(r["success_std"]) for r in mine], ys.std(0, ddof=1))
+    # the paper's markers: its final success on the task at its mean run time of the configuration
+    prow = [r for r in csv.DictReader(open(out / "success_vs_time.csv")) if r["source"] == "paper"]
+    for r in prow:
+        assert float(r["success_mean"]) * 100 == pytest.approx(
+            paper_entry("success_by_task", "success_pct", task=r["task"], config=r["config"])["value"])
+        assert float(r["t_s"]) == pytest.approx(3600 * paper_entry("components", "time_h", config=r["config"])["value"])
+    assert len(prow) == len([e for e in PAPER["entries"] if e["table"] == "success_by_task" and e["task"] in TASKS])
     # success around the freeze, from metrics.jsonl and the freeze step
     frows = list(csv.DictReader(open(out / "freeze_success.csv")))
     froze = [o for o in own if o["freeze"] is not None]
     assert len(frows) == len(froze)
     for r in frows:
-        o = next(x for x in froze if x["dir"].name and x["label"] == r["config"] and str(x["seed"]) == r["seed"]
-                 and x["env"] == r["task"])
+        o = next(x for x in froze if x["label"] == r["config"] and str(x["seed"]) == r["seed"] and x["env"] == r["task"])
         m = _jsonl(o["dir"] / "metrics.jsonl")
         before = [x["success"] for x in m if not x["frozen"]]
         after = [x["success"] for x in m if x["frozen"]]
         assert int(r["freeze_step"]) == o["freeze"]
         assert float(r["before"]) == before[-1] and float(r["first_after"]) == after[0]
         assert float(r["lowest_after"]) == min(after) and float(r["final10"]) == pytest.approx(o["final"])
+    # aligned at the freeze: evaluations every 40 steps and freezes at label rounds, so every grid
+    # offset is an evaluation of each run that reaches it; the mean is over those runs
+    arows = list(csv.DictReader(open(out / "freeze_aligned.csv")))
+    for label in {o["label"] for o in froze}:
+        per_run = []
+        for o in (x for x in froze if x["label"] == label):
+            per_run.append({x["env_steps"] - o["freeze"]: x["success"] for x in _jsonl(o["dir"] / "metrics.jsonl")})
+        mine = [r for r in arows if r["config"] == label]
+        assert mine
+        for r in mine:
+            off = float(r["offset_env_steps"])
+            vals = [d[off] for d in per_run if min(d) <= off <= max(d)]
+            assert int(r["runs"]) == len(vals) and float(r["success_mean"]) == pytest.approx(statistics.mean(vals))
+    # calls per configuration: the labeller's and the VLM API calls, mean over the runs
+    crows = list(csv.DictReader(open(out / "calls_per_config.csv")))
+    for label in {o["label"] for o in own}:
+        g = [o for o in own if o["label"] == label]
+        lab = next(r for r in crows if r["config"] == label and r["metric"] == "labeller_calls")
+        vlm = next(r for r in crows if r["config"] == label and r["metric"] == "vlm_calls")
+        assert float(lab["mean"]) == pytest.approx(statistics.mean(o["calls"] for o in g))
+        assert float(vlm["mean"]) == pytest.approx(statistics.mean(o["vlm_calls"] for o in g))
+    assert {r["config"] for r in crows if r["source"] == "paper"} == set(PRESETS)
+
+
+def test_paper_numbers_hang_together():
+    """The transcribed tables agree with each other the way the paper's own numbers must: an
+    aggregate is the mean of its five task cells (3 seeds each) and its std the pooled sample std of
+    the 15 runs; the 16-px row of the feature ablation is C5; 9,920 calls = 248 label rounds x 40
+    pairs (1M steps, first round at 10K, one every 4K) and the two-stage prompt doubles them."""
+    for c in ("C1", "C2", "C3", "C4", "C5"):
+        cells = [paper_entry("success_by_task", "success_pct", task=t, config=c) for t in TASKS]
+        agg = paper_entry("success_by_task", "success_pct", task="Aggregate", config=c)
+        means = [e["value"] for e in cells]
+        m = statistics.mean(means)
+        assert agg["value"] == pytest.approx(m, abs=0.06)
+        ss = sum(2 * e["std"] ** 2 + 3 * (e["value"] - m) ** 2 for e in cells)
+        assert agg["std"] == pytest.approx(math.sqrt(ss / 14), abs=0.2), c
+        assert paper_entry("components", "success_pct", config=c)["value"] == agg["value"]
+    c5 = {m: paper_entry("components", m, config="C5")["value"] for m in ("success_pct", "time_h", "api_calls")}
+    assert {m: paper_entry("features", m, features="16 px")["value"] for m in c5} == c5
+    rounds = len(range(10_000, 1_000_000, 4_000))
+    assert rounds == 248 and paper_entry("components", "api_calls", config="C2")["value"] == rounds * 40
+    for c, per in (("C1", 2), ("C2", 1), ("C3", 1), ("C3-two", 2)):
+        assert paper_entry("components", "api_calls", config=c)["value"] == rounds * 40 * per
+    assert all(e["source"] and e["table"] for e in PAPER["entries"])
 
 
 def test_interpolation_grid_on_long_runs():
@@ -420,6 +676,17 @@ def test_interpolation_grid_on_long_runs():
     grid, step = make_figures.time_grid([a, b], 300.0)
     assert step == 300.0 and grid.tolist() == [300.0, 600.0, 900.0, 1200.0, 1500.0, 1800.0]
     assert make_figures.time_grid([a, (np.array([3000.0, 4000.0]), np.array([0.0, 1.0]))], 300.0)[0].size == 0
+
+
+def test_aligned_mean_ignores_runs_outside_their_range():
+    a = (np.array([-20.0, -10.0, 0.0, 10.0]), np.array([0.0, 0.2, 0.4, 0.6]))
+    b = (np.array([0.0, 10.0, 20.0]), np.array([1.0, 0.8, 0.6]))
+    grid = make_figures.offset_grid([a, b])
+    assert grid.tolist() == [-20.0, -10.0, 0.0, 10.0, 20.0]
+    mean, std, n = make_figures._nan_mean_std(make_figures.on_grid([a, b], grid))
+    assert n.tolist() == [1, 1, 2, 2, 1]
+    assert np.allclose(mean, [0.0, 0.2, 0.7, 0.7, 0.6])
+    assert np.isnan(std[0]) and std[2] == pytest.approx(statistics.stdev([0.4, 1.0]))
 
 
 def test_stat_sample_std():
