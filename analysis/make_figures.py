@@ -558,7 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="draw the paper's published numbers beside ours (default on)")
     p.add_argument("--paper-file", default=str(rundata.PAPER_FILE), help=argparse.SUPPRESS)
     p.add_argument("--formats", default="png,pdf", help="comma-separated image formats (default png,pdf)")
-    p.add_argument("--dpi", type=int, default=150, help="PNG resolution (default 150)")
+    p.add_argument("--dpi", type=int, default=100, help="PNG resolution (default 100: small files for a README)")
     p.add_argument("--complete-only", action="store_true", help="leave out runs that did not finish")
     return p
 

@@ -1,31 +1,39 @@
-"""Regenerate the paper's tables from the run directories on disk.
+"""Regenerate the paper's tables from the run directories on disk, the paper's numbers beside ours.
 
     python analysis/make_tables.py                                  # runs/ -> runs/analysis/
     python analysis/make_tables.py --runs runs/sweep --out paper/tables --format md,tex,csv
-    python analysis/make_tables.py --paper                          # the paper's numbers beside ours
-    python analysis/make_tables.py --readme README.md               # the README's Results section
+    python analysis/make_tables.py --runs results/study --out results/study --format md,csv \
+        --readme README.md --figures results/study/figures --note-file results/study/NOTES.md
 
-Tables (each as Markdown, LaTeX with booktabs, and CSV):
+Tables (each as Markdown, LaTeX with booktabs, and CSV). Every table has a ``source`` column: the
+rows of ours, and beside them the paper's published numbers (analysis/paper_numbers.json;
+``--no-paper`` leaves them out); a published number the paper does not give is 'n/p'.
 
   success_by_task  final success (%) per task x configuration. Per run: the mean success of its last
                    10 evaluations (metrics.jsonl); per cell: mean +- sample std over seeds; an
-                   Aggregate row over all task-seed runs of a configuration.
-  components       the component ablation: configuration, envs, prompt, stability, representative
-                   sampling, success (%), wall time (h), labeller calls; mean +- sample std over the
-                   task-seed runs.
+                   Aggregate row over all task-seed runs of a configuration. With the paper: all five
+                   tasks and all six presets (C1..C5, C3-two), whether we have runs or not.
+  components       the ablation summary: configuration, labeller, envs, prompt, stability,
+                   representative sampling, success (%), wall time (h), the labeller's own calls and
+                   the VLM API calls (made, or that a VLM would have made in the oracle's place: two
+                   per comparison under the two-stage prompt); mean +- sample std over task-seed runs.
   features         the sampling-feature ablation of representative sampling (16/32/64 px, encoder):
-                   success, time, calls.
-  stability        stability stopping: runs that froze out of runs, freeze step min / mean / max.
+                   success, time, calls, runs that froze.
+  stability        stability stopping: runs that froze out of runs, freeze step min / mean / max,
+                   runs whose success dipped right after the freeze, final success of frozen runs.
   vlm_benchmark    the offline VLM benchmark (``train/vlm_benchmark.py run --out FILE``): model x
-                   prompt format, accuracy on clear pairs, -1 share, latency, requests and cost per
-                   comparison.
+                   prompt format, accuracy on clear pairs, -1 share, latency, requests and VLM API
+                   calls and cost per comparison; an oracle-like labeller next to the paper's row of
+                   the VLM it stands for; the spread over labeller seeds from ``calibrate --out FILE``.
+  differences      (with the paper) the cells where ours and the paper's differ by more than the
+                   spread over seeds (the larger of the two sample stds).
 
 Only what the runs say is reported: a cell without runs (or whose runs lack the value) shows '-'
 with the count of runs found, a cell with fewer runs than the others says how many it has, and a
 footnote lists incomplete groups (runs without summary.json, stopped early or with a truncated
 metrics.jsonl) and groups with fewer seeds than the others. Time is the run's own wall clock
 (summary.json, else its last evaluation line); labeller calls are HTTP requests (retries included)
-or oracle calls.
+or oracle calls; runs of one configuration with different labellers are never pooled.
 """
 
 from __future__ import annotations
@@ -688,9 +696,51 @@ def table_differences(runs: list[Run], paper: dict | None) -> Table:
                  empty="none (no cell of ours differs beyond the spread)" if compared else "no runs to compare yet")
 
 
+STUDY_CONFIGS = ("C1", "C2", "C3", "C4", "C5", "C3-two", "C5 (32 px)", "C5 (64 px)", "C5 (encoder)")
+STUDY_SEEDS = (0, 1, 2)
+
+
+def _study_key(run: Run) -> str:
+    feat = run.feature
+    return run.config_name if feat in (None, rundata.DEFAULT_FEATURE) else f"{run.config_name} ({feat})"
+
+
+def table_coverage(runs: list[Run]) -> Table:
+    """Which runs of the paper's grid (5 tasks x C1..C5, C3-two and the three feature variants of
+    C5 x seeds 0-2) are here: per cell the seeds with a complete run, and those still running or
+    stopped."""
+    keys = list(STUDY_CONFIGS) + sorted({_study_key(r) for r in runs} - set(STUDY_CONFIGS))
+    tasks = rundata.task_order(set(rundata.TASKS) | {r.env for r in runs})
+    cells = group(runs, lambda r: (_study_key(r), r.env))
+    rows, records, owed = [], [], 0
+    for k in keys:
+        row = [k]
+        for t in tasks:
+            g = cells.get((k, t), [])
+            done = sorted({r.seed for r in g if r.complete}, key=str)
+            part = sorted({r.seed for r in g if not r.complete} - set(done), key=str)
+            if k in STUDY_CONFIGS and t in rundata.TASKS:
+                owed += sum(1 for sd in STUDY_SEEDS if sd not in done)
+            text = " ".join(f"s{sd}" for sd in done) or MISSING
+            if part:
+                text += " (" + " ".join(f"s{sd}" for sd in part) + " unfinished)"
+            row.append(text)
+            records.append({"config": k, "task": t, "complete_seeds": " ".join(map(str, done)),
+                            "unfinished_seeds": " ".join(map(str, part)), "runs": len(g)})
+        rows.append(row)
+    total = len(STUDY_CONFIGS) * len(rundata.TASKS) * len(STUDY_SEEDS)
+    notes = [f"Seeds with a complete run (summary.json `complete`). The paper's grid has {total} runs "
+             f"({len(STUDY_CONFIGS)} configurations x {len(rundata.TASKS)} tasks x seeds "
+             f"{STUDY_SEEDS[0]}-{STUDY_SEEDS[-1]}); {owed} of them are not here yet "
+             "(`python train/sweep.py --dry-run` lists the commands; the sweep names the feature variants "
+             "C5-px32, C5-px64 and C5-encoder)."]
+    return Table("coverage", "Runs here: seeds with a complete run, per configuration and task",
+                 ["config"] + [rundata.TASK_SHORT.get(t, t) for t in tasks], rows, records, notes)
+
+
 def make_all(runs: list[Run], bench: list[dict], paper: dict | None = None,
              calibrations: list[dict] | None = None) -> list[Table]:
-    tables = [table_success_by_task(runs, paper), table_components(runs, paper), table_features(runs, paper),
+    tables = [table_coverage(runs), table_success_by_task(runs, paper), table_components(runs, paper), table_features(runs, paper),
               table_stability(runs, paper), table_vlm_benchmark(bench, paper, calibrations)]
     if paper is not None:
         tables.append(table_differences(runs, paper))
@@ -801,8 +851,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write the README's Results section to FILE; a file that holds the markers "
                         f"{RESULTS_START} ... {RESULTS_END} (README.md) gets the section replaced between them")
     p.add_argument("--figures", default=None, metavar="DIR",
-                   help="with --readme: show the PNGs of make_figures.py found in DIR in the Results section")
-    p.add_argument("--figures-command", default=None, help=argparse.SUPPRESS)
+                   help="with --readme: show the PNGs of make_figures.py found in DIR in the Results section "
+                        "(default: <first --runs directory>/figures when it exists)")
     p.add_argument("--note", default=None, help="a paragraph for --readme (e.g. the commands that made the runs)")
     p.add_argument("--note-file", default=None, metavar="FILE",
                    help="a Markdown file whose text goes into the Results section (after --note)")
@@ -851,8 +901,13 @@ def main(argv=None) -> list[Table]:
         note = "\n\n".join(x for x in (args.note, pathlib.Path(args.note_file).read_text().strip()
                                          if args.note_file else None) if x)
         readme = pathlib.Path(args.readme)
-        write_results(readme, results_section(tables, runs, cmd.strip(), args.runs, note or None, args.figures,
-                                              readme, args.figures_command))
+        figures = args.figures
+        if figures is None and (pathlib.Path(args.runs[0]) / "figures").is_dir():
+            figures = str(pathlib.Path(args.runs[0]) / "figures")
+        fig_cmd = ("python analysis/make_figures.py --runs " + " ".join(map(str, args.runs))
+                   + (f" --out {figures} --formats png" if figures else ""))
+        write_results(readme, results_section(tables, runs, cmd.strip(), args.runs, note or None, figures,
+                                              readme, fig_cmd))
         written.append(readme)
     if not args.quiet:
         print("\n".join(t.markdown() for t in tables))

@@ -448,6 +448,19 @@ def test_vlm_benchmark_cells(runs_root, tables_out):
     assert any("Over 3 labeller seeds" in n and f"{100 * cal['one']['accuracy_mean']:.1f} ± " in n for n in notes)
 
 
+def test_coverage_of_the_study_grid(runs_root, tables_out):
+    out, tables = tables_out
+    own = own_runs(runs_root)
+    header, rows, notes = md_table((out / "tables.md").read_text(), "Runs here")
+    assert header == ["config"] + [rundata.TASK_SHORT[t] for t in TASKS]
+    assert [r[0] for r in rows] == PRESETS + ["C5 (32 px)", "C5 (64 px)", "C5 (encoder)"]
+    for row in rows:
+        for task, cell in zip(TASKS, row[1:]):
+            seeds = sorted(o["seed"] for o in own if o["label"] == row[0] and o["env"] == task)
+            assert cell == (" ".join(f"s{x}" for x in seeds) or "-"), (row[0], task)
+    assert f"{135 - len(own)} of them are not here yet" in notes[0]
+
+
 def test_differences_beyond_spread(runs_root, tables_out):
     out, tables = tables_out
     own = own_runs(runs_root)
@@ -469,7 +482,7 @@ def test_differences_beyond_spread(runs_root, tables_out):
 def test_formats_written(tables_out):
     out, tables = tables_out
     tex = (out / "tables.tex").read_text()
-    assert tex.count("\\toprule") == 6 and tex.count("\\bottomrule") == 6 and "$\\pm$" in tex
+    assert tex.count("\\toprule") == 7 and tex.count("\\bottomrule") == 7 and "$\\pm$" in tex
     assert "±" not in tex and "success (\\%)" in tex and "paper\\_numbers.json" in tex
     for name in tables:
         csv_text = (out / f"{name}.csv").read_text()
@@ -575,6 +588,8 @@ def test_empty_results_directory_shows_the_paper(tmp_path):
     for stem, _ in make_tables.FIGURES:
         assert f"![{stem}](study/figures/{stem}.png)" in text
     assert (study / "tables.md").exists() and (study / "success_by_task.csv").exists()
+    assert all(set(r[1:]) == {"-"} for r in tables["coverage"].rows) and "135 of them are not here yet" in \
+        tables["coverage"].notes[0]
 
 
 def test_figures_written_and_their_numbers(runs_root, tmp_path):
@@ -707,3 +722,31 @@ def test_readme_section_replaced_between_markers(tmp_path):
     plain = tmp_path / "RESULTS.md"
     mt.write_results(plain, "## Results\n")
     assert plain.read_text() == "## Results\n"
+
+
+def test_collect_runs_copies_the_small_files_only(runs_root, tmp_path):
+    import collect_runs
+    src = tmp_path / "sweep"
+    shutil.copytree(runs_root, src, ignore=shutil.ignore_patterns("bench"))
+    shutil.copytree(src / "a-s0", src / "unfinished")
+    (src / "unfinished" / "summary.json").unlink()
+    to = tmp_path / "study"
+    done = collect_runs.main([str(src), "--to", str(to)])
+    assert len(done["copied"]) == 6 and done["skipped_incomplete"] == [str((src / "unfinished").resolve())]
+    for d in to.iterdir():
+        assert sorted(p.name for p in d.iterdir()) == sorted(collect_runs.SMALL_FILES)
+        for f in collect_runs.SMALL_FILES:
+            assert (d / f).read_bytes() == (src / d.name / f).read_bytes()
+    assert any((src / "a-s0").glob("checkpoint.pt"))                  # what stays behind
+    assert collect_runs.main([str(src), "--to", str(to)])["unchanged"] and not collect_runs.main(
+        [str(src), "--to", str(to)])["copied"]
+    # the copies are what analysis reads: the same tables as from the originals
+    t1 = {t.name: t.rows for t in make_tables.main(["--runs", str(to), "--out", str(tmp_path / "o1"), "--quiet"])}
+    t2 = {t.name: t.rows for t in make_tables.main(["--runs", str(runs_root), "--bench", str(to), "--out",
+                                                    str(tmp_path / "o2"), "--quiet"])}
+    assert t1["success_by_task"] == t2["success_by_task"] and t1["stability"] == t2["stability"]
+    # another run under a name already taken is refused
+    cfg = json.loads((to / "a-s1" / "config.json").read_text())
+    (to / "a-s1" / "config.json").write_text(json.dumps(dict(cfg, seed=99)))
+    with pytest.raises(SystemExit, match="another run"):
+        collect_runs.main([str(src), "--to", str(to)])

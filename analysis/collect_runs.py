@@ -1,0 +1,84 @@
+"""Copy the small files of finished runs into a results directory that is committed (results/study/).
+
+    python analysis/collect_runs.py runs/sweep --to results/study             # finished runs only
+    python analysis/collect_runs.py runs/sweep --to results/study --dry-run   # what it would copy
+    python analysis/collect_runs.py runs/sweep --to results/study --include-incomplete
+
+Per run directory (found as make_tables.py finds them: a config.json beside metrics.jsonl or
+summary.json) it copies ``config.json``, ``metrics.jsonl``, ``events.jsonl`` and ``summary.json``
+to ``<to>/<run directory name>/``: what analysis/ reads, a few hundred KB at most. Checkpoints,
+replay buffers, label images, the label cache and TensorBoard files stay where they are.
+
+A run without ``summary.json`` ``complete: true`` is left out unless ``--include-incomplete`` (it
+would be copied again, whole, once it has finished). A destination that already holds a
+different run (another env, config or seed under the same name) is an error; one that holds the
+same run is brought up to date.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import shutil
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import rundata  # noqa: E402
+
+SMALL_FILES = ("config.json", "metrics.jsonl", "events.jsonl", "summary.json")
+
+
+def _identity(config: dict | None) -> tuple:
+    config = config or {}
+    return (config.get("env"), config.get("config"), config.get("seed"), config.get("oracle_like"), config.get("prompt"))
+
+
+def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: bool = False) -> dict:
+    """Copy the small files of the runs under ``roots`` to ``to``; returns what was done."""
+    to = pathlib.Path(to)
+    done = {"copied": [], "skipped_incomplete": [], "unchanged": []}
+    to_resolved = to.resolve()
+    for src in rundata.find_run_dirs(roots):
+        if to_resolved == src or to_resolved in src.parents:
+            continue     # already inside the results directory
+        run = rundata.load_run(src)
+        if not run.complete and not include_incomplete:
+            done["skipped_incomplete"].append(str(src))
+            continue
+        dst = to / src.name
+        if (dst / "config.json").exists():
+            theirs = rundata.read_json(dst / "config.json")
+            if _identity(theirs) != _identity(run.config):
+                raise SystemExit(f"{dst} already holds another run ({_identity(theirs)}) than {src} "
+                                 f"({_identity(run.config)}); rename one of them")
+        files = [f for f in SMALL_FILES if (src / f).exists()]
+        same = all((dst / f).exists() and (dst / f).read_bytes() == (src / f).read_bytes() for f in files)
+        if same:
+            done["unchanged"].append(str(dst))
+            continue
+        if not dry_run:
+            dst.mkdir(parents=True, exist_ok=True)
+            for f in files:
+                shutil.copy2(src / f, dst / f)
+        done["copied"].append(f"{src} -> {dst} ({', '.join(files)})")
+    return done
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("roots", nargs="+", help="directories searched for run directories")
+    p.add_argument("--to", required=True, help="the results directory (e.g. results/study)")
+    p.add_argument("--include-incomplete", action="store_true", help="also copy runs that have not finished")
+    p.add_argument("--dry-run", action="store_true", help="only say what would be copied")
+    args = p.parse_args(argv)
+    done = collect(args.roots, pathlib.Path(args.to), args.include_incomplete, args.dry_run)
+    verb = "would copy" if args.dry_run else "copied"
+    for line in done["copied"]:
+        print(f"{verb} {line}")
+    print(f"{len(done['copied'])} run(s) {verb}, {len(done['unchanged'])} already up to date, "
+          f"{len(done['skipped_incomplete'])} not finished (left out)", file=sys.stderr)
+    return done
+
+
+if __name__ == "__main__":
+    main()
