@@ -74,6 +74,7 @@ def bench_sac(args, device) -> list[dict]:
     modes = [("eager", False, False)]
     if device.type == "cuda":
         modes += [("cuda_graphs", True, False), ("compile+cuda_graphs", True, True)]
+    modes = [m for m in modes if m[0] in args.sac_modes.split(",")]
     for name, graphs, compiled in modes:
         agent = SAC(OBS_DIM, ACT_DIM, cfg, device, cuda_graphs=graphs, compile=compiled)
         t = time.perf_counter()
@@ -177,6 +178,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--device", default="auto")
     p.add_argument("--parts", default="sac,reward,pool,loop")
     p.add_argument("--batch-size", type=int, default=512)
+    p.add_argument("--sac-modes", default="eager,cuda_graphs,compile+cuda_graphs",
+                   help="sac part: which update paths to time (the CUDA ones only on CUDA)")
     p.add_argument("--updates", type=int, default=250, help="SAC updates per timed block")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--num-envs", type=int, default=50)
