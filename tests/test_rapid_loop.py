@@ -161,3 +161,41 @@ def test_labeler_stop_then_resume(tmp_path, monkeypatch):
     assert [(e["complete"], e["new_calls"], e["answered"]) for e in resumed] == [(False, 8, 4), (True, 4, 8)]
     assert resumed[-1]["source"] == "mixed"
     assert s2["labeler_calls"] == 8 + 8 + 8 + 4 + 8
+
+
+def test_async_labels_same_rounds_less_waiting(tmp_path):
+    """--async-labels: the same rounds, pairs and labels as the synchronous loop, the labeller's
+    (simulated) latency overlapped with rollout and SAC instead of stalling them."""
+    common = TINY + ["--total-steps", "600", "--max-feedback", "36", "--oracle-latency", "0.4"]
+    sync = rapid.main(common + ["--run-dir", str(tmp_path / "sync")])
+    asyn = rapid.main(common + ["--run-dir", str(tmp_path / "async"), "--async-labels"])
+    assert sync["complete"] and asyn["complete"]
+    assert asyn["labels"] == sync["labels"] == 36 and asyn["label_rounds"] == sync["label_rounds"] == 5
+    rounds = [e for e in _jsonl(tmp_path / "async" / "events.jsonl") if e["event"] == "label_round"]
+    assert [e["async"] for e in rounds] == [False, True, True, True, True]   # the first labelling waits
+    assert [e["asked_at_steps"] for e in rounds] == [200, 300, 400, 500, 600]
+    assert all(e["env_steps"] >= e["asked_at_steps"] for e in rounds)
+    assert any(e["env_steps"] > e["asked_at_steps"] for e in rounds[1:])   # the loop went on meanwhile
+    assert all(e["label_s"] >= 0.4 for e in rounds)
+    # the synchronous loop waits out every round; the asynchronous one at most the last
+    assert sync["timers_s"]["label"] >= 5 * 0.4
+    assert asyn["timers_s"]["label_wait"] < 4 * 0.4
+    labels = _jsonl(tmp_path / "async" / "labels.jsonl")
+    assert len({(r["round"], r["pair"]) for r in labels}) == len(labels) == 36
+
+
+def test_kill_and_resume_with_async_labels(tmp_path):
+    """kill -9 while rounds are labelled in the background: resume reuses every stored answer."""
+    run = tmp_path / "run"
+    args = TINY + ["--total-steps", "900", "--run-dir", str(run), "--async-labels"]
+    first = _run(args + ["--debug-kill-after-round", "3"])
+    assert first.returncode == -9, first.stderr[-2000:]
+    before = _jsonl(run / "labels.jsonl")
+    assert sorted({r["round"] for r in before}) == [0, 1, 2, 3] and len(before) == 32
+    second = _run(["--resume", str(run)])
+    assert second.returncode == 0, second.stderr[-3000:]
+    labels = _jsonl(run / "labels.jsonl")
+    keys = [(r["round"], r["pair"]) for r in labels]
+    assert len(keys) == len(set(keys)) and labels[:32] == before
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["complete"] and summary["labeler_calls"] == len(labels) == summary["labels"]

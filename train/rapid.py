@@ -149,6 +149,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--query-every", type=int, default=4000, help="env steps between label rounds (paper 4000)")
     g.add_argument("--pairs-per-round", type=int, default=40, help="pairs labelled per round (paper 40)")
     g.add_argument("--max-feedback", type=int, default=20_000, help="stop querying after this many pairs")
+    g.add_argument("--async-labels", action=argparse.BooleanOptionalAction, default=False,
+                   help="beyond the paper: a round's pairs go to the labeller in a background thread while rollout and "
+                        "SAC go on with the current reward; the reward trains and relabels when the answers are in "
+                        "(the first labelling stays synchronous; at most one round in flight)")
     g.add_argument("--query-pool", type=int, default=4000,
                    help="FIFO pool: the most recent stored images that query pairs are drawn from")
     g.add_argument("--reward-epochs", type=int, default=5, help="max passes over all labels per round")
@@ -674,12 +678,14 @@ class Trainer:
         self.wall_before = 0.0        # wall seconds of earlier processes of this run
         self.calls_before = 0         # labeller calls of earlier processes of this run
         self.timers = common.Timers(("env", "render", "reward_infer", "store", "update", "label",
-                                     "reward_train", "relabel", "eval", "checkpoint"), self.device, args.sync_timers)
+                                     "label_wait", "reward_train", "relabel", "eval", "checkpoint"), self.device, args.sync_timers)
         self.clock = EpisodeClock(args.num_envs, self.env.unwrapped.max_episode_steps)
         self.last_done = None         # (terminated, truncated) of the latest step, for clock.check
         self.labelled_at = None       # (env_steps, wall_s) when the first labelling finished
         self.stopped_reason = None
         self.train_info: dict = {}
+        self.in_flight = None         # --async-labels: (job, future) of the round being labelled
+        self._label_thread = None
 
     # -- accounting helpers
     def wall_s(self) -> float:
@@ -749,8 +755,15 @@ class Trainer:
 
     # -- labelling
     def label_round(self) -> None:
-        """One round: pairs from the pool (or from disk), answers from disk or the labeller,
-        reward training on every label so far, relabelling of the buffer."""
+        """One round, synchronously: pairs from the pool (or from disk), answers from disk or the
+        labeller, then reward training on every label so far and relabelling of the buffer."""
+        job = self.ask_round()
+        self.finish_round(job, self.run_labeler(job))
+
+    def ask_round(self) -> dict:
+        """The first half of a round: its pairs, from disk (a round from before a crash or
+        resume: reused) or drawn from the pool and written to disk *before* anyone is asked;
+        which of them still need an answer."""
         a = self.args
         r = self.rounds_done
         t = time.time()
@@ -770,39 +783,79 @@ class Trainer:
                      "slots": ia.astype(np.int64), "slots_b": ib.astype(np.int64), "env_steps": np.array(self.env_steps)}
             self.labels.save_round(r, pairs)
             source = "labeler"
-        n = len(pairs["images_a"])
         known = self.labels.answers.get(r, {})
-        missing = np.array([i for i in range(n) if i not in known], dtype=np.int64)
-        calls_before = self.labeler.calls
+        missing = np.array([i for i in range(len(pairs["images_a"])) if i not in known], dtype=np.int64)
+        if len(missing) and source == "stored":
+            source = "mixed" if len(known) else "labeler"   # images stored, (partly) never answered
+        self.timers.totals["label"] += time.time() - t
+        return {"round": r, "pairs": pairs, "missing": missing, "source": source, "asked_at": self.env_steps}
+
+    def run_labeler(self, job: dict) -> dict:
+        """The labeller's half: answers for the job's missing pairs. Touches nothing of the
+        trainer, so it may run in a background thread (``--async-labels``)."""
+        pairs, missing = job["pairs"], job["missing"]
+        t, calls_before = time.time(), self.labeler.calls
+        got, done, reason = np.zeros(0, np.int64), np.zeros(0, bool), None
         if len(missing):
-            if source == "stored" and len(known):
-                source = "mixed"
-            elif source == "stored":
-                source = "labeler"  # images stored, never answered
             try:
                 got = self.labeler.label(pairs["images_a"][missing], pairs["images_b"][missing],
                                          pairs["progress_a"][missing], pairs["progress_b"][missing],
                                          pairs["success_a"][missing], pairs["success_b"][missing])
                 done = np.ones(len(missing), bool)
             except labelers.LabelingStopped as stop:
-                got, done = stop.labels, stop.done
+                got, done, reason = stop.labels, stop.done, stop.reason
                 if len(got) != len(missing) or len(done) != len(missing):   # nothing usable came back
                     got, done = np.full(len(missing), -1), np.zeros(len(missing), bool)
-                self.stopped_reason = stop.reason
+        return {"got": got, "done": done, "stopped": reason, "label_s": time.time() - t,
+                "new_calls": self.labeler.calls - calls_before}
+
+    def start_round(self) -> None:
+        """``--async-labels``: ask for a round in the background (its pairs are on disk first)."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        if self._label_thread is None:
+            self._label_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="labeler")
+        job = dict(self.ask_round(), **{"async": True})
+        self.in_flight = (job, self._label_thread.submit(self.run_labeler, job))
+
+    def collect_round(self, wait: bool) -> None:
+        """``--async-labels``: finish the round in flight once its answers are in (``wait``:
+        block until they are; the time spent blocked is the ``label_wait`` timer)."""
+        if self.in_flight is None:
+            return
+        job, future = self.in_flight
+        if not wait and not future.done():
+            return
+        with self.timers("label_wait"):
+            answer = future.result()
+        self.in_flight = None
+        self.finish_round(job, answer)
+
+    def finish_round(self, job: dict, answer: dict) -> None:
+        """The second half of a round: the answers go to disk; once the round is complete, the
+        reward model trains on every label so far, the buffer is relabelled and the stability
+        check runs (round boundaries are where a freeze can happen)."""
+        a = self.args
+        r, pairs, missing = job["round"], job["pairs"], job["missing"]
+        n = len(pairs["images_a"])
+        if answer["stopped"] is not None:
+            self.stopped_reason = answer["stopped"]
+        if len(missing):
             full = np.full(n, -1, np.int64)
-            full[missing] = got
-            self.labels.append_answers(r, pairs, full, missing[done], self.env_steps)
-        new_calls = self.labeler.calls - calls_before
-        label_s = time.time() - t
-        self.timers.totals["label"] += label_s
+            full[missing] = answer["got"]
+            self.labels.append_answers(r, pairs, full, missing[answer["done"]], self.env_steps)
+        if job.get("async") is None:
+            self.timers.totals["label"] += answer["label_s"]
         answers = self.labels.answers.get(r, {})
         round_labels = np.array([answers[i] for i in sorted(answers)])
         complete = len(answers) == n
         self.run.append_jsonl("events.jsonl", {
-            "event": "label_round", "round": r, "env_steps": self.env_steps, "pairs": n,
-            "answered": len(answers), "source": source, "new_calls": new_calls, "complete": complete,
+            "event": "label_round", "round": r, "env_steps": self.env_steps, "asked_at_steps": job["asked_at"],
+            "async": bool(job.get("async")), "pairs": n,
+            "answered": len(answers), "source": job["source"], "new_calls": answer["new_calls"], "complete": complete,
             "labels": {str(v): int(np.sum(round_labels == v)) for v in (0, 1, -1)},
-            "label_s": round(label_s, 3), "wall_s": round(self.wall_s(), 2), "sac_updates": self.agent.num_updates})
+            "label_s": round(answer["label_s"], 3), "wall_s": round(self.wall_s(), 2),
+            "sac_updates": self.agent.num_updates})
         if not complete:   # the labeller stopped the run: resume asks for the rest of this round
             return
         if a.debug_kill_after_round is not None and r >= a.debug_kill_after_round:
@@ -902,15 +955,23 @@ class Trainer:
                 if self.env_steps >= self.next_query and len(self.buffer) >= 2:
                     if not self.labeled_once:
                         self.first_labelling()
+                    elif a.async_labels:
+                        self.collect_round(wait=True)          # at most one round in flight
+                        if not self.frozen and self.pairs_asked < a.max_feedback and self.stopped_reason is None:
+                            self.start_round()
                     elif not self.frozen and self.pairs_asked < a.max_feedback:
                         self.label_round()
                     self.next_query = self.env_steps + a.query_every
                     if self.stopped_reason is not None:
                         break
+                self.collect_round(wait=False)                 # answers in? train and relabel now
+                if self.stopped_reason is not None:
+                    break
                 if self.env_steps >= self.next_eval:
                     self.next_eval += a.eval_every
                     rec = self.evaluate()
                     bar.set_postfix(success=f"{rec['success']:.2f}", labels=rec["labels"], refresh=False)
+            self.collect_round(wait=True)      # a round still in flight: its answers are paid for, keep them
             if self.stopped_reason is not None:
                 self.save_checkpoint()         # resume continues from here
                 self.run.append_jsonl("events.jsonl", {"event": "stopped", "reason": self.stopped_reason,
@@ -918,6 +979,8 @@ class Trainer:
             elif self.last_eval_step != self.env_steps:
                 self.evaluate()                # final evaluation
         finally:
+            if self._label_thread is not None:
+                self._label_thread.shutdown(wait=True)
             bar.close()
             self.logger.close()
         summary = self.summary()
