@@ -87,6 +87,8 @@ def test_tiny_run_writes_every_file(tmp_path, monkeypatch):
     for key in ("final_success", "wall_s", "labeler_calls", "labels", "freeze_step", "complete", "timers_s"):
         assert key in s
     assert s["complete"] and s["freeze_step"] is None and s["labels"] == 36 and s["labeler_calls"] == 36
+    per = 2 if config["prompt"] == "two" else 1      # a VLM would have made 2 requests per two-stage comparison
+    assert s["vlm_calls"] == 36 * per and metrics[-1]["vlm_calls"] == 36 * per
     assert s["final_success"] == pytest.approx(np.mean([m["success"] for m in metrics]))
 
 

@@ -677,6 +677,7 @@ class Trainer:
         self.last_eval_step = None
         self.wall_before = 0.0        # wall seconds of earlier processes of this run
         self.calls_before = 0         # labeller calls of earlier processes of this run
+        self.vlm_calls_before = 0     # ... and the VLM API calls they made (or an oracle stands in for)
         self.timers = common.Timers(("env", "render", "reward_infer", "store", "update", "label",
                                      "label_wait", "reward_train", "relabel", "eval", "checkpoint"), self.device, args.sync_timers)
         self.clock = EpisodeClock(args.num_envs, self.env.unwrapped.max_episode_steps)
@@ -693,6 +694,11 @@ class Trainer:
 
     def labeler_calls(self) -> int:
         return self.calls_before + int(self.labeler.calls)
+
+    def vlm_calls(self) -> int:
+        """API calls a VLM made, or would have made for an oracle standing in for one (two per
+        comparison under the two-stage prompt): the number to compare with the paper's."""
+        return self.vlm_calls_before + int(self.labeler.vlm_calls)
 
     # -- checkpoints
     def save_checkpoint(self) -> None:
@@ -745,7 +751,9 @@ class Trainer:
         # labeller calls: everything earlier processes asked for, including rounds after the
         # checkpoint (their events are on disk even though the checkpoint predates them)
         events = self.run.read_jsonl("events.jsonl")
-        self.calls_before = sum(int(e.get("new_calls", 0)) for e in events if e.get("event") == "label_round")
+        rounds = [e for e in events if e.get("event") == "label_round"]
+        self.calls_before = sum(int(e.get("new_calls", 0)) for e in rounds)
+        self.vlm_calls_before = sum(int(e.get("new_vlm_calls", e.get("new_calls", 0))) for e in rounds)
         # drop evaluations after the checkpoint: they are measured again
         metrics = [m for m in self.run.read_jsonl("metrics.jsonl") if m["env_steps"] <= self.env_steps]
         self.run.rewrite_jsonl("metrics.jsonl", metrics)
@@ -794,7 +802,7 @@ class Trainer:
         """The labeller's half: answers for the job's missing pairs. Touches nothing of the
         trainer, so it may run in a background thread (``--async-labels``)."""
         pairs, missing = job["pairs"], job["missing"]
-        t, calls_before = time.time(), self.labeler.calls
+        t, calls_before, vlm_before = time.time(), self.labeler.calls, self.labeler.vlm_calls
         got, done, reason = np.zeros(0, np.int64), np.zeros(0, bool), None
         if len(missing):
             try:
@@ -807,7 +815,7 @@ class Trainer:
                 if len(got) != len(missing) or len(done) != len(missing):   # nothing usable came back
                     got, done = np.full(len(missing), -1), np.zeros(len(missing), bool)
         return {"got": got, "done": done, "stopped": reason, "label_s": time.time() - t,
-                "new_calls": self.labeler.calls - calls_before}
+                "new_calls": self.labeler.calls - calls_before, "new_vlm_calls": self.labeler.vlm_calls - vlm_before}
 
     def start_round(self) -> None:
         """``--async-labels``: ask for a round in the background (its pairs are on disk first)."""
@@ -852,7 +860,8 @@ class Trainer:
         self.run.append_jsonl("events.jsonl", {
             "event": "label_round", "round": r, "env_steps": self.env_steps, "asked_at_steps": job["asked_at"],
             "async": bool(job.get("async")), "pairs": n,
-            "answered": len(answers), "source": job["source"], "new_calls": answer["new_calls"], "complete": complete,
+            "answered": len(answers), "source": job["source"], "new_calls": answer["new_calls"],
+            "new_vlm_calls": answer["new_vlm_calls"], "complete": complete,
             "labels": {str(v): int(np.sum(round_labels == v)) for v in (0, 1, -1)},
             "label_s": round(answer["label_s"], 3), "wall_s": round(self.wall_s(), 2),
             "sac_updates": self.agent.num_updates})
@@ -893,6 +902,7 @@ class Trainer:
         freed = drop_replay_images(self.buffer) if self.args.drop_images_after_freeze else 0
         self.run.append_jsonl("events.jsonl", {"event": "freeze", "env_steps": self.env_steps,
                                                "labels": self.pairs_asked, "labeler_calls": self.labeler_calls(),
+                                               "vlm_calls": self.vlm_calls(),
                                                "image_bytes_freed": freed, "wall_s": round(self.wall_s(), 2)})
 
     def first_labelling(self) -> None:
@@ -922,7 +932,8 @@ class Trainer:
         self.last_eval_step = self.env_steps
         pairs_total, valid_total = self.labels.count(range(self.rounds_done))
         rec = {"env_steps": self.env_steps, "wall_s": round(self.wall_s(), 2), **ev,
-               "labeler_calls": self.labeler_calls(), "labels": pairs_total, "labels_valid": valid_total,
+               "labeler_calls": self.labeler_calls(), "vlm_calls": self.vlm_calls(),
+               "labels": pairs_total, "labels_valid": valid_total,
                "label_rounds": self.rounds_done, "frozen": self.frozen, "sac_updates": self.agent.num_updates,
                **sac_info}
         self.run.append_jsonl("metrics.jsonl", rec)
@@ -1052,7 +1063,8 @@ class Trainer:
             "env_steps": self.env_steps, "wall_s": round(self.wall_s(), 2),
             "final_success": float(np.mean(last)) if last else None,
             "best_success": max((m["success"] for m in metrics), default=None),
-            "labeler_calls": self.labeler_calls(), "labels": pairs_total, "labels_valid": valid_total,
+            "labeler_calls": self.labeler_calls(), "vlm_calls": self.vlm_calls(),
+            "labels": pairs_total, "labels_valid": valid_total,
             "label_rounds": self.rounds_done, "freeze_step": self.freeze_step,
             "sac_updates": self.agent.num_updates, "evaluations": len(metrics),
             "timers_s": self.timers.rounded(),
@@ -1067,7 +1079,7 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     trainer = Trainer(args)
     summary = trainer.train()
-    print(json.dumps({k: summary[k] for k in ("env_steps", "wall_s", "final_success", "labeler_calls",
+    print(json.dumps({k: summary[k] for k in ("env_steps", "wall_s", "final_success", "labeler_calls", "vlm_calls",
                                               "labels", "complete", "stopped_reason")}))
     return summary
 
