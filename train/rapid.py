@@ -621,6 +621,7 @@ class Trainer:
     def __init__(self, args: argparse.Namespace):
         self.args = args
         self.device = common.resolve_device(args.device)
+        self.backend = common.resolve_backend(args.backend, self.device)
         common.set_threads(args.threads)
         self.rng = common.seed_everything(args.seed)
         self.resuming = args.resume is not None
@@ -630,14 +631,13 @@ class Trainer:
         if not self.resuming:
             if (self.run / "checkpoint.pt").exists() or (self.run / "labels.jsonl").exists():
                 raise SystemExit(f"{self.run.path} already holds a run: use --resume {self.run.path}")
-            config = dict(vars(args), device_resolved=str(self.device), backend_resolved=common.resolve_backend(
-                              args.backend, self.device), script="train/rapid.py",
+            config = dict(vars(args), device_resolved=str(self.device), backend_resolved=self.backend,
+                          script="train/rapid.py",
                           pool=args.sampling, **common.code_version())
             key = os.environ.get(getattr(args, "api_key_env", "") or "", "")
             self.run.write_json("config.json", common.strip_secrets(config, (key,)))
 
         # envs: training envs render the next-state images; eval envs need no camera
-        self.backend = common.resolve_backend(args.backend, self.device)
         if args.relabel_batch is None:
             args.relabel_batch = 4096 if self.device.type == "cuda" else 256
         self.env = make_vec_env(args.env, args.num_envs, render=True, image_size=IMAGE_SIZE,
@@ -852,7 +852,7 @@ class Trainer:
             full = np.full(n, -1, np.int64)
             full[missing] = answer["got"]
             self.labels.append_answers(r, pairs, full, missing[answer["done"]], self.env_steps)
-        if job.get("async") is None:
+        if not job.get("async"):
             self.timers.totals["label"] += answer["label_s"]
         answers = self.labels.answers.get(r, {})
         round_labels = np.array([answers[i] for i in sorted(answers)])
