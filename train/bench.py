@@ -9,7 +9,8 @@ Parts (``--parts``, comma separated):
           replay buffer on the device): the eager update vs the CUDA-graph path that the loops
           use (``SAC.update_from``). Median over ``--repeats`` timed blocks of ``--updates``.
   reward  the reward ensemble: scoring one step's frames (``--num-envs`` images), relabelling
-          ``--relabel-images`` stored images (images/s), float32 and bfloat16 autocast.
+          ``--relabel-images`` stored images (images/s), float32 and bfloat16 autocast; one
+          training epoch over ``--train-pairs`` pairs (what each label round repeats up to 5 times).
   pool    building RAPID's representative query pool (farthest-point sampling over
           ``--candidates`` images; pixel and encoder features).
   loop    the whole loop: ``train/rapid.py --config C5`` with the oracle for ``--loop-steps`` env
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pathlib
 import statistics
 import sys
@@ -96,7 +98,7 @@ def bench_reward(args, device) -> list[dict]:
     frames = torch.randint(0, 256, (args.num_envs, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
     stored = torch.randint(0, 256, (args.relabel_images, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
     batch = 4096 if device.type == "cuda" else 256
-    for bf16 in (False, True):
+    for bf16 in (False, True) if device.type == "cuda" else (False,):   # bf16 convolutions are slow on CPUs
         ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, bf16_inference=bf16)
         ens.reward(frames)
         step = timed(lambda: ens.reward(frames), device, max(args.repeats, 20))
@@ -106,6 +108,19 @@ def bench_reward(args, device) -> list[dict]:
                      "score_step_ms": round(1000 * statistics.median(step), 3), "step_images": args.num_envs,
                      "relabel_images_per_s": round(args.relabel_images / statistics.median(rel)),
                      "relabel_images": args.relabel_images, "relabel_batch": batch})
+    # one reward-training epoch over --train-pairs labelled pairs (minibatches of 64, 3 members):
+    # what a label round costs per epoch once that many labels exist
+    ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0)
+    n = args.train_pairs
+    a = torch.randint(0, 256, (n, *IMAGE), dtype=torch.uint8, generator=gen).numpy()
+    b = torch.randint(0, 256, (n, *IMAGE), dtype=torch.uint8, generator=gen).numpy()
+    y = (torch.rand(n, generator=gen) > 0.5).long().numpy()
+    rng = np.random.default_rng(0)
+    fit = lambda: ens.train_round(a, b, y, epochs=1, batch_size=64, early_stop_acc=2.0, rng=rng)  # noqa: E731
+    fit()
+    secs = timed(fit, device, max(2, args.repeats // 2))
+    rows.append({"part": "reward_train", "pairs": n, "epoch_s": round(statistics.median(secs), 3),
+                 "ms_per_minibatch": round(1000 * statistics.median(secs) / math.ceil(n / 64), 3)})
     return rows
 
 
@@ -163,6 +178,9 @@ def table(rows: list[dict]) -> str:
         elif p == "reward":
             lines.append(f"reward model ({r['dtype']}): scoring {r['step_images']} frames {r['score_step_ms']:.2f} ms; "
                          f"relabel {r['relabel_images_per_s']:,} images/s")
+        elif p == "reward_train":
+            lines.append(f"reward training: one epoch over {r['pairs']:,} pairs {r['epoch_s']:.3f} s "
+                         f"({r['ms_per_minibatch']:.2f} ms per minibatch of 64 pairs, 3 members)")
         elif p == "pool":
             lines.append(f"representative pool ({r['features']}, {r['candidates']} candidates): {r['build_s']:.3f} s")
         elif p == "loop":
@@ -185,6 +203,7 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--num-envs", type=int, default=50)
     p.add_argument("--relabel-images", type=int, default=20_000)
     p.add_argument("--candidates", type=int, default=5000)
+    p.add_argument("--train-pairs", type=int, default=2000, help="reward part: labelled pairs of the timed training epoch")
     p.add_argument("--env", default="FrankaPushButton-v0")
     p.add_argument("--backend", default="auto")
     p.add_argument("--loop-steps", type=int, default=20_000, help="env steps of each loop run (seed phase included)")
