@@ -11,6 +11,8 @@ Parts (``--parts``, comma separated):
   reward  the reward ensemble: scoring one step's frames (``--num-envs`` images), relabelling
           ``--relabel-images`` stored images (images/s), float32 and bfloat16 autocast; one
           training epoch over ``--train-pairs`` pairs (what each label round repeats up to 5 times).
+  reward_step  candidates for a faster reward-training step side by side (pairs in one batch,
+          channels-last, bfloat16 autocast; ``--cudnn-benchmark``): what to adopt next.
   pool    building RAPID's representative query pool (farthest-point sampling over
           ``--candidates`` images; pixel and encoder features).
   loop    the whole loop: ``train/rapid.py --config C5`` with the oracle for ``--loop-steps`` env
@@ -39,7 +41,7 @@ import torch
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common  # noqa: E402
 from replay import ReplayBuffer  # noqa: E402
-from reward_model import RewardEnsemble  # noqa: E402
+from reward_model import RewardEnsemble, bradley_terry_loss, to_input  # noqa: E402
 from sac import SAC, SACConfig  # noqa: E402
 
 OBS_DIM, ACT_DIM, IMAGE = 33, 8, (128, 128, 3)
@@ -75,9 +77,11 @@ def bench_sac(args, device) -> list[dict]:
     rows = []
     modes = [("eager", False, False)]
     if device.type == "cuda":
-        modes += [("cuda_graphs", True, False), ("compile+cuda_graphs", True, True)]
+        modes += [("cuda_graphs", True, False), ("compile+cuda_graphs", True, True),
+                  ("compile+cuda_graphs+tf32", True, True)]
     modes = [m for m in modes if m[0] in args.sac_modes.split(",")]
     for name, graphs, compiled in modes:
+        torch.backends.cuda.matmul.allow_tf32 = name.endswith("tf32")   # TF32 tensor-core matmuls
         agent = SAC(OBS_DIM, ACT_DIM, cfg, device, cuda_graphs=graphs, compile=compiled)
         t = time.perf_counter()
         agent.update_from(buf, 10)          # warm-up (and, with graphs, the captures)
@@ -86,6 +90,7 @@ def bench_sac(args, device) -> list[dict]:
         k = args.updates if graphs or device.type == "cuda" else max(5, args.updates // 10)
         secs = timed(lambda: agent.update_from(buf, k), device, args.repeats)
         ms = 1000 * statistics.median(secs) / k
+        torch.backends.cuda.matmul.allow_tf32 = False
         rows.append({"part": "sac", "mode": name, "batch": args.batch_size, "updates_per_block": k,
                      "setup_s": round(setup_s, 2),
                      "ms_per_update": round(ms, 4), "updates_per_s": round(1000 / ms, 1)})
@@ -121,6 +126,55 @@ def bench_reward(args, device) -> list[dict]:
     secs = timed(fit, device, max(2, args.repeats // 2))
     rows.append({"part": "reward_train", "pairs": n, "epoch_s": round(statistics.median(secs), 3),
                  "ms_per_minibatch": round(1000 * statistics.median(secs) / math.ceil(n / 64), 3)})
+    return rows
+
+
+REWARD_STEP_VARIANTS = ("as-trained", "pair-batch", "pair-batch+channels-last", "pair-batch+bf16",
+                        "pair-batch+channels-last+bf16")
+
+
+def bench_reward_step(args, device) -> list[dict]:
+    """Candidates for a faster reward-training step, timed side by side (the loop uses
+    "as-trained": per member, one forward for the first images of the 64 pairs and one for the
+    second). "pair-batch": both images of every pair in one forward of 128; "channels-last":
+    NHWC memory layout for the convolutions; "bf16": the convolutions under bfloat16 autocast.
+    With ``--cudnn-benchmark`` cuDNN picks its algorithms by timing them. Each row is one Adam
+    step of the three members on one minibatch, median over ``--repeats`` x 10 steps."""
+    torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)
+    gen = torch.Generator(device="cpu").manual_seed(2)
+    a = torch.randint(0, 256, (64, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
+    b = torch.randint(0, 256, (64, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
+    y = (torch.rand(64, generator=gen) > 0.5).long().to(device)
+    variants = [v for v in REWARD_STEP_VARIANTS if v in args.reward_step_variants.split(",")]
+    rows = []
+    for variant in variants:
+        if "bf16" in variant and device.type != "cuda":
+            continue   # bfloat16 convolutions are slow on CPUs
+        ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0)
+        fmt = torch.channels_last if "channels-last" in variant else torch.contiguous_format
+        ens.members.to(memory_format=fmt)
+        amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled="bf16" in variant)
+
+        def step():
+            total = 0.0
+            for m in ens.members:
+                with amp:
+                    if variant == "as-trained":
+                        ra, rb = m(to_input(a, device)), m(to_input(b, device))
+                    else:
+                        x = to_input(torch.cat([a, b]), device).contiguous(memory_format=fmt)
+                        ra, rb = m(x).float().chunk(2)
+                total = total + bradley_terry_loss(ra.float(), rb.float(), y)
+            ens.opt.zero_grad(set_to_none=True)
+            total.backward()
+            ens.opt.step()
+
+        for _ in range(3):
+            step()
+        secs = timed(lambda: [step() for _ in range(10)], device, args.repeats)
+        rows.append({"part": "reward_step", "variant": variant, "cudnn_benchmark": bool(args.cudnn_benchmark),
+                     "ms_per_step": round(100 * statistics.median(secs), 3)})
+    torch.backends.cudnn.benchmark = False
     return rows
 
 
@@ -181,6 +235,9 @@ def table(rows: list[dict]) -> str:
         elif p == "reward_train":
             lines.append(f"reward training: one epoch over {r['pairs']:,} pairs {r['epoch_s']:.3f} s "
                          f"({r['ms_per_minibatch']:.2f} ms per minibatch of 64 pairs, 3 members)")
+        elif p == "reward_step":
+            lines.append(f"reward training step ({r['variant']}, cudnn.benchmark {r['cudnn_benchmark']}): "
+                         f"{r['ms_per_step']:.2f} ms per minibatch of 64 pairs, 3 members")
         elif p == "pool":
             lines.append(f"representative pool ({r['features']}, {r['candidates']} candidates): {r['build_s']:.3f} s")
         elif p == "loop":
@@ -196,13 +253,16 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--device", default="auto")
     p.add_argument("--parts", default="sac,reward,pool,loop")
     p.add_argument("--batch-size", type=int, default=512)
-    p.add_argument("--sac-modes", default="eager,cuda_graphs,compile+cuda_graphs",
+    p.add_argument("--sac-modes", default="eager,cuda_graphs,compile+cuda_graphs,compile+cuda_graphs+tf32",
                    help="sac part: which update paths to time (the CUDA ones only on CUDA)")
     p.add_argument("--updates", type=int, default=250, help="SAC updates per timed block")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--num-envs", type=int, default=50)
     p.add_argument("--relabel-images", type=int, default=20_000)
     p.add_argument("--candidates", type=int, default=5000)
+    p.add_argument("--reward-step-variants", default=",".join(REWARD_STEP_VARIANTS),
+                   help="reward_step part: which training-step variants to time")
+    p.add_argument("--cudnn-benchmark", action="store_true", help="reward_step part: torch.backends.cudnn.benchmark")
     p.add_argument("--train-pairs", type=int, default=2000, help="reward part: labelled pairs of the timed training epoch")
     p.add_argument("--env", default="FrankaPushButton-v0")
     p.add_argument("--backend", default="auto")
@@ -218,7 +278,8 @@ def main(argv=None) -> list[dict]:
               "time": time.strftime("%Y-%m-%d %H:%M:%S")}
     print(f"device: {header['name']} ({device}), torch {torch.__version__}", flush=True)
     rows = [header]
-    parts = {"sac": bench_sac, "reward": bench_reward, "pool": bench_pool, "loop": bench_loop}
+    parts = {"sac": bench_sac, "reward": bench_reward, "reward_step": bench_reward_step, "pool": bench_pool,
+             "loop": bench_loop}
     for name in [x.strip() for x in args.parts.split(",") if x.strip()]:
         if name not in parts:
             raise SystemExit(f"unknown part {name!r}; choose from {', '.join(parts)}")
