@@ -117,3 +117,24 @@ def test_bench_script_reports_every_part(tmp_path):
     assert parts[0] == "device" and {"sac", "reward", "reward_train", "reward_step", "pool"} <= set(parts)
     assert all(r["ms_per_update"] > 0 for r in rows if r["part"] == "sac")
     assert [json.loads(x)["part"] for x in out.read_text().splitlines()] == parts
+
+
+def test_code_digest_follows_the_source(tmp_path):
+    """config.json's code_sha256 names the code even without git (an archived copy): the same
+    for the same files, different once a file changes."""
+    import shutil
+    import subprocess
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    for sub in ("train", "franka_pref_envs"):
+        shutil.copytree(root / sub, tmp_path / sub, ignore=shutil.ignore_patterns("__pycache__"))
+    probe = "import sys; sys.path.insert(0, 'train'); import common; print(common.code_version()['code_sha256'])"
+
+    def digest():
+        return subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True,
+                              check=True).stdout.strip()
+
+    assert digest() == common.code_digest() and len(digest()) == 16
+    with open(tmp_path / "train" / "sac.py", "a") as f:
+        f.write("\n# changed\n")
+    assert digest() != common.code_digest()

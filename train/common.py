@@ -151,8 +151,21 @@ def format_bytes(n: float) -> str:
 # --------------------------------------------------------------------------------------------
 # run directory
 # --------------------------------------------------------------------------------------------
+def code_digest() -> str:
+    """SHA-256 over the source that runs (train/*.py and franka_pref_envs/**/*.py, by relative
+    path and content): identifies the code even where git cannot (an archive, a copied tree)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    files = sorted(REPO_DIR.glob("train/*.py")) + sorted(REPO_DIR.glob("franka_pref_envs/**/*.py"))
+    for f in files:
+        h.update(str(f.relative_to(REPO_DIR)).encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
 def code_version() -> dict:
-    """The git commit of the repository and whether the working tree had local changes."""
+    """The git commit of the repository, whether the working tree had local changes, and a
+    digest of the source files themselves (``code_sha256``)."""
     def git(*args: str) -> str:
         return subprocess.run(["git", *args], cwd=REPO_DIR, capture_output=True, text=True,
                               timeout=10).stdout.strip()
@@ -161,7 +174,7 @@ def code_version() -> dict:
         dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
     except (OSError, subprocess.SubprocessError):
         commit, dirty = None, None
-    return {"git_commit": commit, "git_dirty": dirty}
+    return {"git_commit": commit, "git_dirty": dirty, "code_sha256": code_digest()}
 
 
 def strip_secrets(config: dict, secret_values: tuple = ()) -> dict:
