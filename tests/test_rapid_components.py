@@ -13,6 +13,7 @@ import torch
 TRAIN = pathlib.Path(__file__).resolve().parents[1] / "train"
 sys.path.insert(0, str(TRAIN))
 torch.set_num_threads(1)
+import common  # noqa: E402
 import rapid  # noqa: E402
 from replay import ReplayBuffer  # noqa: E402
 from sac import UpdatesPerTransition  # noqa: E402
@@ -361,3 +362,29 @@ def test_tiny_run_per_preset(name, tmp_path):
             with np.load(run / "labels" / f"round_{r:04d}.npz") as z:
                 used = set(z["slots"].tolist()) | set(z["slots_b"].tolist())
             assert used <= set(p["slots"])
+
+
+def test_label_store_dataset_grows_on_the_device(tmp_path):
+    """dataset(range(k)) holds every answered pair of rounds 0..k-1, in round and pair order,
+    appended round by round (one copy per round) and rebuilt for a range that is no extension."""
+    store = rapid.LabelStore(common.RunDir(tmp_path / "run"))
+    rng = np.random.default_rng(0)
+    expect_a, expect_y = [], []
+    for r in range(5):
+        n = 30 + 10 * r                                    # crosses the first capacity (256)
+        ids = (np.arange(n) + 100 * r) % 256
+        img = np.broadcast_to(ids.astype(np.uint8)[:, None, None, None], (n, 128, 128, 3)).copy()
+        pairs = {"images_a": img, "images_b": 255 - img, "progress_a": np.zeros(n), "progress_b": np.zeros(n),
+                 "success_a": np.zeros(n, bool), "success_b": np.zeros(n, bool)}
+        store.save_round(r, pairs)
+        labels = rng.integers(-1, 2, n)
+        answered = np.arange(0, n, 2) if r == 2 else np.arange(n)   # round 2: half its pairs answered
+        store.append_answers(r, pairs, labels, answered, 0)
+        expect_a.append(ids[answered]); expect_y.append(labels[answered])
+        a, b, y = store.dataset(range(r + 1))
+        assert torch.is_tensor(a) and a.dtype == torch.uint8 and a.shape[1:] == (128, 128, 3)
+        assert a[:, 0, 0, 0].tolist() == np.concatenate(expect_a).tolist()
+        assert (b[:, 0, 0, 0] == 255 - a[:, 0, 0, 0]).all() and y.tolist() == np.concatenate(expect_y).tolist()
+    a, b, y = store.dataset(range(1, 3))                     # not a prefix extension: rebuilt
+    assert a[:, 0, 0, 0].tolist() == np.concatenate(expect_a[1:3]).tolist()
+    assert len(store.dataset(range(0))[0]) == 0

@@ -554,15 +554,19 @@ class LabelStore:
     answers are reused and only unanswered pairs go to the labeller.
     """
 
-    def __init__(self, run: common.RunDir):
+    def __init__(self, run: common.RunDir, device: torch.device | str = "cpu"):
         self.run = run
         self.dir = run / "labels"
         self.dir.mkdir(exist_ok=True)
         self.answers: dict[int, dict[int, int]] = {}  # round -> pair -> label
         for rec in run.read_jsonl("labels.jsonl"):
             self.answers.setdefault(int(rec["round"]), {})[int(rec["pair"])] = int(rec["label"])
-        # all rounds' pairs in memory, for reward training: round -> (images_a, images_b)
-        self._images: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # the answered pairs of the rounds in self._cached, on the device, for reward training
+        self.device = torch.device(device)
+        self._cached: list[int] = []
+        self._a = self._b = None
+        self._n = 0
+        self._labels: list[np.ndarray] = []
 
     def round_path(self, r: int) -> pathlib.Path:
         return self.dir / f"round_{r:04d}.npz"
@@ -586,23 +590,41 @@ class LabelStore:
             self.answers.setdefault(r, {})[int(i)] = int(labels[i])
         self.run.append_jsonl("labels.jsonl", recs)
 
-    def dataset(self, rounds: range) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """All answered pairs of ``rounds``: images_a, images_b, labels (labels -1 included)."""
-        a, b, y = [], [], []
-        for r in rounds:
+    def dataset(self, rounds: range) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        """All answered pairs of ``rounds`` (finished rounds): images_a, images_b as uint8 tensors
+        on the store's device, and the labels (numpy; -1 included).
+
+        The images live in one growing buffer per side on the device: a round's answered pairs
+        are appended once, when a call first includes it (the trainer asks for range(k) with k
+        growing), so a round costs its own 40 pairs of copying, not all the labels again. A call
+        that is not an extension of the previous one rebuilds the buffer."""
+        rounds = list(rounds)
+        if rounds[:len(self._cached)] != self._cached:
+            self._cached, self._n, self._labels = [], 0, []
+        for r in rounds[len(self._cached):]:
             answers = self.answers.get(r, {})
-            if not answers:
-                continue
-            if r not in self._images:
-                d = self.load_round(r)
-                self._images[r] = (d["images_a"], d["images_b"])
-            ia, ib = self._images[r]
             idx = np.array(sorted(answers), dtype=np.int64)
-            a.append(ia[idx]); b.append(ib[idx]); y.append(np.array([answers[i] for i in idx], np.int64))
-        if not a:
-            empty = np.zeros((0, IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
+            if len(idx):
+                d = self.load_round(r)
+                self._append(d["images_a"][idx], d["images_b"][idx])
+                self._labels.append(np.array([answers[i] for i in idx], np.int64))
+            self._cached.append(r)
+        if self._n == 0:
+            empty = torch.zeros((0, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=torch.uint8, device=self.device)
             return empty, empty, np.zeros(0, np.int64)
-        return np.concatenate(a), np.concatenate(b), np.concatenate(y)
+        return self._a[:self._n], self._b[:self._n], np.concatenate(self._labels)
+
+    def _append(self, images_a: np.ndarray, images_b: np.ndarray) -> None:
+        k = len(images_a)
+        if self._a is None or self._n + k > len(self._a):      # grow (doubling: amortised copies)
+            cap = max(2 * (0 if self._a is None else len(self._a)), self._n + k, 256)
+            grown = [torch.empty((cap, *images_a.shape[1:]), dtype=torch.uint8, device=self.device) for _ in range(2)]
+            if self._a is not None:
+                grown[0][:self._n], grown[1][:self._n] = self._a[:self._n], self._b[:self._n]
+            self._a, self._b = grown
+        self._a[self._n:self._n + k] = torch.as_tensor(images_a, device=self.device)
+        self._b[self._n:self._n + k] = torch.as_tensor(images_b, device=self.device)
+        self._n += k
 
     def count(self, rounds: range) -> tuple[int, int]:
         """(answered pairs, answered with a preference) over ``rounds``."""
@@ -655,7 +677,7 @@ class Trainer:
                                        bf16_inference=args.reward_bf16)
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,
                                    image_shape=(IMAGE_SIZE, IMAGE_SIZE, 3), device=self.device)
-        self.labels = LabelStore(self.run)
+        self.labels = LabelStore(self.run, self.device)
         self.labeler = labelers.make_labeler(args, self.goal_phrase, self.run.path)
         # the three seams of the RAPID components
         self.schedule = make_schedule(args)        # component 1

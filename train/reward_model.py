@@ -120,10 +120,11 @@ class RewardEnsemble:
         return torch.cat(out) if out else torch.zeros((0, len(self.members) * feature_dim(self.image_size)))
 
     # -- training
-    def train_round(self, images_a: np.ndarray, images_b: np.ndarray, labels: np.ndarray,
+    def train_round(self, images_a, images_b, labels: np.ndarray,
                     epochs: int = 5, batch_size: int = 64, early_stop_acc: float = 0.97,
                     rng: np.random.Generator | None = None) -> dict:
-        """Train on every labelled pair (labels -1 are dropped here). Returns training stats."""
+        """Train on every labelled pair (labels -1 are dropped here); images_* uint8 (B, H, W, 3), numpy
+        or torch (on any device). Returns training stats."""
         labels = np.asarray(labels)
         keep = labels >= 0
         n = int(keep.sum())
@@ -133,9 +134,11 @@ class RewardEnsemble:
         rng = rng or np.random.default_rng()
         # the labelled images go to the device once per round (uint8); minibatches are gathered
         # there, and loss/accuracy are summed there and read once per epoch
-        rows = torch.as_tensor(np.flatnonzero(keep))
-        a = torch.as_tensor(images_a)[rows].to(self.device)
-        b = torch.as_tensor(images_b)[rows].to(self.device)
+        a, b = torch.as_tensor(images_a), torch.as_tensor(images_b)
+        if not keep.all():
+            rows = torch.as_tensor(np.flatnonzero(keep), device=a.device)
+            a, b = a[rows], b[rows]
+        a, b = a.to(self.device), b.to(self.device)
         y_t = torch.as_tensor(labels[keep], dtype=torch.long, device=self.device)
         self.members.train()
         for epoch in range(epochs):
