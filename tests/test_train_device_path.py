@@ -110,11 +110,11 @@ def test_bench_script_reports_every_part(tmp_path):
     import bench
 
     out = tmp_path / "bench.jsonl"
-    rows = bench.main(["--device", "cpu", "--parts", "sac,reward,reward_step,pool", "--updates", "2", "--repeats", "1",
+    rows = bench.main(["--device", "cpu", "--parts", "sac,reward,reward_step,labels,pool", "--label-rounds", "3", "--updates", "2", "--repeats", "1",
                        "--relabel-images", "8", "--train-pairs", "8", "--candidates", "64", "--num-envs", "4",
                        "--reward-step-variants", "as-trained", "--out", str(out)])
     parts = [r["part"] for r in rows]
-    assert parts[0] == "device" and {"sac", "reward", "reward_train", "reward_step", "pool"} <= set(parts)
+    assert parts[0] == "device" and {"sac", "reward", "reward_train", "reward_step", "labels", "pool"} <= set(parts)
     assert all(r["ms_per_update"] > 0 for r in rows if r["part"] == "sac")
     assert [json.loads(x)["part"] for x in out.read_text().splitlines()] == parts
 

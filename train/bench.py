@@ -13,6 +13,8 @@ Parts (``--parts``, comma separated):
           training epoch over ``--train-pairs`` pairs (what each label round repeats up to 5 times).
   reward_step  candidates for a faster reward-training step side by side (pairs in one batch,
           channels-last, bfloat16 autocast; ``--cudnn-benchmark``): what to adopt next.
+  labels  the labelled-pair store: gathering all labels for a reward-training round, after
+          ``--label-rounds`` rounds of 40 pairs.
   pool    building RAPID's representative query pool (farthest-point sampling over
           ``--candidates`` images; pixel and encoder features).
   loop    the whole loop: ``train/rapid.py --config C5`` with the oracle for ``--loop-steps`` env
@@ -178,6 +180,32 @@ def bench_reward_step(args, device) -> list[dict]:
     return rows
 
 
+def bench_labels(args, device) -> list[dict]:
+    """The labelled-pair store: ``--label-rounds`` rounds of 40 pairs written to a run
+    directory; after each, ``LabelStore.dataset`` gathers every label so far onto the device
+    (what each reward-training round starts with). Reported: ms per round over the last 10."""
+    import rapid
+
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        store = rapid.LabelStore(common.RunDir(pathlib.Path(tmp) / "run"), device)
+        secs = []
+        for r in range(args.label_rounds):
+            pairs = {"images_a": rng.integers(0, 256, (40, *IMAGE), dtype=np.uint8),
+                     "images_b": rng.integers(0, 256, (40, *IMAGE), dtype=np.uint8),
+                     "progress_a": np.zeros(40), "progress_b": np.zeros(40),
+                     "success_a": np.zeros(40, bool), "success_b": np.zeros(40, bool)}
+            store.save_round(r, pairs)
+            store.append_answers(r, pairs, rng.integers(0, 2, 40), np.arange(40), 0)
+            common.synchronize(device)
+            t = time.perf_counter()
+            a, _, _ = store.dataset(range(r + 1))
+            common.synchronize(device)
+            secs.append(time.perf_counter() - t)
+    return [{"part": "labels", "rounds": args.label_rounds, "labels": int(len(a)),
+             "dataset_ms_per_round": round(1000 * float(np.mean(secs[-10:])), 2)}]
+
+
 def bench_pool(args, device) -> list[dict]:
     import rapid
 
@@ -238,6 +266,9 @@ def table(rows: list[dict]) -> str:
         elif p == "reward_step":
             lines.append(f"reward training step ({r['variant']}, cudnn.benchmark {r['cudnn_benchmark']}): "
                          f"{r['ms_per_step']:.2f} ms per minibatch of 64 pairs, 3 members")
+        elif p == "labels":
+            lines.append(f"label store: gathering {r['labels']:,} labelled pairs for reward training "
+                         f"{r['dataset_ms_per_round']:.1f} ms a round")
         elif p == "pool":
             lines.append(f"representative pool ({r['features']}, {r['candidates']} candidates): {r['build_s']:.3f} s")
         elif p == "loop":
@@ -260,6 +291,7 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--num-envs", type=int, default=50)
     p.add_argument("--relabel-images", type=int, default=20_000)
     p.add_argument("--candidates", type=int, default=5000)
+    p.add_argument("--label-rounds", type=int, default=60, help="labels part: rounds of 40 pairs")
     p.add_argument("--reward-step-variants", default=",".join(REWARD_STEP_VARIANTS),
                    help="reward_step part: which training-step variants to time")
     p.add_argument("--cudnn-benchmark", action="store_true", help="reward_step part: torch.backends.cudnn.benchmark")
@@ -278,7 +310,8 @@ def main(argv=None) -> list[dict]:
               "time": time.strftime("%Y-%m-%d %H:%M:%S")}
     print(f"device: {header['name']} ({device}), torch {torch.__version__}", flush=True)
     rows = [header]
-    parts = {"sac": bench_sac, "reward": bench_reward, "reward_step": bench_reward_step, "pool": bench_pool,
+    parts = {"sac": bench_sac, "reward": bench_reward, "reward_step": bench_reward_step, "labels": bench_labels,
+             "pool": bench_pool,
              "loop": bench_loop}
     for name in [x.strip() for x in args.parts.split(",") if x.strip()]:
         if name not in parts:
