@@ -11,7 +11,8 @@ import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "train"))
 torch.set_num_threads(1)  # small nets: more threads only spin on a busy 2-core machine
-from reward_model import RewardCNN, RewardEnsemble, bradley_terry_loss, feature_dim, to_input  # noqa: E402
+from reward_model import (RewardCNN, RewardEnsemble, StackedRewardCNN, bradley_terry_loss, feature_dim,  # noqa: E402
+                          member_input, to_input)
 
 
 def test_architecture_matches_rl_vlm_f():
@@ -101,3 +102,104 @@ def test_state_dict_roundtrip():
     assert not torch.allclose(ens.reward(imgs), other.reward(imgs))
     other.load_state_dict(ens.state_dict())
     assert torch.allclose(ens.reward(imgs), other.reward(imgs))
+
+
+@pytest.mark.parametrize("grouped", [True, False])   # CUDA's grouped convolutions, the CPU's per-member ones
+def test_stacked_network_equals_separate_members(grouped):
+    """The stacked ensemble computes exactly what three separate RewardCNNs compute: on shared
+    images (scoring) and on per-member images (training), outputs and gradients."""
+    torch.manual_seed(0)
+    members = [RewardCNN(64) for _ in range(3)]
+    for m in members:   # heads with real weights, so outputs and gradients are not ~0
+        torch.nn.init.normal_(m.head.weight, std=0.05)
+    net = StackedRewardCNN(members)
+    net.grouped = grouped
+    rng = np.random.default_rng(0)
+    imgs = torch.as_tensor(rng.integers(0, 256, (3, 5, 64, 64, 3), dtype=np.uint8))   # member k's at [k]
+    x_shared = to_input(imgs[0], "cpu")
+    ref = torch.stack([m(x_shared) for m in members])
+    torch.testing.assert_close(net(x_shared), ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(net.features(x_shared).flatten(1),
+                               torch.cat([m.features(x_shared) for m in members], 1), rtol=1e-5, atol=1e-6)
+    # per member: each its own images
+    out = net(member_input(imgs.transpose(0, 1)), shared=False)
+    ref = torch.stack([m(to_input(imgs[k], "cpu")) for k, m in enumerate(members)])
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+    (out * torch.arange(15.0).view(3, 5)).sum().backward()
+    ref_loss = sum((r * torch.arange(5.0) + 5.0 * k * r).sum() for k, r in enumerate(ref))
+    ref_loss.backward()
+    for k, m in enumerate(members):
+        back = net.member(k, 64)
+        torch.testing.assert_close(back.head.weight, m.head.weight)
+        convs = [c for c in m.convs if isinstance(c, torch.nn.Conv2d)]
+        o = convs[0].out_channels
+        torch.testing.assert_close(net.conv_w[0].grad[k * o:(k + 1) * o], convs[0].weight.grad, rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(net.head_w.grad[k], m.head.weight.grad[0], rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("grouped", [True, False])
+def test_train_round_matches_separate_members_reference(grouped):
+    """A round of the stacked ensemble (both images of a pair in one batch, the members'
+    minibatches stacked) takes the same Adam steps as the reference: three separate networks,
+    each on its own shuffling, the loss the sum of their Bradley-Terry losses. Two epochs over
+    150 pairs: full minibatches and a partial last one."""
+    rng = np.random.default_rng(3)
+    a, b, y = _brightness_pairs(150, rng)
+    y[:6] = -1
+    ens = RewardEnsemble(3, 128, seed=4)
+    ens.net.grouped = grouped
+    members = [ens.net.member(k) for k in range(3)]
+    params = [p for m in members for p in m.parameters()]
+    # plain SGD on both sides: Adam would turn float rounding of near-zero gradients into
+    # differences of a whole step; with SGD the parameters must agree to rounding
+    ens.opt = torch.optim.SGD(ens.net.parameters(), lr=0.05)
+    opt = torch.optim.SGD(params, lr=0.05)
+    stats = ens.train_round(a, b, y, epochs=2, batch_size=64, early_stop_acc=2.0, rng=np.random.default_rng(9))
+    # the reference, on the same shufflings
+    ref_rng = np.random.default_rng(9)
+    keep = y >= 0
+    ka, kb, ky = a[keep], b[keep], torch.as_tensor(y[keep])
+    n = int(keep.sum())
+    correct = 0
+    for _ in range(2):
+        orders = [ref_rng.permutation(n) for _ in members]
+        correct = 0
+        for start in range(0, n, 64):
+            total = 0.0
+            for m, order in zip(members, orders):
+                idx = order[start:start + 64]
+                ra, rb = m(to_input(ka[idx], "cpu")), m(to_input(kb[idx], "cpu"))
+                total = total + bradley_terry_loss(ra, rb, ky[idx])
+                correct += int(((rb > ra).long() == ky[idx]).sum())
+            opt.zero_grad()
+            total.backward()
+            opt.step()
+    assert stats["pairs"] == n == 144 and stats["epochs"] == 2
+    assert abs(stats["acc"] - correct / (3 * n)) < 1e-9
+    for k, m in enumerate(members):
+        got = ens.net.member(k)
+        for p_got, p_ref in zip(got.parameters(), m.parameters()):
+            torch.testing.assert_close(p_got, p_ref, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_graph_training_matches_eager_on_cuda():
+    """On CUDA the full minibatches replay a captured graph: the same steps as the eager path
+    (plain SGD, so the parameters must agree to rounding), and with the fused capturable Adam of
+    the loops the same accuracy and nearly the same parameters."""
+    rng = np.random.default_rng(5)
+    a, b, y = _brightness_pairs(200, rng)          # 3 full minibatches and a partial one an epoch
+    for opt in ("sgd", "adam"):
+        runs = []
+        for graphs in (False, True):
+            ens = RewardEnsemble(3, 128, device="cuda", seed=7, cuda_graphs=graphs)
+            if opt == "sgd":
+                ens.opt = torch.optim.SGD(ens.net.parameters(), lr=0.05)
+            stats = ens.train_round(a, b, y, epochs=3, early_stop_acc=2.0, rng=np.random.default_rng(1))
+            runs.append((ens, stats))
+        (e0, s0), (e1, s1) = runs
+        assert len(e1._graphs) == 1 and e0._graphs is None     # the graph was captured and replayed
+        assert abs(s0["acc"] - s1["acc"]) < 0.02
+        tol = dict(rtol=1e-3, atol=1e-5) if opt == "sgd" else dict(rtol=1e-2, atol=3e-4)
+        for p0, p1 in zip(e0.net.parameters(), e1.net.parameters()):
+            torch.testing.assert_close(p0, p1, **tol)

@@ -77,8 +77,7 @@ def test_acting_and_storing_stay_in_the_input_type():
 def test_bf16_inference_is_close_to_float32():
     ens = RewardEnsemble(3, 64, seed=0)
     imgs = torch.randint(0, 256, (6, 64, 64, 3), dtype=torch.uint8)
-    for m in ens.members:   # a head with real weight, so rewards are not all ~0
-        torch.nn.init.normal_(m.head.weight, std=1.0)
+    torch.nn.init.normal_(ens.net.head_w, std=1.0)   # heads with real weight, so rewards are not all ~0
     r32 = ens.reward(imgs)
     ens.bf16_inference = True
     r16 = ens.reward(imgs)
@@ -110,12 +109,15 @@ def test_bench_script_reports_every_part(tmp_path):
     import bench
 
     out = tmp_path / "bench.jsonl"
-    rows = bench.main(["--device", "cpu", "--parts", "sac,reward,reward_step,labels,pool", "--label-rounds", "3", "--updates", "2", "--repeats", "1",
-                       "--relabel-images", "8", "--train-pairs", "8", "--candidates", "64", "--num-envs", "4",
-                       "--reward-step-variants", "as-trained", "--out", str(out)])
+    rows = bench.main(["--device", "cpu", "--parts", "sac,reward,reward_train,env,labels,pool", "--label-rounds", "3",
+                       "--updates", "2", "--repeats", "1", "--relabel-images", "8", "--train-pairs", "8",
+                       "--candidates", "64", "--num-envs", "4", "--env-counts", "2", "--env-steps", "3",
+                       "--out", str(out)])
     parts = [r["part"] for r in rows]
-    assert parts[0] == "device" and {"sac", "reward", "reward_train", "reward_step", "labels", "pool"} <= set(parts)
+    assert parts[0] == "device" and {"sac", "reward", "reward_train", "env", "labels", "pool"} <= set(parts)
     assert all(r["ms_per_update"] > 0 for r in rows if r["part"] == "sac")
+    env = next(r for r in rows if r["part"] == "env")
+    assert env["backend"] == "mujoco" and env["step_ms_synced"] > 0 and env["render_ms"] > 0
     assert [json.loads(x)["part"] for x in out.read_text().splitlines()] == parts
 
 

@@ -8,11 +8,13 @@ Parts (``--parts``, comma separated):
   sac     ms per SAC update (batch ``--batch-size``, 256x3 nets, minibatches sampled from a
           replay buffer on the device): the eager update vs the CUDA-graph path that the loops
           use (``SAC.update_from``). Median over ``--repeats`` timed blocks of ``--updates``.
-  reward  the reward ensemble: scoring one step's frames (``--num-envs`` images), relabelling
-          ``--relabel-images`` stored images (images/s), float32 and bfloat16 autocast; one
-          training epoch over ``--train-pairs`` pairs (what each label round repeats up to 5 times).
-  reward_step  candidates for a faster reward-training step side by side (pairs in one batch,
-          channels-last, bfloat16 autocast; ``--cudnn-benchmark``): what to adopt next.
+  reward  the reward ensemble's inference: scoring one step's frames (``--num-envs`` images)
+          and relabelling ``--relabel-images`` stored images (images/s); float32 and bfloat16
+          autocast, contiguous and channels-last (the last three on CUDA only).
+  reward_train  one training epoch over ``--train-pairs`` pairs (what each label round repeats
+          up to 5 times): eager vs the CUDA-graph step (+ channels-last; ``--cudnn-benchmark``).
+  env     the training env alone (``--env-counts`` envs, camera on): ms per step waiting for the
+          GPU after each step and queued, render_batch, and the captured physics alone (warp).
   labels  the labelled-pair store: gathering all labels for a reward-training round, after
           ``--label-rounds`` rounds of 40 pairs.
   pool    building RAPID's representative query pool (farthest-point sampling over
@@ -43,7 +45,7 @@ import torch
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common  # noqa: E402
 from replay import ReplayBuffer  # noqa: E402
-from reward_model import RewardEnsemble, bradley_terry_loss, to_input  # noqa: E402
+from reward_model import RewardEnsemble  # noqa: E402
 from sac import SAC, SACConfig  # noqa: E402
 
 OBS_DIM, ACT_DIM, IMAGE = 33, 8, (128, 128, 3)
@@ -99,84 +101,101 @@ def bench_sac(args, device) -> list[dict]:
     return rows
 
 
+REWARD_LAYOUTS = ("float32", "bf16-autocast", "float32+channels-last", "bf16-autocast+channels-last")
+
+
 def bench_reward(args, device) -> list[dict]:
+    """Inference of the stacked ensemble: one step's frames and a relabel of
+    ``--relabel-images`` stored images, per dtype/layout (bf16 and channels-last only on CUDA)."""
     rows = []
     gen = torch.Generator(device="cpu").manual_seed(0)
     frames = torch.randint(0, 256, (args.num_envs, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
     stored = torch.randint(0, 256, (args.relabel_images, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
     batch = 4096 if device.type == "cuda" else 256
-    for bf16 in (False, True) if device.type == "cuda" else (False,):   # bf16 convolutions are slow on CPUs
-        ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, bf16_inference=bf16)
+    layouts = REWARD_LAYOUTS if device.type == "cuda" else REWARD_LAYOUTS[:1]   # bf16 is slow on CPUs
+    for layout in layouts:
+        ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, bf16_inference="bf16" in layout,
+                             channels_last="channels-last" in layout)
         ens.reward(frames)
         step = timed(lambda: ens.reward(frames), device, max(args.repeats, 20))
         ens.reward(stored[:batch], batch)
         rel = timed(lambda: ens.reward(stored, batch), device, args.repeats)
-        rows.append({"part": "reward", "dtype": "bf16-autocast" if bf16 else "float32",
+        rows.append({"part": "reward", "dtype": layout,
                      "score_step_ms": round(1000 * statistics.median(step), 3), "step_images": args.num_envs,
                      "relabel_images_per_s": round(args.relabel_images / statistics.median(rel)),
                      "relabel_images": args.relabel_images, "relabel_batch": batch})
-    # one reward-training epoch over --train-pairs labelled pairs (minibatches of 64, 3 members):
-    # what a label round costs per epoch once that many labels exist
-    ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0)
-    n = args.train_pairs
-    a = torch.randint(0, 256, (n, *IMAGE), dtype=torch.uint8, generator=gen).numpy()
-    b = torch.randint(0, 256, (n, *IMAGE), dtype=torch.uint8, generator=gen).numpy()
-    y = (torch.rand(n, generator=gen) > 0.5).long().numpy()
-    rng = np.random.default_rng(0)
-    fit = lambda: ens.train_round(a, b, y, epochs=1, batch_size=64, early_stop_acc=2.0, rng=rng)  # noqa: E731
-    fit()
-    secs = timed(fit, device, max(2, args.repeats // 2))
-    rows.append({"part": "reward_train", "pairs": n, "epoch_s": round(statistics.median(secs), 3),
-                 "ms_per_minibatch": round(1000 * statistics.median(secs) / math.ceil(n / 64), 3)})
     return rows
 
 
-REWARD_STEP_VARIANTS = ("as-trained", "pair-batch", "pair-batch+channels-last", "pair-batch+bf16",
-                        "pair-batch+channels-last+bf16")
+REWARD_TRAIN_VARIANTS = ("eager", "cuda-graph", "cuda-graph+channels-last")
 
 
-def bench_reward_step(args, device) -> list[dict]:
-    """Candidates for a faster reward-training step, timed side by side (the loop uses
-    "as-trained": per member, one forward for the first images of the 64 pairs and one for the
-    second). "pair-batch": both images of every pair in one forward of 128; "channels-last":
-    NHWC memory layout for the convolutions; "bf16": the convolutions under bfloat16 autocast.
-    With ``--cudnn-benchmark`` cuDNN picks its algorithms by timing them. Each row is one Adam
-    step of the three members on one minibatch, median over ``--repeats`` x 10 steps."""
+def bench_reward_train(args, device) -> list[dict]:
+    """One reward-training epoch over ``--train-pairs`` labelled pairs (minibatches of 64, 3
+    members; what every label round repeats up to 5 times), per variant: "eager" (every kernel
+    launched from Python), "cuda-graph" (the loops' path on CUDA: one graph replay per
+    minibatch), "+channels-last" (NHWC convolutions). ``--cudnn-benchmark`` lets cuDNN time its
+    algorithms first."""
     torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)
     gen = torch.Generator(device="cpu").manual_seed(2)
-    a = torch.randint(0, 256, (64, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
-    b = torch.randint(0, 256, (64, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
-    y = (torch.rand(64, generator=gen) > 0.5).long().to(device)
-    variants = [v for v in REWARD_STEP_VARIANTS if v in args.reward_step_variants.split(",")]
+    n = args.train_pairs
+    a = torch.randint(0, 256, (n, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
+    b = torch.randint(0, 256, (n, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
+    y = (torch.rand(n, generator=gen) > 0.5).long().numpy()
+    variants = [v for v in REWARD_TRAIN_VARIANTS if v in args.reward_train_variants.split(",")]
+    if device.type != "cuda":
+        variants = [v for v in variants if v == "eager"]
     rows = []
     for variant in variants:
-        if "bf16" in variant and device.type != "cuda":
-            continue   # bfloat16 convolutions are slow on CPUs
-        ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0)
-        fmt = torch.channels_last if "channels-last" in variant else torch.contiguous_format
-        ens.members.to(memory_format=fmt)
-        amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled="bf16" in variant)
-
-        def step():
-            total = 0.0
-            for m in ens.members:
-                with amp:
-                    if variant == "as-trained":
-                        ra, rb = m(to_input(a, device)), m(to_input(b, device))
-                    else:
-                        x = to_input(torch.cat([a, b]), device).contiguous(memory_format=fmt)
-                        ra, rb = m(x).float().chunk(2)
-                total = total + bradley_terry_loss(ra.float(), rb.float(), y)
-            ens.opt.zero_grad(set_to_none=True)
-            total.backward()
-            ens.opt.step()
-
-        for _ in range(3):
-            step()
-        secs = timed(lambda: [step() for _ in range(10)], device, args.repeats)
-        rows.append({"part": "reward_step", "variant": variant, "cudnn_benchmark": bool(args.cudnn_benchmark),
-                     "ms_per_step": round(100 * statistics.median(secs), 3)})
+        ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, cuda_graphs="graph" in variant,
+                             channels_last="channels-last" in variant)
+        rng = np.random.default_rng(0)
+        fit = lambda: ens.train_round(a, b, y, epochs=1, batch_size=64, early_stop_acc=2.0, rng=rng)  # noqa: E731
+        fit()   # warm-up and capture
+        secs = timed(fit, device, max(2, args.repeats // 2))
+        rows.append({"part": "reward_train", "variant": variant, "cudnn_benchmark": bool(args.cudnn_benchmark),
+                     "pairs": n, "epoch_s": round(statistics.median(secs), 4),
+                     "ms_per_minibatch": round(1000 * statistics.median(secs) / math.ceil(n / 64), 3)})
     torch.backends.cudnn.benchmark = False
+    return rows
+
+
+def bench_env(args, device) -> list[dict]:
+    """The training env alone: ms per ``env.step`` with actions already on the device, per
+    ``--env-counts``; "synced" waits for the GPU after every step (its latency), "queued" only
+    at the end (what the loop sees when nothing else syncs); plus the tiled camera's
+    ``render_batch`` and the physics graph alone (warp backend)."""
+    from sac import make_vec_env
+
+    backend = common.resolve_backend(args.backend, device)
+    rows = []
+    for n in [int(x) for x in args.env_counts.split(",") if x.strip()]:
+        env = make_vec_env(args.env, n, render=True, image_size=IMAGE[0], backend=backend, device=device)
+        obs, _ = env.reset(seed=0)
+        act = (torch.rand(n, ACT_DIM, device=device) * 2 - 1) if torch.is_tensor(obs) else \
+            np.random.default_rng(0).uniform(-1, 1, (n, ACT_DIM)).astype(np.float32)
+        u = env.unwrapped
+        steps = args.env_steps
+        for _ in range(5):
+            env.step(act)
+            u.render_batch()
+        synced = timed(lambda: [(env.step(act), common.synchronize(device)) for _ in range(steps)], device, args.repeats)
+        queued = timed(lambda: [env.step(act) for _ in range(steps)], device, args.repeats)
+        render = timed(lambda: [u.render_batch() for _ in range(steps)], device, args.repeats)
+        row = {"part": "env", "env": args.env, "backend": backend, "num_envs": n,
+               "step_ms_synced": round(1000 * statistics.median(synced) / steps, 3),
+               "step_ms_queued": round(1000 * statistics.median(queued) / steps, 3),
+               "render_ms": round(1000 * statistics.median(render) / steps, 3)}
+        if getattr(u, "_graph", None) is not None:
+            wp = u._wp
+            def physics():
+                for _ in range(steps):
+                    with u._scoped():
+                        wp.capture_launch(u._graph)
+            physics()
+            row["physics_graph_ms"] = round(1000 * statistics.median(timed(physics, device, args.repeats)) / steps, 3)
+        rows.append(row)
+        env.close()
     return rows
 
 
@@ -261,11 +280,13 @@ def table(rows: list[dict]) -> str:
             lines.append(f"reward model ({r['dtype']}): scoring {r['step_images']} frames {r['score_step_ms']:.2f} ms; "
                          f"relabel {r['relabel_images_per_s']:,} images/s")
         elif p == "reward_train":
-            lines.append(f"reward training: one epoch over {r['pairs']:,} pairs {r['epoch_s']:.3f} s "
-                         f"({r['ms_per_minibatch']:.2f} ms per minibatch of 64 pairs, 3 members)")
-        elif p == "reward_step":
-            lines.append(f"reward training step ({r['variant']}, cudnn.benchmark {r['cudnn_benchmark']}): "
-                         f"{r['ms_per_step']:.2f} ms per minibatch of 64 pairs, 3 members")
+            lines.append(f"reward training ({r['variant']}, cudnn.benchmark {r['cudnn_benchmark']}): one epoch over "
+                         f"{r['pairs']:,} pairs {r['epoch_s']:.3f} s ({r['ms_per_minibatch']:.3f} ms per minibatch "
+                         f"of 64 pairs, 3 members)")
+        elif p == "env":
+            extra = f", physics graph alone {r['physics_graph_ms']:.3f} ms" if "physics_graph_ms" in r else ""
+            lines.append(f"env {r['env']} x{r['num_envs']} ({r['backend']}): step {r['step_ms_synced']:.3f} ms synced, "
+                         f"{r['step_ms_queued']:.3f} ms queued; render_batch {r['render_ms']:.3f} ms{extra}")
         elif p == "labels":
             lines.append(f"label store: gathering {r['labels']:,} labelled pairs for reward training "
                          f"{r['dataset_ms_per_round']:.1f} ms a round")
@@ -282,7 +303,7 @@ def table(rows: list[dict]) -> str:
 def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="auto")
-    p.add_argument("--parts", default="sac,reward,pool,loop")
+    p.add_argument("--parts", default="sac,reward,reward_train,env,labels,pool,loop")
     p.add_argument("--batch-size", type=int, default=512)
     p.add_argument("--sac-modes", default="eager,cuda_graphs,compile+cuda_graphs,compile+cuda_graphs+tf32",
                    help="sac part: which update paths to time (the CUDA ones only on CUDA)")
@@ -292,10 +313,12 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--relabel-images", type=int, default=20_000)
     p.add_argument("--candidates", type=int, default=5000)
     p.add_argument("--label-rounds", type=int, default=60, help="labels part: rounds of 40 pairs")
-    p.add_argument("--reward-step-variants", default=",".join(REWARD_STEP_VARIANTS),
-                   help="reward_step part: which training-step variants to time")
-    p.add_argument("--cudnn-benchmark", action="store_true", help="reward_step part: torch.backends.cudnn.benchmark")
-    p.add_argument("--train-pairs", type=int, default=2000, help="reward part: labelled pairs of the timed training epoch")
+    p.add_argument("--reward-train-variants", default=",".join(REWARD_TRAIN_VARIANTS),
+                   help="reward_train part: which training paths to time (the CUDA ones only on CUDA)")
+    p.add_argument("--cudnn-benchmark", action="store_true", help="reward_train part: torch.backends.cudnn.benchmark")
+    p.add_argument("--train-pairs", type=int, default=2000, help="reward_train part: labelled pairs of the timed epoch")
+    p.add_argument("--env-counts", default="10,50", help="env part: env counts to time")
+    p.add_argument("--env-steps", type=int, default=100, help="env part: steps per timed block")
     p.add_argument("--env", default="FrankaPushButton-v0")
     p.add_argument("--backend", default="auto")
     p.add_argument("--loop-steps", type=int, default=20_000, help="env steps of each loop run (seed phase included)")
@@ -310,9 +333,8 @@ def main(argv=None) -> list[dict]:
               "time": time.strftime("%Y-%m-%d %H:%M:%S")}
     print(f"device: {header['name']} ({device}), torch {torch.__version__}", flush=True)
     rows = [header]
-    parts = {"sac": bench_sac, "reward": bench_reward, "reward_step": bench_reward_step, "labels": bench_labels,
-             "pool": bench_pool,
-             "loop": bench_loop}
+    parts = {"sac": bench_sac, "reward": bench_reward, "reward_train": bench_reward_train, "env": bench_env,
+             "labels": bench_labels, "pool": bench_pool, "loop": bench_loop}
     for name in [x.strip() for x in args.parts.split(",") if x.strip()]:
         if name not in parts:
             raise SystemExit(f"unknown part {name!r}; choose from {', '.join(parts)}")

@@ -10,6 +10,8 @@ Everything here is about the plumbing around learning, not learning itself:
 * ``available_memory`` -- free RAM (or free GPU memory) in bytes, for the replay memory check.
 * ``ScalarLogger``     -- TensorBoard scalars when tensorboard is installed, a no-op otherwise.
 * ``make_progress``    -- a tqdm progress bar (env steps/s and ETA), quiet when not on a terminal.
+* ``CudaGraphs``       -- capture a training step once in a CUDA graph and replay it (SAC's
+                          update, the reward ensemble's minibatch step).
 
 The scripts in train/ are flat and import each other by putting train/ on ``sys.path``.
 """
@@ -117,6 +119,79 @@ class Timers:
 
     def rounded(self, digits: int = 2) -> dict:
         return {k: round(v, digits) for k, v in self.totals.items()}
+
+
+class CudaGraphs:
+    """Training steps captured once in CUDA graphs and replayed, one graph per key.
+
+    ``graphs(key, fn)`` runs ``fn()`` (a whole training step: forward, backward, optimiser step,
+    on tensors whose addresses do not change between calls) and returns its outputs. The first
+    ``warmup`` calls (over all keys) run it eagerly on the capture stream: they are real steps,
+    and they let autograd, cuBLAS/cuDNN and the optimisers allocate their state before a capture.
+    After that a key's first call records ``fn`` into a graph (its own memory pool) and every
+    call replays it: one launch instead of hundreds, no host synchronisation. ``fn`` returns
+    None, a tensor, or a dict of tensors; a graph's outputs are cloned inside it, so they hold the
+    values of the latest replay.
+
+    Optimisers in ``fn`` must be ``capturable`` (their step counts on the device), random numbers
+    come from torch's CUDA generator (graph-safe), and nothing in ``fn`` may read the device on
+    the host. ``drop()`` forgets the graphs (after tensors they captured were replaced, e.g. on
+    loading optimiser state); the next calls warm up and capture again."""
+
+    def __init__(self, device: torch.device | str, warmup: int = 3):
+        self.device = torch.device(device)
+        if self.device.type != "cuda":
+            raise ValueError("CUDA graphs need a CUDA device")
+        self.warmup = int(warmup)
+        self._stream = None
+        self.drop()
+
+    def drop(self) -> None:
+        self._graphs: dict = {}
+        self._warm = 0
+
+    def __contains__(self, key) -> bool:
+        return key in self._graphs
+
+    def __len__(self) -> int:
+        return len(self._graphs)
+
+    def on_side_stream(self, fn):
+        """``fn()`` on the capture stream, ordered after the current stream's queued work and
+        before its later work (eager warm-up must run on the stream that is later captured)."""
+        if self._stream is None:
+            self._stream = torch.cuda.Stream(self.device)
+        current = torch.cuda.current_stream(self.device)
+        self._stream.wait_stream(current)
+        with torch.cuda.stream(self._stream):
+            out = fn()
+        current.wait_stream(self._stream)
+        return out
+
+    def __call__(self, key, fn):
+        if key in self._graphs:
+            graph, out = self._graphs[key]
+            graph.replay()
+            return out
+        if self._warm < self.warmup:
+            self._warm += 1
+            return self.on_side_stream(fn)
+        graph = torch.cuda.CUDAGraph()
+
+        def record():
+            with torch.cuda.graph(graph, stream=self._stream):
+                out = fn()
+                if torch.is_tensor(out):
+                    out = out.clone()
+                elif out is not None:
+                    out = {k: v.clone() for k, v in out.items()}
+            return out
+
+        torch.cuda.synchronize(self.device)
+        out = self.on_side_stream(record)   # recording runs nothing: replay once for this call
+        self._graphs[key] = (graph, out)
+        graph.replay()
+        return out
 
 
 # --------------------------------------------------------------------------------------------

@@ -93,7 +93,7 @@ import common  # noqa: E402
 import labelers  # noqa: E402
 from replay import ReplayBuffer  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
-from sac import (SAC, EpisodeClock, UpdatesPerTransition, add_sac_args, evaluate, make_vec_env,  # noqa: E402
+from sac import (SAC, EpisodeClock, UpdatesPerTransition, add_sac_args, apply_tf32, evaluate, make_vec_env,  # noqa: E402
                  random_actions, sac_config_from_args, take_rows)
 
 IMAGE_SIZE = 128
@@ -162,6 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--reward-bf16", action=argparse.BooleanOptionalAction, default=False,
                    help="reward-model inference (scoring new frames, relabelling, encoder features) under bfloat16 "
                         "autocast; training stays float32")
+    g.add_argument("--reward-channels-last", action=argparse.BooleanOptionalAction, default=False,
+                   help="reward model: NHWC (channels-last) convolutions, training and inference")
     g.add_argument("--relabel-batch", type=int, default=None,
                    help="images per reward-model batch when relabelling and scoring (default 256 on the CPU, 4096 on CUDA)")
 
@@ -645,6 +647,7 @@ class Trainer:
         self.device = common.resolve_device(args.device)
         self.backend = common.resolve_backend(args.backend, self.device)
         common.set_threads(args.threads)
+        apply_tf32(args)
         self.rng = common.seed_everything(args.seed)
         self.resuming = args.resume is not None
         run_path = args.run_dir or common.default_run_dir(args.env, args.config, args.seed)
@@ -674,7 +677,8 @@ class Trainer:
         self.agent = SAC(obs_dim, act_dim, sac_config_from_args(args), self.device, cuda_graphs=args.cuda_graphs,
                          compile=args.compile)
         self.ensemble = RewardEnsemble(3, IMAGE_SIZE, lr=args.reward_lr, device=self.device,
-                                       bf16_inference=args.reward_bf16)
+                                       bf16_inference=args.reward_bf16, cuda_graphs=args.cuda_graphs,
+                                       channels_last=args.reward_channels_last)
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,
                                    image_shape=(IMAGE_SIZE, IMAGE_SIZE, 3), device=self.device)
         self.labels = LabelStore(self.run, self.device)

@@ -1,6 +1,6 @@
 """The image reward: an ensemble of 3 CNNs trained from pairwise preferences (Bradley-Terry).
 
-Each member (RL-VLM-F's reward CNN):
+Each member (RL-VLM-F's reward CNN, ``RewardCNN``):
 
     uint8 RGB (H, W, 3) -> /255 -> conv 16 k5 s3 -> ReLU -> conv 32 k3 s2 -> ReLU
     -> conv 64 k3 s2 -> ReLU -> conv 128 k3 s2 -> ReLU -> flatten -> linear -> 1 -> tanh
@@ -8,14 +8,23 @@ Each member (RL-VLM-F's reward CNN):
 no padding; a 128x128 image gives 4x4x128 = 2048 features. The last layer starts small (uniform
 +-1e-3). The reward of an image is the mean of the three members' outputs.
 
+The ensemble runs as one network (``StackedRewardCNN``): member k's filters are the k-th block of
+each layer's output channels, the later layers are grouped convolutions (groups = members), and
+the heads are one batched product. When every member sees the same images (scoring, relabelling,
+features) the first layer is a plain convolution with all members' filters; in training each
+member sees its own minibatch, stacked along the channels, and the first layer is grouped too.
+Same weights, same arithmetic as three separate networks: a fraction of the kernel launches.
+
 Bradley-Terry: P(first preferred) = exp(r_a) / (exp(r_a) + exp(r_b)), i.e. a 2-way softmax over
 the two predicted rewards; the loss is the cross-entropy with the label (0 = first preferred,
 1 = second). Labels -1 ("no preference") never reach training.
 
 Training a round (``RewardEnsemble.train_round``): up to ``epochs`` passes over every stored label,
 minibatches of 64, one Adam (lr 3e-4) over all three members, each member with its own shuffling
-of the data; stop early once the training accuracy of an epoch (mean over the members) exceeds
-0.97.
+of the data; the loss is the sum of the members' mean losses. Stop early once the training
+accuracy of an epoch (mean over the members) exceeds 0.97. On CUDA the minibatch step (both
+images of every pair in one batch, forward, backward, Adam) is one CUDA graph replay; the
+minibatch images are gathered into its input buffers on the device.
 """
 
 from __future__ import annotations
@@ -24,6 +33,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+import common
 
 
 def feature_dim(image_size: int) -> int:
@@ -70,21 +81,118 @@ def bradley_terry_loss(r_a: torch.Tensor, r_b: torch.Tensor, labels: torch.Tenso
     return F.cross_entropy(logits, labels.long())
 
 
+CONV_STRIDES = (3, 2, 2, 2)
+
+
+class StackedRewardCNN(nn.Module):
+    """``n`` ``RewardCNN`` members as one network (see the module docstring). Built from members
+    (their weights are copied: a seed gives the same initial ensemble as separate networks)."""
+
+    def __init__(self, members: list[RewardCNN]):
+        super().__init__()
+        self.n = len(members)
+        convs = [[c for c in m.convs if isinstance(c, nn.Conv2d)] for m in members]
+        self.conv_w = nn.ParameterList(
+            [nn.Parameter(torch.cat([cs[i].weight.detach() for cs in convs])) for i in range(len(CONV_STRIDES))])
+        self.conv_b = nn.ParameterList(
+            [nn.Parameter(torch.cat([cs[i].bias.detach() for cs in convs])) for i in range(len(CONV_STRIDES))])
+        self.head_w = nn.Parameter(torch.cat([m.head.weight.detach() for m in members]))   # (n, F)
+        self.head_b = nn.Parameter(torch.cat([m.head.bias.detach() for m in members]))     # (n,)
+        self.grouped: bool | None = None   # grouped convolutions: None = on CUDA only (see features)
+
+    def use_grouped(self, x: torch.Tensor) -> bool:
+        return x.is_cuda if self.grouped is None else bool(self.grouped)
+
+    def features(self, x: torch.Tensor, shared: bool = True) -> torch.Tensor:
+        """Conv features (B, n, F). ``shared``: x is (B, 3, H, W), seen by every member; else x
+        is (B, 3n, H, W), channels 3k..3k+2 being member k's image. On CUDA the layers run as
+        grouped convolutions; on the CPU, where oneDNN's grouped convolutions are slower than
+        separate ones, as one convolution per member on its slice of the same weights
+        (``grouped`` = True/False forces either)."""
+        if self.use_grouped(x):
+            for i, (w, b) in enumerate(zip(self.conv_w, self.conv_b)):
+                groups = 1 if (i == 0 and shared) else self.n
+                x = F.relu(F.conv2d(x, w, b, stride=CONV_STRIDES[i], groups=groups))
+            return x.reshape(x.shape[0], self.n, -1)
+        return torch.stack([self.member_features(k, x if shared else x[:, 3 * k:3 * k + 3].contiguous())
+                            for k in range(self.n)], dim=1)
+
+    def member_features(self, k: int, x: torch.Tensor) -> torch.Tensor:
+        """Member ``k``'s conv features (B, F) of x (B, 3, H, W), on its slice of the weights."""
+        for i, (w, b) in enumerate(zip(self.conv_w, self.conv_b)):
+            o = w.shape[0] // self.n
+            x = F.relu(F.conv2d(x, w[k * o:(k + 1) * o], b[k * o:(k + 1) * o], stride=CONV_STRIDES[i]))
+        return x.flatten(1)
+
+    def member_reward(self, k: int, x: torch.Tensor) -> torch.Tensor:
+        """Member ``k``'s rewards (B,) of x (B, 3, H, W)."""
+        return torch.tanh(self.member_features(k, x) @ self.head_w[k] + self.head_b[k])
+
+    def head(self, feats: torch.Tensor) -> torch.Tensor:
+        """(B, n, F) features -> (n, B) rewards in (-1, 1)."""
+        return torch.tanh(torch.einsum("bnf,nf->nb", feats.float(), self.head_w) + self.head_b[:, None])
+
+    def forward(self, x: torch.Tensor, shared: bool = True) -> torch.Tensor:
+        return self.head(self.features(x, shared))
+
+    def member(self, k: int, image_size: int = 128) -> RewardCNN:
+        """Member ``k`` as a separate ``RewardCNN`` (a copy of its weights)."""
+        net = RewardCNN(image_size).to(self.head_w.device)
+        convs = [c for c in net.convs if isinstance(c, nn.Conv2d)]
+        with torch.no_grad():
+            for c, w, b in zip(convs, self.conv_w, self.conv_b):
+                o = c.out_channels
+                c.weight.copy_(w[k * o:(k + 1) * o])
+                c.bias.copy_(b[k * o:(k + 1) * o])
+            net.head.weight.copy_(self.head_w[k:k + 1])
+            net.head.bias.copy_(self.head_b[k:k + 1])
+        return net
+
+
+def member_input(images: torch.Tensor) -> torch.Tensor:
+    """uint8 (..., n, H, W, 3), one image per member in the n axis (any strides) -> float
+    (B, 3n, H, W) in [0, 1], B the product of the leading axes: the input of
+    ``StackedRewardCNN.features(x, shared=False)``."""
+    *lead, n, h, w, c = images.shape
+    x = torch.empty((*lead, n, c, h, w), dtype=torch.float32, device=images.device)
+    x.copy_(images.movedim(-1, -3))
+    return x.view(-1, n * c, h, w).div_(255.0)
+
+
 class RewardEnsemble:
-    """Three ``RewardCNN`` members, one Adam over all of them."""
+    """Three ``RewardCNN`` members (one ``StackedRewardCNN``), one Adam over all of them."""
 
     def __init__(self, n_members: int = 3, image_size: int = 128, lr: float = 3e-4,
-                 device: torch.device | str = "cpu", seed: int | None = None, bf16_inference: bool = False):
+                 device: torch.device | str = "cpu", seed: int | None = None, bf16_inference: bool = False,
+                 cuda_graphs: bool = True, channels_last: bool = False):
         self.device = torch.device(device)
         # inference only (scoring, relabelling, pool features): the convolutions under bfloat16
         # autocast, the linear head and tanh in float32; training always runs in float32
         self.bf16_inference = bool(bf16_inference)
         if seed is not None:
             torch.manual_seed(seed)
-        self.members = nn.ModuleList([RewardCNN(image_size) for _ in range(n_members)]).to(self.device)
-        self.opt = torch.optim.Adam(self.members.parameters(), lr=lr)
+        self.n_members = int(n_members)
+        self.net = StackedRewardCNN([RewardCNN(image_size) for _ in range(n_members)]).to(self.device)
         self.image_size = image_size
+        self.lr = lr
+        # NHWC layout for the convolutions (inputs and filters), which cuDNN's tensor-core
+        # kernels prefer; the same numbers either way
+        self.channels_last = bool(channels_last)
+        if channels_last:
+            for w in self.net.conv_w:
+                w.data = w.data.contiguous(memory_format=torch.channels_last)
+        # on CUDA: fused and capturable Adam (a CUDA graph replays the whole minibatch step)
+        self.cuda_graphs = bool(cuda_graphs) and self.device.type == "cuda"
+        extra = dict(fused=True, capturable=True) if self.device.type == "cuda" else {}
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=lr, **extra)
+        self._graphs = common.CudaGraphs(self.device) if self.cuda_graphs else None
+        self._static: dict = {}        # per minibatch size: the graph's input buffers
+        self._loss_sum = torch.zeros((), device=self.device)
+        self._correct = torch.zeros((), dtype=torch.long, device=self.device)
         self.rounds_trained = 0
+
+    def _layout(self, x: torch.Tensor) -> torch.Tensor:
+        return x.contiguous(memory_format=torch.channels_last) if self.channels_last else x
 
     # -- inference
     def _autocast(self):
@@ -93,15 +201,14 @@ class RewardEnsemble:
     @torch.no_grad()
     def member_rewards(self, images, batch_size: int = 256) -> torch.Tensor:
         """(n_members, B) rewards for uint8 images (B, H, W, 3)."""
-        self.members.eval()
         out = []
         for start in range(0, len(images), batch_size):
-            x = to_input(images[start:start + batch_size], self.device)
+            x = self._layout(to_input(images[start:start + batch_size], self.device))
             with self._autocast():
-                feats = [m.features(x) for m in self.members]
-            out.append(torch.stack([torch.tanh(m.head(f.float())).squeeze(-1) for m, f in zip(self.members, feats)]))
+                feats = self.net.features(x)
+            out.append(self.net.head(feats))
         if not out:
-            return torch.zeros((len(self.members), 0), device=self.device)
+            return torch.zeros((self.n_members, 0), device=self.device)
         return torch.cat(out, dim=1)
 
     def reward(self, images, batch_size: int = 256) -> torch.Tensor:
@@ -111,15 +218,59 @@ class RewardEnsemble:
     @torch.no_grad()
     def features(self, images, batch_size: int = 256) -> torch.Tensor:
         """Concatenated conv features of all members, (B, n_members * 2048)."""
-        self.members.eval()
         out = []
         for start in range(0, len(images), batch_size):
-            x = to_input(images[start:start + batch_size], self.device)
+            x = self._layout(to_input(images[start:start + batch_size], self.device))
             with self._autocast():
-                out.append(torch.cat([m.features(x) for m in self.members], dim=1).float())
-        return torch.cat(out) if out else torch.zeros((0, len(self.members) * feature_dim(self.image_size)))
+                out.append(self.net.features(x).flatten(1).float())
+        return torch.cat(out) if out else torch.zeros((0, self.n_members * feature_dim(self.image_size)))
 
     # -- training
+    def _step(self, images: torch.Tensor, labels: torch.Tensor) -> None:
+        """One Adam step on one minibatch per member. images: uint8 (2, n*b, H, W, 3), [0] the
+        first and [1] the second images of the pairs, member-major (member k's b pairs at rows
+        k*b..k*b+b-1); labels (n*b,). Loss and correct answers accumulate on the device."""
+        n = self.n_members
+        b = labels.shape[0] // n
+        h, w, c = images.shape[2:]
+        if self.net.use_grouped(images):   # every member and both images of every pair in one batch
+            x = member_input(images.view(2, n, b, h, w, c).transpose(1, 2))   # (2b, 3n, H, W)
+            r = self.net(self._layout(x), shared=False)                 # (n, 2b): per member, b first images then b second
+        else:                # oneDNN is faster on separate batches of 64
+            r = torch.stack([torch.cat([self.net.member_reward(k, to_input(images[j, k * b:(k + 1) * b], images.device))
+                                        for j in (0, 1)]) for k in range(n)])
+        ra, rb = r[:, :b], r[:, b:]
+        y = labels.view(n, b)
+        # the sum over members of each member's mean Bradley-Terry loss
+        loss = F.cross_entropy(torch.stack([ra, rb], dim=-1).reshape(n * b, 2), labels) * n
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        with torch.no_grad():
+            self._loss_sum += loss.detach() * b
+            self._correct += ((rb > ra).long() == y).sum()
+
+    def _minibatch(self, a: torch.Tensor, b: torch.Tensor, y: torch.Tensor, idx: torch.Tensor,
+                   full: bool) -> None:
+        """Gather the pairs ``idx`` (member-major, (n*bs,)) and take one step. Full-size
+        minibatches are gathered into fixed input buffers, and on CUDA the step is the replay of
+        a graph captured on them; the last, smaller minibatch of an epoch runs eagerly."""
+        size = idx.shape[0]
+        if not full:
+            self._step(torch.stack([a[idx], b[idx]]), y[idx])
+            return
+        if size not in self._static:
+            self._static[size] = (torch.empty((2, size, *a.shape[1:]), dtype=torch.uint8, device=self.device),
+                                  torch.empty(size, dtype=torch.long, device=self.device))
+        images, labels = self._static[size]
+        torch.index_select(a, 0, idx, out=images[0])
+        torch.index_select(b, 0, idx, out=images[1])
+        torch.index_select(y, 0, idx, out=labels)
+        if self._graphs is None:
+            self._step(images, labels)
+        else:
+            self._graphs(("step", size), lambda: self._step(images, labels))
+
     def train_round(self, images_a, images_b, labels: np.ndarray,
                     epochs: int = 5, batch_size: int = 64, early_stop_acc: float = 0.97,
                     rng: np.random.Generator | None = None) -> dict:
@@ -138,31 +289,27 @@ class RewardEnsemble:
         if not keep.all():
             rows = torch.as_tensor(np.flatnonzero(keep), device=a.device)
             a, b = a[rows], b[rows]
-        a, b = a.to(self.device), b.to(self.device)
+        a, b = a.to(self.device).contiguous(), b.to(self.device).contiguous()
         y_t = torch.as_tensor(labels[keep], dtype=torch.long, device=self.device)
-        self.members.train()
+        m = self.n_members
+        full = n // batch_size
+        self.net.train()
         for epoch in range(epochs):
-            orders = [torch.as_tensor(rng.permutation(n), device=self.device) for _ in self.members]
-            loss_sum = torch.zeros((), device=self.device)
-            correct = torch.zeros((), device=self.device)
-            for start in range(0, n, batch_size):
-                total_loss = 0.0
-                for member, order in zip(self.members, orders):   # each member its own shuffling
-                    idx = order[start:start + batch_size]
-                    ra, rb = member(to_input(a[idx], self.device)), member(to_input(b[idx], self.device))
-                    yi = y_t[idx]
-                    total_loss = total_loss + bradley_terry_loss(ra, rb, yi)
-                    correct += ((rb > ra).long() == yi).sum()
-                self.opt.zero_grad(set_to_none=True)
-                total_loss.backward()
-                self.opt.step()
-                loss_sum += total_loss.detach() * len(idx)
-            acc = float(correct) / (n * len(self.members))
-            stats.update(epochs=epoch + 1, loss=float(loss_sum) / (n * len(self.members)), acc=acc)
+            # each member its own shuffling; minibatch s takes rows s*bs.. of every member's order
+            orders = torch.as_tensor(np.stack([rng.permutation(n) for _ in range(m)]), device=self.device)
+            steps = orders[:, :full * batch_size].reshape(m, full, batch_size).transpose(0, 1).reshape(full, m * batch_size)
+            self._loss_sum.zero_()
+            self._correct.zero_()
+            for s in range(full):
+                self._minibatch(a, b, y_t, steps[s], full=True)
+            if full * batch_size < n:
+                self._minibatch(a, b, y_t, orders[:, full * batch_size:].reshape(-1), full=False)
+            acc = float(self._correct) / (n * m)
+            stats.update(epochs=epoch + 1, loss=float(self._loss_sum) / (n * m), acc=acc)
             if acc > early_stop_acc:
                 break
         self.rounds_trained += 1
-        self.members.eval()
+        self.net.eval()
         return stats
 
     @torch.no_grad()
@@ -178,10 +325,15 @@ class RewardEnsemble:
 
     # -- checkpointing
     def state_dict(self) -> dict:
-        return {"members": self.members.state_dict(), "opt": self.opt.state_dict(),
+        return {"net": self.net.state_dict(), "opt": self.opt.state_dict(),
                 "rounds_trained": self.rounds_trained}
 
     def load_state_dict(self, state: dict) -> None:
-        self.members.load_state_dict(state["members"])
+        if "members" in state:
+            raise ValueError("this reward-model state is from before the stacked ensemble (2026-12-14); "
+                             "it cannot be loaded by this version")
+        self.net.load_state_dict(state["net"])
         self.opt.load_state_dict(state["opt"])
         self.rounds_trained = int(state["rounds_trained"])
+        if self._graphs is not None:
+            self._graphs.drop()    # the optimiser's state tensors were replaced

@@ -173,6 +173,14 @@ def add_sac_args(parser: argparse.ArgumentParser) -> None:
                    help="on CUDA: capture the SAC update in CUDA graphs and replay them (no effect on the CPU)")
     g.add_argument("--compile", action=argparse.BooleanOptionalAction, default=False,
                    help="on CUDA: torch.compile the SAC loss functions (fused kernels; compiling takes a minute once)")
+    g.add_argument("--tf32", action=argparse.BooleanOptionalAction, default=False,
+                   help="on CUDA: float32 matrix products on TF32 tensor cores (10-bit mantissa inputs, float32 "
+                        "accumulation; PyTorch's default already does this for convolutions)")
+
+
+def apply_tf32(args: argparse.Namespace) -> None:
+    """``--tf32``: TF32 tensor-core matmuls (a process-wide torch setting)."""
+    torch.backends.cuda.matmul.allow_tf32 = bool(getattr(args, "tf32", False))
 
 
 def sac_config_from_args(args: argparse.Namespace) -> SACConfig:
@@ -224,7 +232,7 @@ class SAC:
         self.target_entropy = -float(act_dim)
         self.num_updates = 0
         self.info: dict = {}
-        self._stream = None   # CUDA stream the graphs are captured on
+        self._graphs = common.CudaGraphs(self.device, GRAPH_WARMUP) if self.cuda_graphs else None
         self.critic = None
         self.reset_critic()
 
@@ -256,7 +264,8 @@ class SAC:
     def _drop_graphs(self) -> None:
         """Forget captured graphs (they refer to tensors that were just replaced); the next
         ``GRAPH_WARMUP`` updates run eagerly, then the graphs are captured again."""
-        self._graphs, self._warm = {}, 0
+        if self.cuda_graphs:
+            self._graphs.drop()
 
     @property
     def alpha(self) -> torch.Tensor:
@@ -346,53 +355,19 @@ class SAC:
 
     def update_from(self, buffer, n: int) -> dict:
         """``n`` updates, each on a minibatch of ``cfg.batch_size`` that ``buffer`` samples on the
-        device; through CUDA graphs where enabled. Returns the diagnostics of the last one."""
+        device; through CUDA graphs where enabled (one per (actor, target) schedule pattern,
+        sampling included). Returns the diagnostics of the last one."""
         if not self.cuda_graphs:
             for _ in range(int(n)):
                 self.update(buffer.sample(self.cfg.batch_size))
             return self.info
         for _ in range(int(n)):
             flags = self._schedule()
-            key = (id(buffer), flags)
-            if key not in self._graphs and self._warm < GRAPH_WARMUP:
-                self._on_side_stream(lambda: self.update(buffer.sample(self.cfg.batch_size)))
-                self._warm += 1
-                continue
-            if key not in self._graphs:
-                self._capture(buffer, flags)
-            graph, out = self._graphs[key]
-            graph.replay()
+            out = self._graphs((id(buffer), flags),
+                               lambda: self._update_step(buffer.sample(self.cfg.batch_size), *flags))
             self._count()
             self.info.update(out)
         return self.info
-
-    def _on_side_stream(self, fn):
-        """Run ``fn`` on the capture stream, ordered after and before the current stream's work
-        (eager warm-up before a capture must run on the stream that is captured)."""
-        if self._stream is None:
-            self._stream = torch.cuda.Stream(self.device)
-        current = torch.cuda.current_stream(self.device)
-        self._stream.wait_stream(current)
-        with torch.cuda.stream(self._stream):
-            out = fn()
-        current.wait_stream(self._stream)
-        return out
-
-    def _capture(self, buffer, flags: tuple[bool, bool]) -> None:
-        """Record one update (sampling included) with these flags into a CUDA graph (each graph
-        with its own small memory pool, so replays in any order are safe). The diagnostics
-        are cloned inside the graph: ``out`` holds the values of its latest replay."""
-        graph = torch.cuda.CUDAGraph()
-
-        def record():
-            with torch.cuda.graph(graph, stream=self._stream):
-                info = self._update_step(buffer.sample(self.cfg.batch_size), *flags)
-                out = {k: v.clone() for k, v in info.items()}
-            return out
-
-        torch.cuda.synchronize(self.device)
-        out = self._on_side_stream(record)
-        self._graphs[(id(buffer), flags)] = (graph, out)
 
     # -- checkpointing
     def state_dict(self) -> dict:
@@ -587,6 +562,7 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     device = common.resolve_device(args.device)
     common.set_threads(args.threads)
+    apply_tf32(args)
     rng = common.seed_everything(args.seed)
     run = common.RunDir(args.run_dir or common.default_run_dir(args.env, f"sac-{args.reward}", args.seed))
     config = dict(vars(args), device=str(device), script="train/sac.py", **common.code_version())
