@@ -144,6 +144,11 @@ class FrankaVectorEnv(VectorEnv):
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
         self._last_action = np.zeros((self.num_envs, 8), dtype=np.float32)
         self._goal = np.zeros((self.num_envs, 3), dtype=np.float64)
+        # each env's initial state of its current episode, where a physics blow-up restarts it
+        m = self.model
+        self._init_qpos = np.zeros((self.num_envs, m.nq))
+        self._init_ctrl = np.zeros((self.num_envs, m.nu))
+        self._init_mocap = np.zeros((self.num_envs, m.nmocap, 3))
 
     # ------------------------------------------------------------------------------ model
     def _index_model(self):
@@ -237,11 +242,23 @@ class FrankaVectorEnv(VectorEnv):
     def _reset_one(self, i: int):
         d = self._datas[i]
         self._goal[i] = self._initial_state(d, self._rngs[i])
+        self._init_qpos[i], self._init_ctrl[i], self._init_mocap[i] = d.qpos, d.ctrl, d.mocap_pos
         for w in _BAD_WARNINGS:
             d.warning[w].number = 0
         self._elapsed[i] = 0
         self._last_action[i] = 0.0
         self._needs_reset[i] = False
+
+    def _restart_episode(self, i: int):
+        """After a physics blow-up: put env ``i`` back in the initial state of its current
+        episode (same goal, zero velocities, last action zero). Its episode clock runs on."""
+        m, d = self.model, self._datas[i]
+        mujoco.mj_resetData(m, d)
+        d.qpos[:], d.ctrl[:], d.mocap_pos[:] = self._init_qpos[i], self._init_ctrl[i], self._init_mocap[i]
+        mujoco.mj_forward(m, d)
+        for w in _BAD_WARNINGS:
+            d.warning[w].number = 0
+        self._last_action[i] = 0.0
 
     def _reset_many(self, idx: np.ndarray):
         for i in idx:
@@ -321,7 +338,9 @@ class FrankaVectorEnv(VectorEnv):
         self._last_action[~resetting] = a[~resetting].astype(np.float32)
 
         # physics blow-ups: MuJoCo flags non-finite state/acceleration with a warning and resets
-        # the MjData to the model's defaults; we give that env a fresh episode and say so.
+        # the MjData to the model's defaults; we put that env back in the initial state of its
+        # current episode and say so (info["physics_reset"]). Its episode clock runs on, so every
+        # episode still lasts max_episode_steps (the warp backend does the same on the device).
         blowup = np.zeros(self.num_envs, dtype=bool)
         for i, d in enumerate(self._datas):
             if resetting[i]:
@@ -330,9 +349,9 @@ class FrankaVectorEnv(VectorEnv):
                 np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
             ):
                 blowup[i] = True
-                self._reset_one(i)
+                self._restart_episode(i)
 
-        self._elapsed[~resetting & ~blowup] += 1
+        self._elapsed[~resetting] += 1
         obs, success, progress = self._observe()
         truncated = (self._elapsed >= self.max_episode_steps) & ~resetting
         terminated = np.zeros(self.num_envs, dtype=bool)

@@ -189,25 +189,37 @@ def test_bad_actions():
 
 
 def test_physics_blowup_resets_only_that_env():
-    env = make("FrankaOpenDrawer-v0", 3)
+    """A non-finite state puts that env back in the initial state of its current episode (same
+    goal, at rest); its episode clock runs on, so it truncates with the others."""
+    env, ref = make("FrankaOpenDrawer-v0", 3, max_episode_steps=8), make("FrankaOpenDrawer-v0", 3, max_episode_steps=8)
     env.reset(seed=0)
-    a = np.zeros((3, 8), np.float32)
+    ref.reset(seed=0)
+    venv = env.unwrapped
+    q0 = np.stack([d.qpos.copy() for d in venv._datas])
+    goal0 = venv._goal.copy()
+    a = np.full((3, 8), 0.4, np.float32)
     for _ in range(5):
         env.step(a)
-    venv = env.unwrapped
-    before = venv.state().ee.copy()
+        ref.step(a)
     venv._datas[1].qvel[0] = np.nan  # inject a non-finite state into env 1
     obs, _, term, trunc, info = env.step(a)
+    obs_ref = ref.step(a)[0]
     assert info["physics_reset"].tolist() == [False, True, False]
+    assert info["_physics_reset"].tolist() == [False, True, False]
     assert np.isfinite(obs).all()
-    assert venv._elapsed.tolist() == [6, 0, 6]  # env 1 started a fresh episode
+    assert venv._elapsed.tolist() == [6, 6, 6]  # the episode clock runs on
+    np.testing.assert_array_equal(venv._datas[1].qpos, q0[1])  # its episode's initial state
+    np.testing.assert_array_equal(venv._datas[1].qvel, 0.0)
+    np.testing.assert_array_equal(venv._goal, goal0)
     np.testing.assert_array_equal(obs[1, -8:], 0.0)
     assert not term.any() and not trunc.any()
-    # the other envs went on undisturbed
-    assert np.allclose(venv.state().ee[[0, 2]], before[[0, 2]], atol=0.05)
-    obs, _, _, _, info = env.step(a)
-    assert "physics_reset" not in info
-    env.close()
+    # the other envs went on undisturbed (as in an env without the blow-up)
+    np.testing.assert_array_equal(obs[[0, 2]], obs_ref[[0, 2]])
+    obs, _, _, trunc, info = env.step(a)
+    assert "physics_reset" not in info and not trunc.any()
+    obs, _, _, trunc, info = env.step(a)
+    assert trunc.tolist() == [True, True, True]  # all at max_episode_steps
+    env.close(), ref.close()
 
 
 def test_actions_map_to_joint_targets_and_back():
