@@ -47,13 +47,18 @@ def test_relabel_covers_wrapped_buffer():
         return images.float().mean(dim=(1, 2, 3))   # the id written into the image
 
     n = buf.relabel(reward_fn, batch_size=3)
-    assert n == 10 and sum(calls) == 10 and max(calls) == 3
+    # batches of exactly 3 (one shape for shape-tuned kernels): the last one overlaps
+    assert n == 10 and calls == [3, 3, 3, 3]
     # every slot, before and after the write position, got the reward of its own image
     assert torch.equal(buf.reward, buf.obs[:, 0])
     assert sorted(buf.reward.tolist()) == list(range(15, 25))
     assert (buf.reward != -99).all()
     # stored_indices lists them oldest first
     assert buf.obs[buf.stored_indices(), 0].tolist() == list(range(15, 25))
+    small = ReplayBuffer(10, OBS, ACT, IMG)
+    _add(small, range(2))
+    calls.clear()
+    assert small.relabel(reward_fn, batch_size=3) == 2 and calls == [2]   # fewer than a batch stored
 
 
 def test_memory_check_refuses_impossible_capacity():

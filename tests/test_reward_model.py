@@ -203,3 +203,16 @@ def test_cuda_graph_training_matches_eager_on_cuda():
         tol = dict(rtol=1e-3, atol=1e-5) if opt == "sgd" else dict(rtol=1e-2, atol=3e-4)
         for p0, p1 in zip(e0.net.parameters(), e1.net.parameters()):
             torch.testing.assert_close(p0, p1, **tol)
+
+
+def test_bf16_training_path_learns():
+    """--reward-bf16-training: the grouped (CUDA) path's convolutions under bfloat16 autocast,
+    run here on the CPU; it still learns the synthetic preference."""
+    rng = np.random.default_rng(0)
+    a, b, y = _brightness_pairs(128, rng)
+    ens = RewardEnsemble(3, 128, seed=0, bf16_training=True)
+    ens.net.grouped = True
+    stats = ens.train_round(a, b, y, epochs=4, batch_size=64, rng=rng)
+    assert stats["epochs"] >= 1 and np.isfinite(stats["loss"])
+    ta, tb, ty = _brightness_pairs(100, np.random.default_rng(7))
+    assert ens.accuracy(ta, tb, ty) > 0.8

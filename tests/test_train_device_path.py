@@ -37,11 +37,11 @@ def test_episode_clock_matches_the_real_env():
     env.close()
 
 
-def test_episode_clock_physics_reset_and_disagreement():
+def test_episode_clock_ignores_physics_resets_and_catches_disagreement():
     clock = EpisodeClock(2, max_steps=3)
     clock.step({})
-    clock.step({"physics_reset": torch.tensor([True, False])})   # env 0 restarted its episode
-    assert clock.step({}).tolist() == [False, True]
+    clock.step({"physics_reset": torch.tensor([True, False])})   # a blow-up: the episode clock runs on
+    assert clock.step({}).tolist() == [True, True]
     with pytest.raises(RuntimeError, match="bookkeeping"):
         clock.check(np.zeros(2, bool), np.zeros(2, bool))
 

@@ -107,6 +107,7 @@ REWARD_LAYOUTS = ("float32", "bf16-autocast", "float32+channels-last", "bf16-aut
 def bench_reward(args, device) -> list[dict]:
     """Inference of the stacked ensemble: one step's frames and a relabel of
     ``--relabel-images`` stored images, per dtype/layout (bf16 and channels-last only on CUDA)."""
+    torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)
     rows = []
     gen = torch.Generator(device="cpu").manual_seed(0)
     frames = torch.randint(0, 256, (args.num_envs, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
@@ -120,14 +121,16 @@ def bench_reward(args, device) -> list[dict]:
         step = timed(lambda: ens.reward(frames), device, max(args.repeats, 20))
         ens.reward(stored[:batch], batch)
         rel = timed(lambda: ens.reward(stored, batch), device, args.repeats)
-        rows.append({"part": "reward", "dtype": layout,
+        rows.append({"part": "reward", "dtype": layout, "cudnn_benchmark": bool(args.cudnn_benchmark),
                      "score_step_ms": round(1000 * statistics.median(step), 3), "step_images": args.num_envs,
                      "relabel_images_per_s": round(args.relabel_images / statistics.median(rel)),
                      "relabel_images": args.relabel_images, "relabel_batch": batch})
+    torch.backends.cudnn.benchmark = False
     return rows
 
 
-REWARD_TRAIN_VARIANTS = ("eager", "cuda-graph", "cuda-graph+channels-last")
+REWARD_TRAIN_VARIANTS = ("eager", "cuda-graph", "cuda-graph+channels-last", "cuda-graph+bf16",
+                         "cuda-graph+channels-last+bf16")
 
 
 def bench_reward_train(args, device) -> list[dict]:
@@ -148,7 +151,7 @@ def bench_reward_train(args, device) -> list[dict]:
     rows = []
     for variant in variants:
         ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, cuda_graphs="graph" in variant,
-                             channels_last="channels-last" in variant)
+                             channels_last="channels-last" in variant, bf16_training="bf16" in variant)
         rng = np.random.default_rng(0)
         fit = lambda: ens.train_round(a, b, y, epochs=1, batch_size=64, early_stop_acc=2.0, rng=rng)  # noqa: E731
         fit()   # warm-up and capture
@@ -277,7 +280,7 @@ def table(rows: list[dict]) -> str:
             lines.append(f"SAC update ({r['mode']}, batch {r['batch']}): {r['ms_per_update']:.3f} ms "
                          f"({r['updates_per_s']:,.0f} updates/s; first 10 updates incl. capture/compile {r['setup_s']} s)")
         elif p == "reward":
-            lines.append(f"reward model ({r['dtype']}): scoring {r['step_images']} frames {r['score_step_ms']:.2f} ms; "
+            lines.append(f"reward model ({r['dtype']}, cudnn.benchmark {r['cudnn_benchmark']}): scoring {r['step_images']} frames {r['score_step_ms']:.2f} ms; "
                          f"relabel {r['relabel_images_per_s']:,} images/s")
         elif p == "reward_train":
             lines.append(f"reward training ({r['variant']}, cudnn.benchmark {r['cudnn_benchmark']}): one epoch over "
@@ -315,7 +318,7 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--label-rounds", type=int, default=60, help="labels part: rounds of 40 pairs")
     p.add_argument("--reward-train-variants", default=",".join(REWARD_TRAIN_VARIANTS),
                    help="reward_train part: which training paths to time (the CUDA ones only on CUDA)")
-    p.add_argument("--cudnn-benchmark", action="store_true", help="reward_train part: torch.backends.cudnn.benchmark")
+    p.add_argument("--cudnn-benchmark", action="store_true", help="reward and reward_train parts: torch.backends.cudnn.benchmark")
     p.add_argument("--train-pairs", type=int, default=2000, help="reward_train part: labelled pairs of the timed epoch")
     p.add_argument("--env-counts", default="10,50", help="env part: env counts to time")
     p.add_argument("--env-steps", type=int, default=100, help="env part: steps per timed block")

@@ -162,6 +162,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--reward-bf16", action=argparse.BooleanOptionalAction, default=False,
                    help="reward-model inference (scoring new frames, relabelling, encoder features) under bfloat16 "
                         "autocast; training stays float32")
+    g.add_argument("--reward-bf16-training", action=argparse.BooleanOptionalAction, default=False,
+                   help="reward model: training convolutions under bfloat16 autocast (mixed precision; weights, "
+                        "optimiser and loss stay float32)")
+    g.add_argument("--cudnn-benchmark", action=argparse.BooleanOptionalAction, default=True,
+                   help="on CUDA: let cuDNN time its convolution algorithms once per input shape (the reward model's "
+                        "shapes are fixed: minibatches of 64 pairs, relabel batches of --relabel-batch)")
     g.add_argument("--reward-channels-last", action=argparse.BooleanOptionalAction, default=False,
                    help="reward model: NHWC (channels-last) convolutions, training and inference")
     g.add_argument("--relabel-batch", type=int, default=None,
@@ -678,7 +684,10 @@ class Trainer:
                          compile=args.compile)
         self.ensemble = RewardEnsemble(3, IMAGE_SIZE, lr=args.reward_lr, device=self.device,
                                        bf16_inference=args.reward_bf16, cuda_graphs=args.cuda_graphs,
-                                       channels_last=args.reward_channels_last)
+                                       channels_last=args.reward_channels_last,
+                                       bf16_training=args.reward_bf16_training)
+        if self.device.type == "cuda":
+            torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,
                                    image_shape=(IMAGE_SIZE, IMAGE_SIZE, 3), device=self.device)
         self.labels = LabelStore(self.run, self.device)

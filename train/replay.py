@@ -163,16 +163,17 @@ class ReplayBuffer:
     def relabel(self, reward_fn, batch_size: int = 256) -> int:
         """Rewrite the reward of every stored entry with ``reward_fn(images uint8 (B,H,W,3)) ->
         (B,)``, in batches of ``batch_size``; covers all ``size`` slots, wrapped or not.
-        Returns the number of entries relabelled."""
+        Every batch has ``batch_size`` images once the buffer holds that many (the last one
+        ends at ``size`` and overlaps the one before), so kernels tuned per input shape
+        (cuDNN's benchmark mode) see a single shape. Returns the number of entries relabelled."""
         if self.images is None:
             raise ValueError("relabel needs a buffer that stores images")
-        done = 0
         for start in range(0, self.size, batch_size):
             stop = min(start + batch_size, self.size)
+            start = max(0, stop - batch_size)
             r = reward_fn(self.images[start:stop])
             self.reward[start:stop] = torch.as_tensor(r, dtype=torch.float32, device=self.device).reshape(-1)
-            done += stop - start
-        return done
+        return self.size
 
     # -- persistence (optional: part of a checkpoint when small enough)
     def stored_bytes(self) -> int:

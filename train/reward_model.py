@@ -164,11 +164,14 @@ class RewardEnsemble:
 
     def __init__(self, n_members: int = 3, image_size: int = 128, lr: float = 3e-4,
                  device: torch.device | str = "cpu", seed: int | None = None, bf16_inference: bool = False,
-                 cuda_graphs: bool = True, channels_last: bool = False):
+                 cuda_graphs: bool = True, channels_last: bool = False, bf16_training: bool = False):
         self.device = torch.device(device)
         # inference only (scoring, relabelling, pool features): the convolutions under bfloat16
         # autocast, the linear head and tanh in float32; training always runs in float32
         self.bf16_inference = bool(bf16_inference)
+        # training's forward and backward convolutions under bfloat16 autocast (float32 weights,
+        # optimiser and loss): mixed precision, off by default
+        self.bf16_training = bool(bf16_training)
         if seed is not None:
             torch.manual_seed(seed)
         self.n_members = int(n_members)
@@ -235,7 +238,9 @@ class RewardEnsemble:
         h, w, c = images.shape[2:]
         if self.net.use_grouped(images):   # every member and both images of every pair in one batch
             x = member_input(images.view(2, n, b, h, w, c).transpose(1, 2))   # (2b, 3n, H, W)
-            r = self.net(self._layout(x), shared=False)                 # (n, 2b): per member, b first images then b second
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16_training):
+                feats = self.net.features(self._layout(x), shared=False)
+            r = self.net.head(feats)                 # (n, 2b): per member, b first images then b second
         else:                # oneDNN is faster on separate batches of 64
             r = torch.stack([torch.cat([self.net.member_reward(k, to_input(images[j, k * b:(k + 1) * b], images.device))
                                         for j in (0, 1)]) for k in range(n)])

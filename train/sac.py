@@ -423,9 +423,10 @@ class EpisodeClock:
     """Which envs' next ``step()`` only resets them (gymnasium's NextStep autoreset), known on
     the host without reading the env's device arrays.
 
-    Every episode of these reward-free tasks lasts ``max_steps`` (they never terminate); an env
-    whose physics blew up restarts its episode at once (``info["physics_reset"]``, rare). So the
-    host can count, and the GPU loop need not copy ``terminated | truncated`` back every step.
+    Every episode of these reward-free tasks lasts ``max_steps``: they never terminate, and an env
+    whose physics blew up goes back to its episode's initial state with its episode clock running
+    on (``info["physics_reset"]``). So the host can count, and the GPU loop need not copy
+    ``terminated | truncated`` back every step.
     ``check(terminated, truncated)`` compares the count with the env's own flags (the loops call
     it when they synchronise anyway, at evaluation) and raises if they ever disagree.
     """
@@ -442,8 +443,6 @@ class EpisodeClock:
     def step(self, info: dict) -> np.ndarray:
         """Advance after one ``env.step``; returns (and keeps) the autoreset mask for the next."""
         self.steps = np.where(self.pending, 0, self.steps + 1)
-        if "physics_reset" in info:
-            self.steps[common.to_numpy(info["physics_reset"]).astype(bool)] = 0
         self.pending = self.steps >= self.max_steps
         return self.pending
 
