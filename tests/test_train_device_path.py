@@ -140,3 +140,32 @@ def test_code_digest_follows_the_source(tmp_path):
     with open(tmp_path / "train" / "sac.py", "a") as f:
         f.write("\n# changed\n")
     assert digest() != common.code_digest()
+
+
+def test_evaluate_matches_a_step_by_step_reference():
+    """evaluate() reads nothing back before the episode length; its success / success_final /
+    final_progress equal a plain per-step reference on the same seeded episodes (3 episodes on 2
+    envs: two rounds, the second only partly counted)."""
+    import gymnasium
+
+    import franka_pref_envs  # noqa: F401
+    from sac import evaluate
+
+    agent = SAC(33, 8, SACConfig(hidden=16), "cpu")
+    env = gymnasium.make_vec("FrankaPushButton-v0", num_envs=2, max_episode_steps=12)
+    got = evaluate(agent, env, 3, seed=5)
+    ever, final, prog = [], [], []
+    for r in range(2):
+        obs, _ = env.reset(seed=5 + 2 * r)
+        hit = np.zeros(2, bool)
+        for _ in range(12):
+            obs, _, term, trunc, info = env.step(agent.act(obs, deterministic=True))
+            hit |= info["success"]
+        assert trunc.all() and not term.any()
+        ever += hit.tolist()
+        final += info["success"].tolist()
+        prog += info["progress"].tolist()
+    assert got["episodes"] == 3
+    assert got["success"] == np.mean(ever[:3]) and got["success_final"] == np.mean(final[:3])
+    assert abs(got["final_progress"] - np.mean(np.float32(prog[:3]))) < 1e-6
+    env.close()

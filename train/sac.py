@@ -485,25 +485,31 @@ def evaluate(agent: SAC, eval_env, episodes: int, seed: int) -> dict:
     """
     n = eval_env.num_envs
     np_ = common.to_numpy
+    # the env's episode length: until then no step can end an episode of these tasks, so the
+    # loop reads nothing back (on the GPU backend success and progress accumulate on the device)
+    min_steps = int(getattr(eval_env.unwrapped, "max_episode_steps", 1) or 1)
     ever, final, progress = [], [], []
     rounds = math.ceil(episodes / n)
     for r in range(rounds):
         obs, _ = eval_env.reset(seed=seed + r * n)
-        hit = np.zeros(n, bool)
-        done = np.zeros(n, bool)
-        last_success = np.zeros(n, bool)
-        last_progress = np.zeros(n, np.float32)
-        while not done.all():
+        hit = last_success = last_progress = done = None
+        steps = 0
+        while True:
             obs, _, term, trunc, info = eval_env.step(agent.act(obs, deterministic=True))
-            live = ~done
-            succ = np_(info["success"]).astype(bool)
-            hit |= succ & live
-            last_success = np.where(live, succ, last_success)
-            last_progress = np.where(live, np_(info["progress"]).astype(np.float32), last_progress)
-            done |= np_(term).astype(bool) | np_(trunc).astype(bool)
-        ever += hit.tolist()
-        final += last_success.tolist()
-        progress += last_progress.tolist()
+            steps += 1
+            succ, prog, ended = info["success"] != 0, info["progress"], (term != 0) | (trunc != 0)
+            if done is None:
+                hit, last_success, last_progress, done = succ, succ, prog, ended
+            else:   # envs whose episode already ended keep their values
+                hit = hit | (succ & ~done)
+                last_success = (done & last_success) | (~done & succ)
+                last_progress = last_progress * done + prog * ~done
+                done = done | ended
+            if steps >= min_steps and bool(done.all()):
+                break
+        ever += np_(hit).astype(bool).tolist()
+        final += np_(last_success).astype(bool).tolist()
+        progress += np_(last_progress).astype(np.float32).tolist()
     ever, final, progress = ever[:episodes], final[:episodes], progress[:episodes]
     return {"success": float(np.mean(ever)), "success_final": float(np.mean(final)),
             "final_progress": float(np.mean(progress)), "episodes": len(ever)}
