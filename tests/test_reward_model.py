@@ -137,8 +137,8 @@ def test_stacked_network_equals_separate_members(grouped):
         torch.testing.assert_close(net.head_w.grad[k], m.head.weight.grad[0], rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize("grouped", [True, False])
-def test_train_round_matches_separate_members_reference(grouped):
+@pytest.mark.parametrize("grouped,pair_batch", [(True, False), (False, False), (False, True)])
+def test_train_round_matches_separate_members_reference(grouped, pair_batch):
     """A round of the stacked ensemble (both images of a pair in one batch, the members'
     minibatches stacked) takes the same Adam steps as the reference: three separate networks,
     each on its own shuffling, the loss the sum of their Bradley-Terry losses. Two epochs over
@@ -147,7 +147,7 @@ def test_train_round_matches_separate_members_reference(grouped):
     a, b, y = _brightness_pairs(150, rng)
     y[:6] = -1
     ens = RewardEnsemble(3, 128, seed=4)
-    ens.net.grouped = grouped
+    ens.net.grouped, ens.pair_batch = grouped, pair_batch
     members = [ens.net.member(k) for k in range(3)]
     params = [p for m in members for p in m.parameters()]
     # plain SGD on both sides: Adam would turn float rounding of near-zero gradients into

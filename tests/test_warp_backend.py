@@ -253,12 +253,12 @@ def test_cuda_ordinary_steps_never_synchronise():
         for _ in range(20):
             obs, _, _, trunc, info = env.step(a)
             frames = venv.render_batch()
-        venv._qvel[2, 0] = float("nan")  # a blow-up in world 2
+        venv._qvel[2, 0:1].fill_(float("nan"))  # a blow-up in world 2 (a device fill: no host copy)
         obs_b, _, _, _, info_b = env.step(a)
         qpos_b = venv._qpos.clone()
         ctrl_before = venv._ctrl.clone()
         bad = a.clone()
-        bad[1, 3] = float("nan")  # a NaN action of world 1 (step 23), checked asynchronously
+        bad[1, 3:4].fill_(float("nan"))  # a NaN action of world 1 (step 23), checked asynchronously
         obs_n, _, _, _, _ = env.step(bad)
         frames_n = venv.render_batch()
     finally:

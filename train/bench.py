@@ -101,7 +101,8 @@ def bench_sac(args, device) -> list[dict]:
     return rows
 
 
-REWARD_LAYOUTS = ("float32", "bf16-autocast", "float32+channels-last", "bf16-autocast+channels-last")
+REWARD_LAYOUTS = ("float32", "bf16-autocast", "float32+channels-last", "bf16-autocast+channels-last",
+                  "float32+per-member", "bf16-autocast+per-member", "bf16-autocast+per-member+channels-last")
 
 
 def bench_reward(args, device) -> list[dict]:
@@ -116,7 +117,7 @@ def bench_reward(args, device) -> list[dict]:
     layouts = REWARD_LAYOUTS if device.type == "cuda" else REWARD_LAYOUTS[:1]   # bf16 is slow on CPUs
     for layout in layouts:
         ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, bf16_inference="bf16" in layout,
-                             channels_last="channels-last" in layout)
+                             channels_last="channels-last" in layout, grouped=False if "per-member" in layout else None)
         ens.reward(frames)
         step = timed(lambda: ens.reward(frames), device, max(args.repeats, 20))
         ens.reward(stored[:batch], batch)
@@ -130,14 +131,16 @@ def bench_reward(args, device) -> list[dict]:
 
 
 REWARD_TRAIN_VARIANTS = ("eager", "cuda-graph", "cuda-graph+channels-last", "cuda-graph+bf16",
-                         "cuda-graph+channels-last+bf16")
+                         "cuda-graph+channels-last+bf16", "cuda-graph+per-member", "cuda-graph+per-member+bf16",
+                         "cuda-graph+per-member+channels-last", "cuda-graph+per-member+channels-last+bf16")
 
 
 def bench_reward_train(args, device) -> list[dict]:
     """One reward-training epoch over ``--train-pairs`` labelled pairs (minibatches of 64, 3
     members; what every label round repeats up to 5 times), per variant: "eager" (every kernel
     launched from Python), "cuda-graph" (the loops' path on CUDA: one graph replay per
-    minibatch), "+channels-last" (NHWC convolutions). ``--cudnn-benchmark`` lets cuDNN time its
+    minibatch), "+channels-last" (NHWC convolutions), "+bf16" (bfloat16 autocast), "+per-member"
+    (one dense convolution per member instead of grouped ones). ``--cudnn-benchmark`` lets cuDNN time its
     algorithms first."""
     torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)
     gen = torch.Generator(device="cpu").manual_seed(2)
@@ -151,7 +154,8 @@ def bench_reward_train(args, device) -> list[dict]:
     rows = []
     for variant in variants:
         ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, cuda_graphs="graph" in variant,
-                             channels_last="channels-last" in variant, bf16_training="bf16" in variant)
+                             channels_last="channels-last" in variant, bf16_training="bf16" in variant,
+                             grouped=False if "per-member" in variant else None)
         rng = np.random.default_rng(0)
         fit = lambda: ens.train_round(a, b, y, epochs=1, batch_size=64, early_stop_acc=2.0, rng=rng)  # noqa: E731
         fit()   # warm-up and capture

@@ -168,6 +168,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--cudnn-benchmark", action=argparse.BooleanOptionalAction, default=True,
                    help="on CUDA: let cuDNN time its convolution algorithms once per input shape (the reward model's "
                         "shapes are fixed: minibatches of 64 pairs, relabel batches of --relabel-batch)")
+    g.add_argument("--reward-convs", choices=["auto", "grouped", "per-member"], default="auto",
+                   help="reward model: the three members' convolutions as grouped ones (one kernel per layer) or one "
+                        "dense convolution per member on its slice of the weights; auto = grouped on CUDA, per member "
+                        "on the CPU")
     g.add_argument("--reward-channels-last", action=argparse.BooleanOptionalAction, default=False,
                    help="reward model: NHWC (channels-last) convolutions, training and inference")
     g.add_argument("--relabel-batch", type=int, default=None,
@@ -685,7 +689,8 @@ class Trainer:
         self.ensemble = RewardEnsemble(3, IMAGE_SIZE, lr=args.reward_lr, device=self.device,
                                        bf16_inference=args.reward_bf16, cuda_graphs=args.cuda_graphs,
                                        channels_last=args.reward_channels_last,
-                                       bf16_training=args.reward_bf16_training)
+                                       bf16_training=args.reward_bf16_training,
+                                       grouped={"auto": None, "grouped": True, "per-member": False}[args.reward_convs])
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,

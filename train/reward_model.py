@@ -164,7 +164,8 @@ class RewardEnsemble:
 
     def __init__(self, n_members: int = 3, image_size: int = 128, lr: float = 3e-4,
                  device: torch.device | str = "cpu", seed: int | None = None, bf16_inference: bool = False,
-                 cuda_graphs: bool = True, channels_last: bool = False, bf16_training: bool = False):
+                 cuda_graphs: bool = True, channels_last: bool = False, bf16_training: bool = False,
+                 grouped: bool | None = None):
         self.device = torch.device(device)
         # inference only (scoring, relabelling, pool features): the convolutions under bfloat16
         # autocast, the linear head and tanh in float32; training always runs in float32
@@ -176,6 +177,10 @@ class RewardEnsemble:
             torch.manual_seed(seed)
         self.n_members = int(n_members)
         self.net = StackedRewardCNN([RewardCNN(image_size) for _ in range(n_members)]).to(self.device)
+        self.net.grouped = grouped   # None: grouped convolutions on CUDA, per member on the CPU
+        # per-member convolutions: both images of every pair in one batch (CUDA), or the first and
+        # the second images as two batches (the CPU, where oneDNN is faster on batches of 64)
+        self.pair_batch = self.device.type == "cuda"
         self.image_size = image_size
         self.lr = lr
         # NHWC layout for the convolutions (inputs and filters), which cuDNN's tensor-core
@@ -241,7 +246,12 @@ class RewardEnsemble:
             with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16_training):
                 feats = self.net.features(self._layout(x), shared=False)
             r = self.net.head(feats)                 # (n, 2b): per member, b first images then b second
-        else:                # oneDNN is faster on separate batches of 64
+        elif self.pair_batch:  # per member: both images of its pairs in one batch
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16_training):
+                feats = torch.stack([self.net.member_features(k, self._layout(to_input(
+                    images[:, k * b:(k + 1) * b].reshape(2 * b, h, w, c), images.device))) for k in range(n)], dim=1)
+            r = self.net.head(feats)
+        else:                  # oneDNN is faster on separate batches of 64
             r = torch.stack([torch.cat([self.net.member_reward(k, to_input(images[j, k * b:(k + 1) * b], images.device))
                                         for j in (0, 1)]) for k in range(n)])
         ra, rb = r[:, :b], r[:, b:]
