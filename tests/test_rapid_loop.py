@@ -201,3 +201,21 @@ def test_kill_and_resume_with_async_labels(tmp_path):
     assert len(keys) == len(set(keys)) and labels[:32] == before
     summary = json.loads((run / "summary.json").read_text())
     assert summary["complete"] and summary["labeler_calls"] == len(labels) == summary["labels"]
+
+
+def test_overlapped_evaluation_gives_the_same_run(tmp_path):
+    """--overlap-eval plays each evaluation one env step per loop iteration alongside training
+    (a frozen copy of the policy, no random numbers drawn): the same metrics records (under the
+    env steps they evaluated) and the same final policy as evaluating on the spot."""
+    base = TINY + ["--total-steps", "900", "--max-feedback", "36"]
+    rapid.main(base + ["--run-dir", str(tmp_path / "now")])
+    rapid.main(base + ["--run-dir", str(tmp_path / "overlap"), "--overlap-eval"])
+    now, overlap = (_jsonl(tmp_path / d / "metrics.jsonl") for d in ("now", "overlap"))
+    assert [r["env_steps"] for r in now] == [300, 600, 900] == [r["env_steps"] for r in overlap]
+    for a, b in zip(now, overlap):
+        a.pop("wall_s"), b.pop("wall_s")
+        assert a == b
+    sa, sb = (torch.load(tmp_path / d / "checkpoint.pt", weights_only=False)["sac"] for d in ("now", "overlap"))
+    for k in sa["actor"]:
+        assert torch.equal(sa["actor"][k], sb["actor"][k])
+    assert (_jsonl(tmp_path / "overlap" / "events.jsonl")[-1]["event"] == "finish")

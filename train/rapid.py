@@ -93,7 +93,7 @@ import common  # noqa: E402
 import labelers  # noqa: E402
 from replay import ReplayBuffer  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
-from sac import (SAC, EpisodeClock, UpdatesPerTransition, add_sac_args, apply_tf32, evaluate, make_vec_env,  # noqa: E402
+from sac import (SAC, EpisodeClock, Evaluation, UpdatesPerTransition, add_sac_args, apply_tf32, make_vec_env,  # noqa: E402
                  random_actions, sac_config_from_args, take_rows)
 
 IMAGE_SIZE = 128
@@ -202,6 +202,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--eval-every", type=int, default=10_000, help="env steps between evaluations (paper 10k)")
     g.add_argument("--eval-episodes", type=int, default=10)
     g.add_argument("--eval-envs", type=int, default=10, help="parallel eval envs (at most --eval-episodes)")
+    g.add_argument("--overlap-eval", action=argparse.BooleanOptionalAction, default=False,
+                   help="play each evaluation one env step per loop iteration alongside training, with a frozen copy "
+                        "of the policy (on CUDA on a stream of its own); its metrics record is written when it is "
+                        "done, under the env step it evaluated. Training takes the same steps either way")
     labelers.add_labeler_args(p)
     return p
 
@@ -726,6 +730,7 @@ class Trainer:
         self.stopped_reason = None
         self.train_info: dict = {}
         self.in_flight = None         # --async-labels: (job, future) of the round being labelled
+        self.pending_eval = None      # --overlap-eval: the evaluation being played alongside training
         self._label_thread = None
 
     # -- accounting helpers
@@ -961,27 +966,56 @@ class Trainer:
                                                "first_updates": self.args.first_updates})
 
     # -- evaluation
-    def evaluate(self) -> dict:
+    def start_eval(self) -> dict:
+        """An evaluation of the current policy (a frozen copy): what is known now goes in its
+        metrics record; the episodes are played by ``finish_eval`` or, with ``--overlap-eval``,
+        one env step per loop iteration (``advance_eval``) alongside training."""
         a = self.args
         if self.last_done is not None:
             self.clock.check(*self.last_done)    # the host's episode count still matches the env
         with self.timers("eval"):
-            ev = evaluate(self.agent, self.eval_env, a.eval_episodes, seed=a.seed + 1_000_003 * (self.evals + 1))
-        sac_info = {k: round(float(v), 5) for k, v in self.train_info.items()}   # reads the device: here only
+            ev = Evaluation(self.agent, self.eval_env, a.eval_episodes, seed=a.seed + 1_000_003 * (self.evals + 1))
         self.evals += 1
         self.last_eval_step = self.env_steps
         pairs_total, valid_total = self.labels.count(range(self.rounds_done))
-        rec = {"env_steps": self.env_steps, "wall_s": round(self.wall_s(), 2), **ev,
+        rec = {"env_steps": self.env_steps, "wall_s": round(self.wall_s(), 2),
                "labeler_calls": self.labeler_calls(), "vlm_calls": self.vlm_calls(),
                "labels": pairs_total, "labels_valid": valid_total,
-               "label_rounds": self.rounds_done, "frozen": self.frozen, "sac_updates": self.agent.num_updates,
-               **sac_info}
+               "label_rounds": self.rounds_done, "frozen": self.frozen, "sac_updates": self.agent.num_updates}
+        sac_info = {k: v.detach().clone() if torch.is_tensor(v) else v for k, v in self.train_info.items()}
+        return {"eval": ev, "record": rec, "sac_info": sac_info}
+
+    def advance_eval(self) -> dict | None:
+        """One env step of the evaluation in flight; its record once it is done."""
+        if self.pending_eval is None:
+            return None
+        with self.timers("eval"):
+            done = self.pending_eval["eval"].advance()
+        return self.finish_eval() if done else None
+
+    def finish_eval(self) -> dict | None:
+        """Play the evaluation in flight to its end, write its metrics record (its env_steps are
+        those of the policy it evaluated) and checkpoint."""
+        job, self.pending_eval = self.pending_eval, None
+        if job is None:
+            return None
+        with self.timers("eval"):
+            ev = job["eval"].run()
+        sac_info = {k: round(float(v), 5) for k, v in job["sac_info"].items()}   # reads the device: here only
+        rec = dict(job["record"], **ev, **sac_info)
+        step = rec["env_steps"]
         self.run.append_jsonl("metrics.jsonl", rec)
-        self.logger.scalars(self.env_steps, {f"eval/{k}": v for k, v in ev.items()})
-        self.logger.scalars(self.env_steps, {"labels/calls": rec["labeler_calls"], "labels/pairs": pairs_total})
-        self.logger.scalars(self.env_steps, {f"sac/{k}": v for k, v in sac_info.items()})
+        self.logger.scalars(step, {f"eval/{k}": v for k, v in ev.items()})
+        self.logger.scalars(step, {"labels/calls": rec["labeler_calls"], "labels/pairs": rec["labels"]})
+        self.logger.scalars(step, {f"sac/{k}": v for k, v in sac_info.items()})
         self.save_checkpoint()
         return rec
+
+    def evaluate(self) -> dict:
+        """An evaluation now, to its end (after finishing one still in flight)."""
+        self.finish_eval()
+        self.pending_eval = self.start_eval()
+        return self.finish_eval()
 
     # -- the loop
     def train(self) -> dict:
@@ -1018,11 +1052,18 @@ class Trainer:
                 self.collect_round(wait=False)                 # answers in? train and relabel now
                 if self.stopped_reason is not None:
                     break
+                rec = self.advance_eval()
                 if self.env_steps >= self.next_eval:
                     self.next_eval += a.eval_every
-                    rec = self.evaluate()
+                    if a.overlap_eval:
+                        rec = self.finish_eval() or rec         # at most one in flight
+                        self.pending_eval = self.start_eval()
+                    else:
+                        rec = self.evaluate()
+                if rec is not None:
                     bar.set_postfix(success=f"{rec['success']:.2f}", labels=rec["labels"], refresh=False)
             self.collect_round(wait=True)      # a round still in flight: its answers are paid for, keep them
+            self.finish_eval()                 # an evaluation still in flight: its record
             if self.stopped_reason is not None:
                 self.save_checkpoint()         # resume continues from here
                 self.run.append_jsonl("events.jsonl", {"event": "stopped", "reason": self.stopped_reason,

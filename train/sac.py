@@ -21,6 +21,7 @@ Truncation is not termination: the env never terminates, so every transition boo
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import dataclasses
 import math
@@ -81,6 +82,10 @@ class Actor(nn.Module):
         log_det = 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
         log_prob = (gauss - log_det).sum(-1)
         return action, log_prob, torch.tanh(mu)
+
+    def mean_action(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic action tanh(mu) (draws no random numbers)."""
+        return torch.tanh(self.net(obs).chunk(2, dim=-1)[0])
 
 
 class StackedMLP(nn.Module):
@@ -276,8 +281,7 @@ class SAC:
         """Actions in [-1, 1] for a batch of observations: a numpy array for numpy input, a
         tensor on the agent's device for tensor input (the GPU env path stays on the device)."""
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        action, _, mean_action = self.actor(obs_t)
-        out = mean_action if deterministic else action
+        out = self.actor.mean_action(obs_t) if deterministic else self.actor(obs_t)[0]
         return out if torch.is_tensor(obs) else out.cpu().numpy()
 
     # -- the update
@@ -476,43 +480,94 @@ def take_rows(keep: np.ndarray, *arrays):
     return tuple(out)
 
 
-def evaluate(agent: SAC, eval_env, episodes: int, seed: int) -> dict:
-    """Run ``episodes`` deterministic episodes on the vector env ``eval_env`` (either backend).
+class Evaluation:
+    """``episodes`` deterministic episodes on the vector env ``eval_env`` (either backend) with a
+    frozen copy of the agent's policy, taken when the evaluation is created: ``advance()`` plays
+    one env step (or the reset that starts a round of ``num_envs`` episodes) and returns True
+    once every episode is done; ``result()`` then gives the scores.
 
-    All its envs start together and, with a fixed episode length, end together; rounds of
-    ``num_envs`` episodes are played until ``episodes`` are done. Success of an episode: the env
-    reported success at any step of it (MetaWorld's convention); ``success_final``: at its last step.
-    """
-    n = eval_env.num_envs
-    np_ = common.to_numpy
-    # the env's episode length: until then no step can end an episode of these tasks, so the
-    # loop reads nothing back (on the GPU backend success and progress accumulate on the device)
-    min_steps = int(getattr(eval_env.unwrapped, "max_episode_steps", 1) or 1)
-    ever, final, progress = [], [], []
-    rounds = math.ceil(episodes / n)
-    for r in range(rounds):
-        obs, _ = eval_env.reset(seed=seed + r * n)
-        hit = last_success = last_progress = done = None
-        steps = 0
-        while True:
-            obs, _, term, trunc, info = eval_env.step(agent.act(obs, deterministic=True))
-            steps += 1
-            succ, prog, ended = info["success"] != 0, info["progress"], (term != 0) | (trunc != 0)
-            if done is None:
-                hit, last_success, last_progress, done = succ, succ, prog, ended
-            else:   # envs whose episode already ended keep their values
-                hit = hit | (succ & ~done)
-                last_success = (done & last_success) | (~done & succ)
-                last_progress = last_progress * done + prog * ~done
-                done = done | ended
-            if steps >= min_steps and bool(done.all()):
-                break
-        ever += np_(hit).astype(bool).tolist()
-        final += np_(last_success).astype(bool).tolist()
-        progress += np_(last_progress).astype(np.float32).tolist()
-    ever, final, progress = ever[:episodes], final[:episodes], progress[:episodes]
-    return {"success": float(np.mean(ever)), "success_final": float(np.mean(final)),
-            "final_progress": float(np.mean(progress)), "episodes": len(ever)}
+    Played to the end at once (``evaluate``), it is an ordinary evaluation. Advanced one step per
+    training iteration (``rapid.py --overlap-eval``), it runs alongside training: the copy keeps
+    training's later updates out of it, acting draws no random numbers (the mean action), so
+    training takes exactly the steps it would take without it, and on CUDA its work is queued
+    on a CUDA stream of its own, where the GPU can run it in the gaps that the training stream's
+    small kernels leave.
+
+    All envs start together and, with a fixed episode length, end together; nothing is read back
+    from the device before that length (on the GPU backend success and progress accumulate on
+    the device). Success of an episode: the env reported success at any step of it (MetaWorld's
+    convention); ``success_final``: at its last step."""
+
+    def __init__(self, agent: SAC, eval_env, episodes: int, seed: int):
+        self.env, self.episodes, self.seed = eval_env, int(episodes), int(seed)
+        self.actor = copy.deepcopy(agent.actor).requires_grad_(False)
+        self.device = agent.device
+        self.stream = None
+        if self.device.type == "cuda":
+            self.stream = torch.cuda.Stream(self.device)
+            self.stream.wait_stream(torch.cuda.current_stream(self.device))   # after the copy
+        n = eval_env.num_envs
+        self.rounds = math.ceil(self.episodes / n)
+        self.min_steps = int(getattr(eval_env.unwrapped, "max_episode_steps", 1) or 1)
+        self.round, self.obs = 0, None
+        self.ever, self.final, self.progress = [], [], []
+        self.done_all = False
+
+    def _act(self, obs):
+        with torch.no_grad():
+            out = self.actor.mean_action(torch.as_tensor(obs, dtype=torch.float32, device=self.device))
+        return out if torch.is_tensor(obs) else out.cpu().numpy()
+
+    def advance(self) -> bool:
+        if self.done_all:
+            return True
+        with (torch.cuda.stream(self.stream) if self.stream is not None else contextlib.nullcontext()):
+            self._advance()
+        return self.done_all
+
+    def _advance(self) -> None:
+        np_ = common.to_numpy
+        if self.obs is None:      # a round starts
+            self.obs, _ = self.env.reset(seed=self.seed + self.round * self.env.num_envs)
+            self.hit = self.last_success = self.last_progress = self.done = None
+            self.steps = 0
+            return
+        self.obs, _, term, trunc, info = self.env.step(self._act(self.obs))
+        self.steps += 1
+        succ, prog, ended = info["success"] != 0, info["progress"], (term != 0) | (trunc != 0)
+        if self.done is None:
+            self.hit, self.last_success, self.last_progress, self.done = succ, succ, prog, ended
+        else:   # envs whose episode already ended keep their values
+            self.hit = self.hit | (succ & ~self.done)
+            self.last_success = (self.done & self.last_success) | (~self.done & succ)
+            self.last_progress = self.last_progress * self.done + prog * ~self.done
+            self.done = self.done | ended
+        if self.steps >= self.min_steps and bool(self.done.all()):
+            self.ever += np_(self.hit).astype(bool).tolist()
+            self.final += np_(self.last_success).astype(bool).tolist()
+            self.progress += np_(self.last_progress).astype(np.float32).tolist()
+            self.round += 1
+            self.obs = None
+            self.done_all = self.round >= self.rounds
+
+    def run(self) -> dict:
+        while not self.advance():
+            pass
+        return self.result()
+
+    def result(self) -> dict:
+        if not self.done_all:
+            raise RuntimeError("the evaluation is not finished: advance() it first")
+        if self.stream is not None:
+            torch.cuda.current_stream(self.device).wait_stream(self.stream)
+        ever, final, progress = (x[:self.episodes] for x in (self.ever, self.final, self.progress))
+        return {"success": float(np.mean(ever)), "success_final": float(np.mean(final)),
+                "final_progress": float(np.mean(progress)), "episodes": len(ever)}
+
+
+def evaluate(agent: SAC, eval_env, episodes: int, seed: int) -> dict:
+    """Run ``episodes`` deterministic episodes on the vector env ``eval_env`` now (see ``Evaluation``)."""
+    return Evaluation(agent, eval_env, episodes, seed).run()
 
 
 def make_vec_env(env_id: str, num_envs: int, render: bool = False, image_size: int = 128,
