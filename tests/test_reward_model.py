@@ -216,3 +216,30 @@ def test_bf16_training_path_learns():
     assert stats["epochs"] >= 1 and np.isfinite(stats["loss"])
     ta, tb, ty = _brightness_pairs(100, np.random.default_rng(7))
     assert ens.accuracy(ta, tb, ty) > 0.8
+
+
+@pytest.mark.parametrize("channels", [4, 8])
+def test_zero_padded_first_layer_is_the_same_network(channels):
+    """--reward-first-layer-channels: the grouped path with each image's channels zero-padded
+    (and zero filter channels) computes the same outputs and gradients, shared and per member,
+    in either memory layout."""
+    torch.manual_seed(0)
+    net = StackedRewardCNN([RewardCNN(64) for _ in range(3)])
+    torch.nn.init.normal_(net.head_w, std=0.05)
+    net.grouped = True
+    rng = np.random.default_rng(1)
+    imgs = torch.as_tensor(rng.integers(0, 256, (3, 4, 64, 64, 3), dtype=np.uint8))
+    shared, per = to_input(imgs[0], "cpu"), member_input(imgs.transpose(0, 1))
+    ref_s, ref_p = net(shared), net(per, shared=False)
+    ref_p.sum().backward()
+    ref_grad = net.conv_w[0].grad.clone()
+    net.zero_grad()
+    net.first_layer_channels = channels
+    for layout in (torch.contiguous_format, torch.channels_last):
+        torch.testing.assert_close(net(shared.contiguous(memory_format=layout)), ref_s, rtol=1e-5, atol=1e-6)
+        out = net(per.contiguous(memory_format=layout), shared=False)
+        torch.testing.assert_close(out, ref_p, rtol=1e-5, atol=1e-6)
+    net.zero_grad()
+    net(per, shared=False).sum().backward()
+    torch.testing.assert_close(net.conv_w[0].grad, ref_grad, rtol=1e-4, atol=1e-6)
+    assert net.conv_w[0].shape == (48, 3, 5, 5)    # the parameters keep their shape

@@ -172,6 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="reward model: the three members' convolutions as grouped ones (one kernel per layer) or one "
                         "dense convolution per member on its slice of the weights; auto = grouped on CUDA, per member "
                         "on the CPU")
+    g.add_argument("--reward-first-layer-channels", type=int, default=3,
+                   help="reward model, grouped convolutions: zero-pad each image's RGB to this many channels before the "
+                        "first layer (same numbers; 4 or 8 suit cuDNN's tensor-core kernels; not yet measured)")
     g.add_argument("--reward-channels-last", action=argparse.BooleanOptionalAction, default=False,
                    help="reward model: NHWC (channels-last) convolutions, training and inference")
     g.add_argument("--relabel-batch", type=int, default=None,
@@ -694,7 +697,8 @@ class Trainer:
                                        bf16_inference=args.reward_bf16, cuda_graphs=args.cuda_graphs,
                                        channels_last=args.reward_channels_last,
                                        bf16_training=args.reward_bf16_training,
-                                       grouped={"auto": None, "grouped": True, "per-member": False}[args.reward_convs])
+                                       grouped={"auto": None, "grouped": True, "per-member": False}[args.reward_convs],
+                                       first_layer_channels=args.reward_first_layer_channels)
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,

@@ -99,6 +99,10 @@ class StackedRewardCNN(nn.Module):
         self.head_w = nn.Parameter(torch.cat([m.head.weight.detach() for m in members]))   # (n, F)
         self.head_b = nn.Parameter(torch.cat([m.head.bias.detach() for m in members]))     # (n,)
         self.grouped: bool | None = None   # grouped convolutions: None = on CUDA only (see features)
+        # grouped path: each image's 3 channels zero-padded to this many before the first layer
+        # (and the first filters with zero input channels): the same numbers, a channel count
+        # that cuDNN's tensor-core kernels handle better (multiples of 4 or 8)
+        self.first_layer_channels = 3
 
     def use_grouped(self, x: torch.Tensor) -> bool:
         return x.is_cuda if self.grouped is None else bool(self.grouped)
@@ -112,10 +116,23 @@ class StackedRewardCNN(nn.Module):
         if self.use_grouped(x):
             for i, (w, b) in enumerate(zip(self.conv_w, self.conv_b)):
                 groups = 1 if (i == 0 and shared) else self.n
+                if i == 0 and self.first_layer_channels > 3:
+                    x, w = self._pad_first(x, w, groups)
                 x = F.relu(F.conv2d(x, w, b, stride=CONV_STRIDES[i], groups=groups))
             return x.reshape(x.shape[0], self.n, -1)
         return torch.stack([self.member_features(k, x if shared else x[:, 3 * k:3 * k + 3].contiguous())
                             for k in range(self.n)], dim=1)
+
+    def _pad_first(self, x: torch.Tensor, w: torch.Tensor, groups: int):
+        """x (B, 3g, H, W) -> (B, cg, H, W) and w (o, 3, k, k) -> (o, c, k, k), the added
+        channels zero (c = ``first_layer_channels``), in x's memory layout."""
+        c, (b, _, h, wd) = self.first_layer_channels, x.shape
+        nhwc = x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
+        fmt = torch.channels_last if nhwc else torch.contiguous_format
+        xp = x.new_zeros((b, groups, c, h, wd))
+        xp[:, :, :3] = x.unflatten(1, (groups, 3))
+        wp_ = F.pad(w, (0, 0, 0, 0, 0, c - 3))
+        return xp.view(b, groups * c, h, wd).contiguous(memory_format=fmt), wp_.contiguous(memory_format=fmt)
 
     def member_features(self, k: int, x: torch.Tensor) -> torch.Tensor:
         """Member ``k``'s conv features (B, F) of x (B, 3, H, W), on its slice of the weights."""
@@ -165,7 +182,7 @@ class RewardEnsemble:
     def __init__(self, n_members: int = 3, image_size: int = 128, lr: float = 3e-4,
                  device: torch.device | str = "cpu", seed: int | None = None, bf16_inference: bool = False,
                  cuda_graphs: bool = True, channels_last: bool = False, bf16_training: bool = False,
-                 grouped: bool | None = None):
+                 grouped: bool | None = None, first_layer_channels: int = 3):
         self.device = torch.device(device)
         # inference only (scoring, relabelling, pool features): the convolutions under bfloat16
         # autocast, the linear head and tanh in float32; training always runs in float32
@@ -178,6 +195,9 @@ class RewardEnsemble:
         self.n_members = int(n_members)
         self.net = StackedRewardCNN([RewardCNN(image_size) for _ in range(n_members)]).to(self.device)
         self.net.grouped = grouped   # None: grouped convolutions on CUDA, per member on the CPU
+        if first_layer_channels < 3:
+            raise ValueError("first_layer_channels must be >= 3 (the RGB channels)")
+        self.net.first_layer_channels = int(first_layer_channels)
         # per-member convolutions: both images of every pair in one batch (CUDA), or the first and
         # the second images as two batches (the CPU, where oneDNN is faster on batches of 64)
         self.pair_batch = self.device.type == "cuda"
