@@ -978,7 +978,8 @@ class Trainer:
         if self.last_done is not None:
             self.clock.check(*self.last_done)    # the host's episode count still matches the env
         with self.timers("eval"):
-            ev = Evaluation(self.agent, self.eval_env, a.eval_episodes, seed=a.seed + 1_000_003 * (self.evals + 1))
+            ev = Evaluation(self.agent, self.eval_env, a.eval_episodes, seed=a.seed + 1_000_003 * (self.evals + 1),
+                            own_stream=a.overlap_eval)
         self.evals += 1
         self.last_eval_step = self.env_steps
         pairs_total, valid_total = self.labels.count(range(self.rounds_done))

@@ -202,7 +202,6 @@ class RewardEnsemble:
         # the second images as two batches (the CPU, where oneDNN is faster on batches of 64)
         self.pair_batch = self.device.type == "cuda"
         self.image_size = image_size
-        self.lr = lr
         # NHWC layout for the convolutions (inputs and filters), which cuDNN's tensor-core
         # kernels prefer; the same numbers either way
         self.channels_last = bool(channels_last)
@@ -277,7 +276,7 @@ class RewardEnsemble:
         ra, rb = r[:, :b], r[:, b:]
         y = labels.view(n, b)
         # the sum over members of each member's mean Bradley-Terry loss
-        loss = F.cross_entropy(torch.stack([ra, rb], dim=-1).reshape(n * b, 2), labels) * n
+        loss = bradley_terry_loss(ra.reshape(-1), rb.reshape(-1), labels) * n
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()

@@ -489,21 +489,21 @@ class Evaluation:
     Played to the end at once (``evaluate``), it is an ordinary evaluation. Advanced one step per
     training iteration (``rapid.py --overlap-eval``), it runs alongside training: the copy keeps
     training's later updates out of it, acting draws no random numbers (the mean action), so
-    training takes exactly the steps it would take without it, and on CUDA its work is queued
-    on a CUDA stream of its own, where the GPU can run it in the gaps that the training stream's
-    small kernels leave.
+    training takes exactly the steps it would take without it, and on CUDA (``own_stream``) its
+    work is queued on a CUDA stream of its own, where the GPU can run it in the gaps that the
+    training stream's small kernels leave.
 
     All envs start together and, with a fixed episode length, end together; nothing is read back
     from the device before that length (on the GPU backend success and progress accumulate on
     the device). Success of an episode: the env reported success at any step of it (MetaWorld's
     convention); ``success_final``: at its last step."""
 
-    def __init__(self, agent: SAC, eval_env, episodes: int, seed: int):
+    def __init__(self, agent: SAC, eval_env, episodes: int, seed: int, own_stream: bool = False):
         self.env, self.episodes, self.seed = eval_env, int(episodes), int(seed)
         self.actor = copy.deepcopy(agent.actor).requires_grad_(False)
         self.device = agent.device
         self.stream = None
-        if self.device.type == "cuda":
+        if own_stream and self.device.type == "cuda":
             self.stream = torch.cuda.Stream(self.device)
             self.stream.wait_stream(torch.cuda.current_stream(self.device))   # after the copy
         n = eval_env.num_envs
