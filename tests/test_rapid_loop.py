@@ -219,3 +219,37 @@ def test_overlapped_evaluation_gives_the_same_run(tmp_path):
     for k in sa["actor"]:
         assert torch.equal(sa["actor"][k], sb["actor"][k])
     assert (_jsonl(tmp_path / "overlap" / "events.jsonl")[-1]["event"] == "finish")
+
+
+def test_overlapped_updates_see_the_buffer_before_the_step(tmp_path, monkeypatch):
+    """--overlap-updates: each iteration's SAC updates are queued before its env step and sample
+    the buffer without that step's transitions; the update budget is the same as without it."""
+    import replay
+    import sac
+
+    trace = []
+    queue, add = sac.SAC.queue_updates, replay.ReplayBuffer.add
+
+    def queued(self, buffer, n):
+        trace.append(("updates", buffer.total_added, n))
+        return queue(self, buffer, n)
+
+    def added(self, obs, *rest, **kw):
+        trace.append(("add", self.total_added, len(obs)))
+        return add(self, obs, *rest, **kw)
+
+    base = TINY + ["--total-steps", "600", "--max-feedback", "24"]
+    plain = rapid.main(base + ["--run-dir", str(tmp_path / "plain")])
+    monkeypatch.setattr(sac.SAC, "queue_updates", queued)
+    monkeypatch.setattr(replay.ReplayBuffer, "add", added)
+    over = rapid.main(base + ["--run-dir", str(tmp_path / "over"), "--overlap-updates"])
+    assert over["complete"] and over["sac_updates"] == plain["sac_updates"] > 0
+    calls = [i for i, t in enumerate(trace) if t[0] == "updates"]
+    assert len(calls) > 100
+    for i in calls:   # the next write of the buffer is this step's transitions, after the updates
+        nxt = next(t for t in trace[i + 1:] if t[0] == "add")
+        assert nxt[1] == trace[i][1]
+    events = [e for e in _jsonl(tmp_path / "over" / "events.jsonl") if e["event"] == "sac_updates"]
+    ref = [e for e in _jsonl(tmp_path / "plain" / "events.jsonl") if e["event"] == "sac_updates"]
+    strip = lambda es: [{k: e[k] for k in ("env_steps", "transitions", "updates")} for e in es]  # noqa: E731
+    assert strip(events) == strip(ref)

@@ -95,14 +95,15 @@ def test_state_dict_roundtrip_and_schedule():
     assert s2.updates_for(1) == 1
 
 
-def test_standalone_script_on_real_env(tmp_path):
+@pytest.mark.parametrize("overlap", [False, True], ids=["updates-after-step", "overlap-updates"])
+def test_standalone_script_on_real_env(tmp_path, overlap):
     pytest.importorskip("franka_pref_envs")
     run = tmp_path / "sac_run"
     summary = sac.main(["--env", "FrankaOpenDrawer-v0", "--num-envs", "2", "--reward", "progress",
                         "--total-steps", "300", "--seed-steps", "100", "--eval-every", "150",
                         "--eval-episodes", "2", "--batch-size", "32", "--hidden", "32",
                         "--updates-per-step", "0.5", "--device", "cpu", "--run-dir", str(run),
-                        "--no-progress-bar"])
+                        "--no-progress-bar"] + (["--overlap-updates"] if overlap else []))
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [m["env_steps"] for m in lines] == [150, 300]
     assert all(0.0 <= m["success"] <= 1.0 and m["episodes"] == 2 for m in lines)
@@ -222,3 +223,34 @@ def test_update_from_samples_the_buffer_on_its_device():
         buf2.add(x, torch.zeros(5, 2), torch.zeros(5), x, torch.zeros(5, dtype=torch.bool))
     got = buf2.sample(4096)["obs"][:, 0].unique().tolist()
     assert got == [2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]   # slots of ids 0, 1 were overwritten
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])
+def test_queued_updates_match_updates_in_place(device):
+    """queue_updates (on CUDA: the agent's own stream, CUDA graphs replayed there) + join_updates
+    give the same parameters as update_from on the current stream (same seeds, same buffer)."""
+    from replay import ReplayBuffer
+
+    def trained(queued: bool):
+        torch.manual_seed(0)
+        agent = SAC(4, 2, SACConfig(hidden=32, batch_size=16), device=device)
+        buf = ReplayBuffer(64, 4, 2, image_shape=None, device=device)
+        b = _batch(40)
+        buf.add(b["obs"], b["action"], b["reward"], b["next_obs"], b["terminated"])
+        torch.manual_seed(1)
+        for n in (5, 7):          # warm-up, capture and replays (CUDA graphs on CUDA)
+            info = agent.queue_updates(buf, n) if queued else agent.update_from(buf, n)
+            agent.join_updates()
+        return agent, {k: v.clone() for k, v in info.items()}
+
+    (a, ia), (b, ib) = trained(False), trained(True)
+    assert a.num_updates == b.num_updates == 12
+    for pa, pb in zip([*a.actor.parameters(), *a.critic.parameters(), *a.critic_target.parameters()],
+                      [*b.actor.parameters(), *b.critic.parameters(), *b.critic_target.parameters()]):
+        assert torch.equal(pa, pb)
+    assert all(torch.equal(ia[k], ib[k]) for k in ia)
+    if device == "cpu":
+        assert b._update_stream is None       # no streams on the CPU
+    else:
+        assert b._update_stream is not None

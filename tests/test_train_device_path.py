@@ -121,6 +121,20 @@ def test_bench_script_reports_every_part(tmp_path):
     assert [json.loads(x)["part"] for x in out.read_text().splitlines()] == parts
 
 
+def test_bench_loop_part_runs_each_flag_set(tmp_path):
+    """The loop part: one real rapid.py C5 run per --loop-variants flag set, in one process."""
+    import bench
+
+    rows = bench.main(["--device", "cpu", "--parts", "loop", "--loop-steps", "500", "--seed-steps", "200",
+                       "--num-envs", "2", "--replay-capacity", "2000", "--no-loop-sync",
+                       "--loop-variants", "--batch-size 32;--batch-size 32 --overlap-updates"])
+    loops = [r for r in rows if r["part"] == "loop"]
+    assert [r["flags"] for r in loops] == ["--batch-size 32", "--batch-size 32 --overlap-updates"]
+    assert all(r["env_steps"] == 500 and r["backend"] == "mujoco" and not r["sync_timers"] for r in loops)
+    assert loops[0]["sac_updates"] == loops[1]["sac_updates"] > 0   # the same update budget
+    assert loops[0]["steps_per_s_after_first_labelling"] > 0
+
+
 def test_code_digest_follows_the_source(tmp_path):
     """config.json's code_sha256 names the code even without git (an archived copy): the same
     for the same files, different once a file changes."""

@@ -20,9 +20,9 @@ Parts (``--parts``, comma separated):
   pool    building RAPID's representative query pool (farthest-point sampling over
           ``--candidates`` images; pixel and encoder features).
   loop    the whole loop: ``train/rapid.py --config C5`` with the oracle for ``--loop-steps`` env
-          steps (``--num-envs`` envs), env steps/s after the first labelling; then the same run
-          with ``--sync-timers`` for an honest per-phase breakdown (GPU work charged to the phase
-          that queued it).
+          steps (``--num-envs`` envs), env steps/s after the first labelling, once per
+          ``--loop-variants`` flag set; then the first set with ``--sync-timers`` for an honest
+          per-phase breakdown (GPU work charged to the phase that queued it).
 
 Every timing synchronises the device before reading the clock. Numbers depend on the card:
 quote them with the device name the output gives.
@@ -262,26 +262,35 @@ def bench_pool(args, device) -> list[dict]:
     return rows
 
 
+def loop_variants(spec: str) -> list[list[str]]:
+    """``--loop-variants``: ';'-separated sets of extra rapid.py flags ('' = none)."""
+    return [v.split() for v in spec.split(";")] or [[]]
+
+
 def bench_loop(args, device) -> list[dict]:
     import rapid
 
     rows = []
-    for sync in (False, True):
+    runs = [(flags, False) for flags in loop_variants(args.loop_variants)]
+    if args.loop_sync:
+        runs.append((runs[0][0], True))     # the per-phase profile, of the first variant
+    for flags, sync in runs:
         with tempfile.TemporaryDirectory() as tmp:
             argv = ["--env", args.env, "--config", "C5", "--num-envs", str(args.num_envs),
                     "--total-steps", str(args.loop_steps), "--seed-steps", str(args.seed_steps),
-                    "--eval-every", str(10 * args.loop_steps), "--eval-episodes", "10",
+                    "--eval-every", str(args.loop_eval_every or 10 * args.loop_steps), "--eval-episodes", "10",
                     "--device", str(device), "--backend", args.backend, "--run-dir", f"{tmp}/run",
-                    "--no-progress-bar", "--no-tensorboard", "--replay-capacity", str(args.replay_capacity)]
+                    "--no-progress-bar", "--no-tensorboard", "--replay-capacity", str(args.replay_capacity),
+                    "--checkpoint-buffer-gb", "0", *flags]
             if sync:
                 argv.append("--sync-timers")
             t = time.perf_counter()
             summary = rapid.main(argv)
             wall = time.perf_counter() - t
-        rows.append({"part": "loop", "sync_timers": sync, "env": args.env, "num_envs": args.num_envs,
-                     "env_steps": summary["env_steps"], "backend": summary["backend"],
+        rows.append({"part": "loop", "flags": " ".join(flags), "sync_timers": sync, "env": args.env,
+                     "num_envs": args.num_envs, "env_steps": summary["env_steps"], "backend": summary["backend"],
                      "steps_per_s_after_first_labelling": summary["env_steps_per_s_after_first_labelling"],
-                     "process_wall_s": round(wall, 1), "timers_s": summary["timers_s"],
+                     "wall_s": summary["wall_s"], "process_wall_s": round(wall, 1), "timers_s": summary["timers_s"],
                      "sac_updates": summary["sac_updates"], "labeler_calls": summary["labeler_calls"]})
     return rows
 
@@ -311,7 +320,8 @@ def table(rows: list[dict]) -> str:
             lines.append(f"representative pool ({r['features']}, {r['candidates']} candidates): {r['build_s']:.3f} s")
         elif p == "loop":
             what = "with --sync-timers" if r["sync_timers"] else "free-running"
-            lines.append(f"loop C5 {r['env']} x{r['num_envs']} ({r['backend']}, {what}): "
+            flags = f" {r['flags']}" if r.get("flags") else ""
+            lines.append(f"loop C5{flags} {r['env']} x{r['num_envs']} ({r['backend']}, {what}): "
                          f"{r['steps_per_s_after_first_labelling']} env steps/s after the first labelling; "
                          f"timers {r['timers_s']}")
     return "\n".join(lines)
@@ -340,6 +350,13 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--backend", default="auto")
     p.add_argument("--loop-steps", type=int, default=20_000, help="env steps of each loop run (seed phase included)")
     p.add_argument("--seed-steps", type=int, default=10_000)
+    p.add_argument("--loop-variants", default="",
+                   help="loop part: ';'-separated sets of extra rapid.py flags, one run each, in one process "
+                        "(e.g. '--compile --tf32;--compile --tf32 --overlap-updates')")
+    p.add_argument("--loop-sync", action=argparse.BooleanOptionalAction, default=True,
+                   help="loop part: also run the first variant with --sync-timers (a per-phase profile)")
+    p.add_argument("--loop-eval-every", type=int, default=None,
+                   help="loop part: env steps between evaluations (default: none before the end)")
     p.add_argument("--replay-capacity", type=int, default=100_000)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="also append the rows as JSON lines to this file")

@@ -1090,45 +1090,63 @@ class Trainer:
         return summary
 
     def step(self, obs, autoreset, bar):
-        """One vector step: act, step, render, score and store, and the scheduled SAC updates.
+        """One vector step: act, step, render, score and store, and the scheduled SAC updates
+        (with ``--overlap-updates`` queued before the step, on the buffer without its transitions,
+        so that the GPU runs them alongside the step's physics, rendering and scoring).
 
         Nothing here reads a device array on the host: on the warp backend observations,
         actions, frames, rewards and the replay buffer stay on the GPU, which transitions to
         keep is counted on the host (``EpisodeClock``), and the updates only queue GPU work."""
         a = self.args
+        keep = ~autoreset   # a step after a final step only resets that env: no transition
+        n_new = int(keep.sum())
         with self.timers("env"):
             if self.env_steps < a.seed_steps and not self.labeled_once:
                 action = random_actions(a.num_envs, self.act_dim, obs, self.rng)
             else:
                 action = self.agent.act(obs)
+        if a.overlap_updates:
+            self.pending_transitions += n_new
+            self.sac_updates(self.agent.queue_updates, self.env_steps + n_new)
+        with self.timers("env"):
             next_obs, _, term, trunc, info = self.env.step(action)
         with self.timers("render"):
             images = self.env.unwrapped.render_batch()
-        keep = ~autoreset   # a step after a final step only resets that env: no transition
-        n_new = int(keep.sum())
         if n_new:
             o, act, no, te, im, prog, succ = take_rows(keep, obs, action, next_obs, term, images,
                                                       info["progress"], info["success"])
             with self.timers("reward_infer"):
                 reward = self.ensemble.reward(im, a.relabel_batch)
+        with self.timers("update"):
+            self.agent.join_updates()   # the buffer is written from here on
+        if n_new:
             with self.timers("store"):
                 self.buffer.add(o, act, reward, no, te, images=im, progress=prog, success=succ)
         self.last_done = (term, trunc)
         self.env_steps += n_new
-        self.pending_transitions += n_new
         bar.update(n_new)
-        if self.labeled_once and len(self.buffer) >= a.batch_size:
-            n_updates = self.schedule.updates_for(self.pending_transitions)
-            if self.schedule_logged < SCHEDULE_EVENTS:
-                self.schedule_logged += 1
-                self.run.append_jsonl("events.jsonl", {
-                    "event": "sac_updates", "env_steps": self.env_steps, "transitions": self.pending_transitions,
-                    "updates": n_updates, "credit": round(float(self.schedule.credit), 6),
-                    "schedule": type(self.schedule).__name__})
-            self.pending_transitions = 0
-            with self.timers("update"):
-                self.train_info = self.agent.update_from(self.buffer, n_updates)
+        if not a.overlap_updates:
+            self.pending_transitions += n_new
+            self.sac_updates(self.agent.update_from, self.env_steps)
         return next_obs, self.clock.step(info)
+
+    def sac_updates(self, run_updates, env_steps: int) -> None:
+        """The SAC updates that the schedule grants the transitions counted so far (none before
+        the first labelling), through ``run_updates(buffer, n)``; ``env_steps`` (with this step's
+        transitions) goes in the first few iterations' events."""
+        a = self.args
+        if not (self.labeled_once and len(self.buffer) >= a.batch_size):
+            return
+        n_updates = self.schedule.updates_for(self.pending_transitions)
+        if self.schedule_logged < SCHEDULE_EVENTS:
+            self.schedule_logged += 1
+            self.run.append_jsonl("events.jsonl", {
+                "event": "sac_updates", "env_steps": env_steps, "transitions": self.pending_transitions,
+                "updates": n_updates, "credit": round(float(self.schedule.credit), 6),
+                "schedule": type(self.schedule).__name__})
+        self.pending_transitions = 0
+        with self.timers("update"):
+            self.train_info = run_updates(self.buffer, n_updates)
 
     def rate_after_labelling(self) -> float | None:
         """Env steps per wall second from the end of the first labelling (seed phase, first

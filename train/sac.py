@@ -178,6 +178,11 @@ def add_sac_args(parser: argparse.ArgumentParser) -> None:
                    help="on CUDA: capture the SAC update in CUDA graphs and replay them (no effect on the CPU)")
     g.add_argument("--compile", action=argparse.BooleanOptionalAction, default=False,
                    help="on CUDA: torch.compile the SAC loss functions (fused kernels; compiling takes a minute once)")
+    g.add_argument("--overlap-updates", action=argparse.BooleanOptionalAction, default=False,
+                   help="beyond the paper: an iteration's SAC updates run before its transitions are stored (they "
+                        "sample the buffer as it was before this env step) and, on CUDA, on a stream of their own, "
+                        "so the GPU runs them alongside the env step's physics, rendering and reward scoring; the "
+                        "update budget and the policy that acts are unchanged")
     g.add_argument("--tf32", action=argparse.BooleanOptionalAction, default=False,
                    help="on CUDA: float32 matrix products on TF32 tensor cores (10-bit mantissa inputs, float32 "
                         "accumulation; PyTorch's default already does this for convolutions)")
@@ -238,6 +243,7 @@ class SAC:
         self.num_updates = 0
         self.info: dict = {}
         self._graphs = common.CudaGraphs(self.device, GRAPH_WARMUP) if self.cuda_graphs else None
+        self._update_stream = None   # queue_updates: the CUDA stream the updates run on
         self.critic = None
         self.reset_critic()
 
@@ -372,6 +378,25 @@ class SAC:
             self._count()
             self.info.update(out)
         return self.info
+
+    def queue_updates(self, buffer, n: int) -> dict:
+        """``update_from(buffer, n)`` on the agent's own CUDA stream: the updates are ordered
+        after the work queued so far on the current stream and the GPU may run them alongside
+        what the current stream gets next, up to ``join_updates()``. Until then the current
+        stream must neither write ``buffer`` nor touch the networks (acting included). On the CPU
+        the updates simply run now (``join_updates`` does nothing)."""
+        if self.device.type != "cuda":
+            return self.update_from(buffer, n)
+        if self._update_stream is None:
+            self._update_stream = torch.cuda.Stream(self.device)
+        self._update_stream.wait_stream(torch.cuda.current_stream(self.device))
+        with torch.cuda.stream(self._update_stream):
+            return self.update_from(buffer, n)
+
+    def join_updates(self) -> None:
+        """Order the current stream's later work after the updates ``queue_updates`` queued."""
+        if self._update_stream is not None:
+            torch.cuda.current_stream(self.device).wait_stream(self._update_stream)
 
     # -- checkpointing
     def state_dict(self) -> dict:
@@ -653,9 +678,13 @@ def main(argv=None) -> dict:
             action = random_actions(args.num_envs, act_dim, obs, rng)
         else:
             action = agent.act(obs)
+        n_new = int(keep.sum())
+        if args.overlap_updates and env_steps + n_new >= args.seed_steps and len(buffer) >= args.batch_size:
+            # this step's updates, on the buffer as it is before the step's transitions
+            train_info = agent.queue_updates(buffer, schedule.updates_for(n_new))
         next_obs, _, term, trunc, info = env.step(action)
         reward = info["progress"] if args.reward == "progress" else info["success"]
-        n_new = int(keep.sum())
+        agent.join_updates()
         if n_new:
             buffer.add(*take_rows(keep, obs, action, reward, next_obs, term))
         keep = ~clock.step(info)
@@ -663,7 +692,7 @@ def main(argv=None) -> dict:
         env_steps += n_new
         bar.update(n_new)
 
-        if env_steps >= args.seed_steps and len(buffer) >= args.batch_size:
+        if not args.overlap_updates and env_steps >= args.seed_steps and len(buffer) >= args.batch_size:
             train_info = agent.update_from(buffer, schedule.updates_for(n_new))
 
         out_of_time = args.max_wall_s is not None and time.time() - t0 > args.max_wall_s
