@@ -104,7 +104,8 @@ def test_state_dict_roundtrip():
     assert torch.allclose(ens.reward(imgs), other.reward(imgs))
 
 
-@pytest.mark.parametrize("grouped", [True, False])   # CUDA's grouped convolutions, the CPU's per-member ones
+# CUDA's grouped convolutions, the CPU's per-member ones, and the matrix-product path (--reward-convs gemm)
+@pytest.mark.parametrize("grouped", [True, False, "gemm"])
 def test_stacked_network_equals_separate_members(grouped):
     """The stacked ensemble computes exactly what three separate RewardCNNs compute: on shared
     images (scoring) and on per-member images (training), outputs and gradients."""
@@ -113,7 +114,7 @@ def test_stacked_network_equals_separate_members(grouped):
     for m in members:   # heads with real weights, so outputs and gradients are not ~0
         torch.nn.init.normal_(m.head.weight, std=0.05)
     net = StackedRewardCNN(members)
-    net.grouped = grouped
+    net.grouped, net.gemm = grouped is True, grouped == "gemm"
     rng = np.random.default_rng(0)
     imgs = torch.as_tensor(rng.integers(0, 256, (3, 5, 64, 64, 3), dtype=np.uint8))   # member k's at [k]
     x_shared = to_input(imgs[0], "cpu")
@@ -133,11 +134,14 @@ def test_stacked_network_equals_separate_members(grouped):
         torch.testing.assert_close(back.head.weight, m.head.weight)
         convs = [c for c in m.convs if isinstance(c, torch.nn.Conv2d)]
         o = convs[0].out_channels
-        torch.testing.assert_close(net.conv_w[0].grad[k * o:(k + 1) * o], convs[0].weight.grad, rtol=1e-4, atol=1e-6)
+        for i, conv in enumerate(convs):
+            o = conv.out_channels
+            torch.testing.assert_close(net.conv_w[i].grad[k * o:(k + 1) * o], conv.weight.grad, rtol=1e-4, atol=1e-6)
+            torch.testing.assert_close(net.conv_b[i].grad[k * o:(k + 1) * o], conv.bias.grad, rtol=1e-4, atol=1e-6)
         torch.testing.assert_close(net.head_w.grad[k], m.head.weight.grad[0], rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize("grouped,pair_batch", [(True, False), (False, False), (False, True)])
+@pytest.mark.parametrize("grouped,pair_batch", [(True, False), (False, False), (False, True), ("gemm", False)])
 def test_train_round_matches_separate_members_reference(grouped, pair_batch):
     """A round of the stacked ensemble (both images of a pair in one batch, the members'
     minibatches stacked) takes the same Adam steps as the reference: three separate networks,
@@ -147,7 +151,7 @@ def test_train_round_matches_separate_members_reference(grouped, pair_batch):
     a, b, y = _brightness_pairs(150, rng)
     y[:6] = -1
     ens = RewardEnsemble(3, 128, seed=4)
-    ens.net.grouped, ens.pair_batch = grouped, pair_batch
+    ens.net.grouped, ens.net.gemm, ens.pair_batch = grouped is True, grouped == "gemm", pair_batch
     members = [ens.net.member(k) for k in range(3)]
     params = [p for m in members for p in m.parameters()]
     # plain SGD on both sides: Adam would turn float rounding of near-zero gradients into
@@ -183,7 +187,8 @@ def test_train_round_matches_separate_members_reference(grouped, pair_batch):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_cuda_graph_training_matches_eager_on_cuda():
+@pytest.mark.parametrize("gemm", [False, True], ids=["grouped", "gemm"])
+def test_cuda_graph_training_matches_eager_on_cuda(gemm):
     """On CUDA the full minibatches replay a captured graph: the same steps as the eager path
     (plain SGD, so the parameters must agree to rounding), and with the fused capturable Adam of
     the loops the same accuracy and nearly the same parameters."""
@@ -192,7 +197,7 @@ def test_cuda_graph_training_matches_eager_on_cuda():
     for opt in ("sgd", "adam"):
         runs = []
         for graphs in (False, True):
-            ens = RewardEnsemble(3, 128, device="cuda", seed=7, cuda_graphs=graphs)
+            ens = RewardEnsemble(3, 128, device="cuda", seed=7, cuda_graphs=graphs, gemm=gemm)
             if opt == "sgd":
                 ens.opt = torch.optim.SGD(ens.net.parameters(), lr=0.05)
             stats = ens.train_round(a, b, y, epochs=3, early_stop_acc=2.0, rng=np.random.default_rng(1))
@@ -243,3 +248,23 @@ def test_zero_padded_first_layer_is_the_same_network(channels):
     net(per, shared=False).sum().backward()
     torch.testing.assert_close(net.conv_w[0].grad, ref_grad, rtol=1e-4, atol=1e-6)
     assert net.conv_w[0].shape == (48, 3, 5, 5)    # the parameters keep their shape
+
+
+def test_gemm_path_rejects_first_layer_padding():
+    with pytest.raises(ValueError, match="gemm"):
+        RewardEnsemble(3, 64, seed=0, gemm=True, first_layer_channels=4)
+
+
+def test_conv_gemm_is_a_grouped_convolution_in_both_layouts():
+    """conv_gemm = ReLU(conv2d) for groups 1 and 3, strides 3 and 2, on NCHW and channels-last
+    inputs (its input is an NHWC view of either)."""
+    from reward_model import conv_gemm
+
+    torch.manual_seed(1)
+    for groups, c, o, k, stride in ((1, 3, 12, 5, 3), (3, 4, 6, 3, 2)):
+        x = torch.randn(2, groups * c, 23, 19)
+        w, b = torch.randn(groups * o, c, k, k), torch.randn(groups * o)
+        ref = torch.relu(torch.nn.functional.conv2d(x, w, b, stride=stride, groups=groups))
+        for layout in (torch.contiguous_format, torch.channels_last):
+            got = conv_gemm(x.contiguous(memory_format=layout).permute(0, 2, 3, 1), w, b, stride, groups)
+            torch.testing.assert_close(got.permute(0, 3, 1, 2), ref, rtol=1e-5, atol=1e-5)

@@ -108,7 +108,8 @@ def _pad(variant: str) -> int:
 
 REWARD_LAYOUTS = ("float32", "bf16-autocast", "float32+channels-last", "bf16-autocast+channels-last",
                   "float32+per-member", "bf16-autocast+per-member", "bf16-autocast+per-member+channels-last",
-                  "float32+channels-last+pad4", "bf16-autocast+channels-last+pad8")
+                  "float32+channels-last+pad4", "bf16-autocast+channels-last+pad8", "float32+gemm",
+                  "bf16-autocast+gemm")
 
 
 def bench_reward(args, device) -> list[dict]:
@@ -124,7 +125,7 @@ def bench_reward(args, device) -> list[dict]:
     for layout in layouts:
         ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, bf16_inference="bf16" in layout,
                              channels_last="channels-last" in layout, grouped=False if "per-member" in layout else None,
-                             first_layer_channels=_pad(layout))
+                             first_layer_channels=_pad(layout), gemm="gemm" in layout)
         ens.reward(frames)
         step = timed(lambda: ens.reward(frames), device, max(args.repeats, 20))
         ens.reward(stored[:batch], batch)
@@ -140,7 +141,8 @@ def bench_reward(args, device) -> list[dict]:
 REWARD_TRAIN_VARIANTS = ("eager", "cuda-graph", "cuda-graph+channels-last", "cuda-graph+bf16",
                          "cuda-graph+channels-last+bf16", "cuda-graph+per-member", "cuda-graph+per-member+bf16",
                          "cuda-graph+per-member+channels-last", "cuda-graph+per-member+channels-last+bf16",
-                         "cuda-graph+channels-last+pad4", "cuda-graph+channels-last+bf16+pad8")
+                         "cuda-graph+channels-last+pad4", "cuda-graph+channels-last+bf16+pad8", "cuda-graph+gemm",
+                         "cuda-graph+gemm+bf16")
 
 
 def bench_reward_train(args, device) -> list[dict]:
@@ -149,8 +151,8 @@ def bench_reward_train(args, device) -> list[dict]:
     launched from Python), "cuda-graph" (the loops' path on CUDA: one graph replay per
     minibatch), "+channels-last" (NHWC convolutions), "+bf16" (bfloat16 autocast), "+per-member"
     (one dense convolution per member instead of grouped ones), "+padN" (the first layer's input
-    zero-padded to N channels). ``--cudnn-benchmark`` lets cuDNN time its
-    algorithms first."""
+    zero-padded to N channels), "+gemm" (every layer one matrix product on gathered patches).
+    ``--cudnn-benchmark`` lets cuDNN time its algorithms first."""
     torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)
     gen = torch.Generator(device="cpu").manual_seed(2)
     n = args.train_pairs
@@ -165,7 +167,7 @@ def bench_reward_train(args, device) -> list[dict]:
         ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, cuda_graphs="graph" in variant,
                              channels_last="channels-last" in variant, bf16_training="bf16" in variant,
                              grouped=False if "per-member" in variant else None,
-                             first_layer_channels=_pad(variant))
+                             first_layer_channels=_pad(variant), gemm="gemm" in variant)
         rng = np.random.default_rng(0)
         fit = lambda: ens.train_round(a, b, y, epochs=1, batch_size=64, early_stop_acc=2.0, rng=rng)  # noqa: E731
         fit()   # warm-up and capture

@@ -168,10 +168,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--cudnn-benchmark", action=argparse.BooleanOptionalAction, default=True,
                    help="on CUDA: let cuDNN time its convolution algorithms once per input shape (the reward model's "
                         "shapes are fixed: minibatches of 64 pairs, relabel batches of --relabel-batch)")
-    g.add_argument("--reward-convs", choices=["auto", "grouped", "per-member"], default="auto",
-                   help="reward model: the three members' convolutions as grouped ones (one kernel per layer) or one "
-                        "dense convolution per member on its slice of the weights; auto = grouped on CUDA, per member "
-                        "on the CPU")
+    g.add_argument("--reward-convs", choices=["auto", "grouped", "per-member", "gemm"], default="auto",
+                   help="reward model: the three members' convolutions as grouped ones (one kernel per layer), one "
+                        "dense convolution per member on its slice of the weights, or gemm: each layer as one matrix "
+                        "product on gathered patches (block-diagonal over the members; no cuDNN); auto = grouped on "
+                        "CUDA, per member on the CPU")
     g.add_argument("--reward-first-layer-channels", type=int, default=3,
                    help="reward model, grouped convolutions: zero-pad each image's RGB to this many channels before the "
                         "first layer (same numbers; 4 or 8 suit cuDNN's tensor-core kernels; not yet measured)")
@@ -697,7 +698,9 @@ class Trainer:
                                        bf16_inference=args.reward_bf16, cuda_graphs=args.cuda_graphs,
                                        channels_last=args.reward_channels_last,
                                        bf16_training=args.reward_bf16_training,
-                                       grouped={"auto": None, "grouped": True, "per-member": False}[args.reward_convs],
+                                       grouped={"auto": None, "grouped": True, "per-member": False,
+                                                "gemm": None}[args.reward_convs],
+                                       gemm=args.reward_convs == "gemm",
                                        first_layer_channels=args.reward_first_layer_channels)
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)

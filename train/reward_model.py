@@ -99,12 +99,19 @@ class StackedRewardCNN(nn.Module):
         self.head_w = nn.Parameter(torch.cat([m.head.weight.detach() for m in members]))   # (n, F)
         self.head_b = nn.Parameter(torch.cat([m.head.bias.detach() for m in members]))     # (n,)
         self.grouped: bool | None = None   # grouped convolutions: None = on CUDA only (see features)
+        # every layer as one matrix product on explicitly gathered patches (``conv_gemm``)
+        # instead of cuDNN's convolutions
+        self.gemm = False
         # grouped path: each image's 3 channels zero-padded to this many before the first layer
         # (and the first filters with zero input channels): the same numbers, a channel count
         # that cuDNN's tensor-core kernels handle better (multiples of 4 or 8)
         self.first_layer_channels = 3
 
     def use_grouped(self, x: torch.Tensor) -> bool:
+        """Whether the stacked layout (all members in one batch) runs: grouped convolutions or
+        the matrix-product path; else one convolution per member."""
+        if self.gemm:
+            return True
         return x.is_cuda if self.grouped is None else bool(self.grouped)
 
     def features(self, x: torch.Tensor, shared: bool = True) -> torch.Tensor:
@@ -113,6 +120,13 @@ class StackedRewardCNN(nn.Module):
         grouped convolutions; on the CPU, where oneDNN's grouped convolutions are slower than
         separate ones, as one convolution per member on its slice of the same weights
         (``grouped`` = True/False forces either)."""
+        if self.gemm:
+            x = x.permute(0, 2, 3, 1)   # NHWC (a view; to_input's and member_input's layouts)
+            for i, (w, b) in enumerate(zip(self.conv_w, self.conv_b)):
+                x = conv_gemm(x, w, b, CONV_STRIDES[i], 1 if (i == 0 and shared) else self.n)
+            # member k's features in the convolution path's order: its (C, H, W) flattened
+            bsz, h, wd, _ = x.shape
+            return x.reshape(bsz, h, wd, self.n, -1).permute(0, 3, 4, 1, 2).reshape(bsz, self.n, -1)
         if self.use_grouped(x):
             for i, (w, b) in enumerate(zip(self.conv_w, self.conv_b)):
                 groups = 1 if (i == 0 and shared) else self.n
@@ -166,6 +180,27 @@ class StackedRewardCNN(nn.Module):
         return net
 
 
+def conv_gemm(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, stride: int, groups: int) -> torch.Tensor:
+    """ReLU(convolution) without padding as one matrix product: x (B, H, W, groups*C) NHWC (any
+    strides), w (groups*O, C, k, k), b (groups*O,) -> (B, Ho, Wo, groups*O) NHWC, contiguous.
+
+    The patches are gathered once into a (B*Ho*Wo, groups*C*k*k) matrix whose column order,
+    (channel, row, column) of the patch, is the filters' own; group g's columns are the g-th
+    block, so with groups > 1 the product is with the block-diagonal matrix of the groups'
+    filters (its zero blocks cost multiplications, not kernels: one dense product that the
+    tensor cores run, where cuDNN's grouped kernels for these small channel counts are slow).
+    Bias add and ReLU follow in place."""
+    bsz, _, _, ch = x.shape
+    o, c, k, _ = w.shape
+    patches = x.unfold(1, k, stride).unfold(2, k, stride)     # (B, Ho, Wo, groups*C, k, k), a view
+    ho, wo = patches.shape[1], patches.shape[2]
+    cols = patches.reshape(bsz * ho * wo, ch * k * k)
+    wg = w.reshape(groups, o // groups, c * k * k).transpose(1, 2)   # (groups, C*k*k, O)
+    wt = wg[0] if groups == 1 else torch.block_diag(*wg.unbind(0))
+    out = torch.addmm(b, cols, wt)
+    return out.relu_().view(bsz, ho, wo, o)
+
+
 def member_input(images: torch.Tensor) -> torch.Tensor:
     """uint8 (..., n, H, W, 3), one image per member in the n axis (any strides) -> float
     (B, 3n, H, W) in [0, 1], B the product of the leading axes: the input of
@@ -182,7 +217,7 @@ class RewardEnsemble:
     def __init__(self, n_members: int = 3, image_size: int = 128, lr: float = 3e-4,
                  device: torch.device | str = "cpu", seed: int | None = None, bf16_inference: bool = False,
                  cuda_graphs: bool = True, channels_last: bool = False, bf16_training: bool = False,
-                 grouped: bool | None = None, first_layer_channels: int = 3):
+                 grouped: bool | None = None, first_layer_channels: int = 3, gemm: bool = False):
         self.device = torch.device(device)
         # inference only (scoring, relabelling, pool features): the convolutions under bfloat16
         # autocast, the linear head and tanh in float32; training always runs in float32
@@ -195,8 +230,12 @@ class RewardEnsemble:
         self.n_members = int(n_members)
         self.net = StackedRewardCNN([RewardCNN(image_size) for _ in range(n_members)]).to(self.device)
         self.net.grouped = grouped   # None: grouped convolutions on CUDA, per member on the CPU
+        self.net.gemm = bool(gemm)    # or every layer as one matrix product (conv_gemm)
         if first_layer_channels < 3:
             raise ValueError("first_layer_channels must be >= 3 (the RGB channels)")
+        if gemm and first_layer_channels != 3:
+            raise ValueError("first_layer_channels pads the input of cuDNN's grouped convolutions; the matrix-product "
+                             "path (gemm) has no use for it")
         self.net.first_layer_channels = int(first_layer_channels)
         # per-member convolutions: both images of every pair in one batch (CUDA), or the first and
         # the second images as two batches (the CPU, where oneDNN is faster on batches of 64)
