@@ -254,3 +254,11 @@ def test_queued_updates_match_updates_in_place(device):
         assert b._update_stream is None       # no streams on the CPU
     else:
         assert b._update_stream is not None
+
+
+def test_compile_mode_is_checked():
+    """--compile-mode names one of torch.compile's modes (compiling itself happens on CUDA only)."""
+    agent = SAC(4, 2, SACConfig(hidden=16), compile=True, compile_mode="max-autotune-no-cudagraphs")
+    assert not agent.compiled                     # the CPU runs the eager functions
+    with pytest.raises(ValueError, match="compile_mode"):
+        SAC(4, 2, SACConfig(hidden=16), compile=True, compile_mode="fastest")

@@ -82,11 +82,12 @@ def bench_sac(args, device) -> list[dict]:
     modes = [("eager", False, False)]
     if device.type == "cuda":
         modes += [("cuda_graphs", True, False), ("compile+cuda_graphs", True, True),
-                  ("compile+cuda_graphs+tf32", True, True)]
+                  ("compile+cuda_graphs+tf32", True, True), ("compile-autotune+cuda_graphs+tf32", True, True)]
     modes = [m for m in modes if m[0] in args.sac_modes.split(",")]
     for name, graphs, compiled in modes:
         torch.backends.cuda.matmul.allow_tf32 = name.endswith("tf32")   # TF32 tensor-core matmuls
-        agent = SAC(OBS_DIM, ACT_DIM, cfg, device, cuda_graphs=graphs, compile=compiled)
+        mode = "max-autotune-no-cudagraphs" if "autotune" in name else "default"
+        agent = SAC(OBS_DIM, ACT_DIM, cfg, device, cuda_graphs=graphs, compile=compiled, compile_mode=mode)
         t = time.perf_counter()
         agent.update_from(buf, 10)          # warm-up (and, with graphs, the captures)
         common.synchronize(device)
@@ -335,7 +336,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--parts", default="sac,reward,reward_train,env,labels,pool,loop")
     p.add_argument("--batch-size", type=int, default=512)
     p.add_argument("--sac-modes", default="eager,cuda_graphs,compile+cuda_graphs,compile+cuda_graphs+tf32",
-                   help="sac part: which update paths to time (the CUDA ones only on CUDA)")
+                   help="sac part: which update paths to time (the CUDA ones only on CUDA; also "
+                        "compile-autotune+cuda_graphs+tf32: --compile-mode max-autotune-no-cudagraphs, minutes to tune)")
     p.add_argument("--updates", type=int, default=250, help="SAC updates per timed block")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--num-envs", type=int, default=50)

@@ -159,6 +159,9 @@ class SACConfig:
     log_std_max: float = 2.0
 
 
+COMPILE_MODES = {"default": None, "max-autotune-no-cudagraphs": "max-autotune-no-cudagraphs"}
+
+
 def add_sac_args(parser: argparse.ArgumentParser) -> None:
     """SAC flags shared by sac.py and rapid.py (defaults: RL-VLM-F / the paper)."""
     d = SACConfig()
@@ -178,6 +181,10 @@ def add_sac_args(parser: argparse.ArgumentParser) -> None:
                    help="on CUDA: capture the SAC update in CUDA graphs and replay them (no effect on the CPU)")
     g.add_argument("--compile", action=argparse.BooleanOptionalAction, default=False,
                    help="on CUDA: torch.compile the SAC loss functions (fused kernels; compiling takes a minute once)")
+    g.add_argument("--compile-mode", choices=list(COMPILE_MODES), default="default",
+                   help="with --compile: torch.compile's mode; max-autotune-no-cudagraphs times Triton matmul kernels "
+                        "with the bias and ReLU fused in (minutes of tuning once, cached on disk; our own CUDA graphs "
+                        "still replay the update)")
     g.add_argument("--overlap-updates", action=argparse.BooleanOptionalAction, default=False,
                    help="beyond the paper: an iteration's SAC updates run before its transitions are stored (they "
                         "sample the buffer as it was before this env step) and, on CUDA, on a stream of their own, "
@@ -224,16 +231,20 @@ class SAC:
     """
 
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig | None = None,
-                 device: torch.device | str = "cpu", cuda_graphs: bool = True, compile: bool = False):
+                 device: torch.device | str = "cpu", cuda_graphs: bool = True, compile: bool = False,
+                 compile_mode: str = "default"):
         self.cfg = config or SACConfig()
         self.device = torch.device(device)
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.cuda_graphs = bool(cuda_graphs) and self.device.type == "cuda"
         self.compiled = bool(compile) and self.device.type == "cuda"
         self._critic_fn, self._actor_fn = self._critic_loss, self._actor_losses
+        if compile_mode not in COMPILE_MODES:
+            raise ValueError(f"compile_mode must be one of {', '.join(COMPILE_MODES)}, not {compile_mode!r}")
         if self.compiled:
-            self._critic_fn = torch.compile(self._critic_loss, dynamic=False)
-            self._actor_fn = torch.compile(self._actor_losses, dynamic=False)
+            mode = COMPILE_MODES[compile_mode]
+            self._critic_fn = torch.compile(self._critic_loss, dynamic=False, mode=mode)
+            self._actor_fn = torch.compile(self._actor_losses, dynamic=False, mode=mode)
         c = self.cfg
         self.actor = Actor(obs_dim, act_dim, c.hidden, c.depth, (c.log_std_min, c.log_std_max)).to(self.device)
         self.actor_opt = self._adam(self.actor.parameters(), c.actor_lr)
@@ -660,7 +671,7 @@ def main(argv=None) -> dict:
     obs_dim = env.single_observation_space.shape[0]
     act_dim = env.single_action_space.shape[0]
     agent = SAC(obs_dim, act_dim, sac_config_from_args(args), device, cuda_graphs=args.cuda_graphs,
-                         compile=args.compile)
+                compile=args.compile, compile_mode=args.compile_mode)
     buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim, image_shape=None, device=device)
     schedule = UpdatesPerTransition(args.updates_per_step)
     logger = common.ScalarLogger(run.path)
