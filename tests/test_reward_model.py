@@ -210,12 +210,14 @@ def test_cuda_graph_training_matches_eager_on_cuda(gemm):
             torch.testing.assert_close(p0, p1, **tol)
 
 
-def test_bf16_training_path_learns():
-    """--reward-bf16-training: the grouped (CUDA) path's convolutions under bfloat16 autocast,
-    run here on the CPU; it still learns the synthetic preference."""
+@pytest.mark.parametrize("gemm", [False, True], ids=["grouped", "gemm"])
+def test_bf16_training_path_learns(gemm):
+    """--reward-bf16-training: the grouped (CUDA) path's convolutions, or the gemm path's
+    products, under bfloat16 autocast, run here on the CPU; it still learns the synthetic
+    preference."""
     rng = np.random.default_rng(0)
     a, b, y = _brightness_pairs(128, rng)
-    ens = RewardEnsemble(3, 128, seed=0, bf16_training=True)
+    ens = RewardEnsemble(3, 128, seed=0, bf16_training=True, gemm=gemm)
     ens.net.grouped = True
     stats = ens.train_round(a, b, y, epochs=4, batch_size=64, rng=rng)
     assert stats["epochs"] >= 1 and np.isfinite(stats["loss"])

@@ -74,8 +74,9 @@ def test_acting_and_storing_stay_in_the_input_type():
     assert buf.success.all() and torch.allclose(buf.progress, torch.full((4,), 0.5))
 
 
-def test_bf16_inference_is_close_to_float32():
-    ens = RewardEnsemble(3, 64, seed=0)
+@pytest.mark.parametrize("gemm", [False, True], ids=["convolutions", "gemm"])
+def test_bf16_inference_is_close_to_float32(gemm):
+    ens = RewardEnsemble(3, 64, seed=0, gemm=gemm)
     imgs = torch.randint(0, 256, (6, 64, 64, 3), dtype=torch.uint8)
     torch.nn.init.normal_(ens.net.head_w, std=1.0)   # heads with real weight, so rewards are not all ~0
     r32 = ens.reward(imgs)

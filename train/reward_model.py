@@ -190,6 +190,8 @@ def conv_gemm(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, stride: int, gr
     filters (its zero blocks cost multiplications, not kernels: one dense product that the
     tensor cores run, where cuDNN's grouped kernels for these small channel counts are slow).
     Bias add and ReLU follow in place."""
+    if torch.is_autocast_enabled(x.device.type):   # gather the patches in the product's dtype
+        x = x.to(torch.get_autocast_dtype(x.device.type))
     bsz, _, _, ch = x.shape
     o, c, k, _ = w.shape
     patches = x.unfold(1, k, stride).unfold(2, k, stride)     # (B, Ho, Wo, groups*C, k, k), a view
