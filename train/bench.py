@@ -110,7 +110,7 @@ def _pad(variant: str) -> int:
 REWARD_LAYOUTS = ("float32", "bf16-autocast", "float32+channels-last", "bf16-autocast+channels-last",
                   "float32+per-member", "bf16-autocast+per-member", "bf16-autocast+per-member+channels-last",
                   "float32+channels-last+pad4", "bf16-autocast+channels-last+pad8", "float32+gemm",
-                  "bf16-autocast+gemm")
+                  "float32+gemm+tf32", "bf16-autocast+gemm")
 
 
 def bench_reward(args, device) -> list[dict]:
@@ -124,6 +124,7 @@ def bench_reward(args, device) -> list[dict]:
     batch = 4096 if device.type == "cuda" else 256
     layouts = REWARD_LAYOUTS if device.type == "cuda" else REWARD_LAYOUTS[:1]   # bf16 is slow on CPUs
     for layout in layouts:
+        torch.backends.cuda.matmul.allow_tf32 = "tf32" in layout.split("+")   # the gemm path's products
         ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, bf16_inference="bf16" in layout,
                              channels_last="channels-last" in layout, grouped=False if "per-member" in layout else None,
                              first_layer_channels=_pad(layout), gemm="gemm" in layout)
@@ -136,6 +137,7 @@ def bench_reward(args, device) -> list[dict]:
                      "relabel_images_per_s": round(args.relabel_images / statistics.median(rel)),
                      "relabel_images": args.relabel_images, "relabel_batch": batch})
     torch.backends.cudnn.benchmark = False
+    torch.backends.cuda.matmul.allow_tf32 = False
     return rows
 
 
@@ -143,7 +145,7 @@ REWARD_TRAIN_VARIANTS = ("eager", "cuda-graph", "cuda-graph+channels-last", "cud
                          "cuda-graph+channels-last+bf16", "cuda-graph+per-member", "cuda-graph+per-member+bf16",
                          "cuda-graph+per-member+channels-last", "cuda-graph+per-member+channels-last+bf16",
                          "cuda-graph+channels-last+pad4", "cuda-graph+channels-last+bf16+pad8", "cuda-graph+gemm",
-                         "cuda-graph+gemm+bf16")
+                         "cuda-graph+gemm+tf32", "cuda-graph+gemm+bf16")
 
 
 def bench_reward_train(args, device) -> list[dict]:
@@ -152,8 +154,9 @@ def bench_reward_train(args, device) -> list[dict]:
     launched from Python), "cuda-graph" (the loops' path on CUDA: one graph replay per
     minibatch), "+channels-last" (NHWC convolutions), "+bf16" (bfloat16 autocast), "+per-member"
     (one dense convolution per member instead of grouped ones), "+padN" (the first layer's input
-    zero-padded to N channels), "+gemm" (every layer one matrix product on gathered patches).
-    ``--cudnn-benchmark`` lets cuDNN time its algorithms first."""
+    zero-padded to N channels), "+gemm" (every layer one matrix product on gathered patches),
+    "+tf32" (those products on TF32 tensor cores, rapid.py's ``--tf32``). ``--cudnn-benchmark``
+    lets cuDNN time its algorithms first."""
     torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)
     gen = torch.Generator(device="cpu").manual_seed(2)
     n = args.train_pairs
@@ -165,6 +168,7 @@ def bench_reward_train(args, device) -> list[dict]:
         variants = [v for v in variants if v == "eager"]
     rows = []
     for variant in variants:
+        torch.backends.cuda.matmul.allow_tf32 = "tf32" in variant.split("+")
         ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, cuda_graphs="graph" in variant,
                              channels_last="channels-last" in variant, bf16_training="bf16" in variant,
                              grouped=False if "per-member" in variant else None,
@@ -177,6 +181,7 @@ def bench_reward_train(args, device) -> list[dict]:
                      "pairs": n, "epoch_s": round(statistics.median(secs), 4),
                      "ms_per_minibatch": round(1000 * statistics.median(secs) / math.ceil(n / 64), 3)})
     torch.backends.cudnn.benchmark = False
+    torch.backends.cuda.matmul.allow_tf32 = False
     return rows
 
 
