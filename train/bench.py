@@ -272,7 +272,7 @@ def bench_pool(args, device) -> list[dict]:
 
 def loop_variants(spec: str) -> list[list[str]]:
     """``--loop-variants``: ';'-separated sets of extra rapid.py flags ('' = none)."""
-    return [v.split() for v in spec.split(";")] or [[]]
+    return [v.split() for v in spec.split(";")]
 
 
 def bench_loop(args, device) -> list[dict]:

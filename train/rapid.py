@@ -698,8 +698,7 @@ class Trainer:
                                        bf16_inference=args.reward_bf16, cuda_graphs=args.cuda_graphs,
                                        channels_last=args.reward_channels_last,
                                        bf16_training=args.reward_bf16_training,
-                                       grouped={"auto": None, "grouped": True, "per-member": False,
-                                                "gemm": None}[args.reward_convs],
+                                       grouped={"grouped": True, "per-member": False}.get(args.reward_convs),
                                        gemm=args.reward_convs == "gemm",
                                        first_layer_channels=args.reward_first_layer_channels)
         if self.device.type == "cuda":

@@ -14,6 +14,8 @@ the heads are one batched product. When every member sees the same images (scori
 features) the first layer is a plain convolution with all members' filters; in training each
 member sees its own minibatch, stacked along the channels, and the first layer is grouped too.
 Same weights, same arithmetic as three separate networks: a fraction of the kernel launches.
+With ``gemm`` (rapid.py ``--reward-convs gemm``) each layer is instead one matrix product on the
+explicitly gathered patches (``conv_gemm``), block-diagonal over the members: no cuDNN.
 
 Bradley-Terry: P(first preferred) = exp(r_a) / (exp(r_a) + exp(r_b)), i.e. a 2-way softmax over
 the two predicted rewards; the loss is the cross-entropy with the label (0 = first preferred,
