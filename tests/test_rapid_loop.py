@@ -101,6 +101,12 @@ def test_kill_and_resume_reuses_stored_labels(tmp_path):
     assert not (run / "summary.json").exists()
     ckpt = json.loads((run / "checkpoint.json").read_text())
     assert ckpt["env_steps"] == 300 and ckpt["rounds_done"] == 2
+    updates = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "reward_update"]
+    assert len(updates) == 4
+    for e in updates:   # the relabelled buffer's rewards and their correlation with the progress
+        r = e["buffer_reward"]
+        assert -1.0 <= r["mean"] <= 1.0 and r["std"] >= 0.0
+        assert r["pearson_progress"] is None or -1.0 <= r["pearson_progress"] <= 1.0
     before = _jsonl(run / "labels.jsonl")
     assert sorted({r["round"] for r in before}) == [0, 1, 2, 3] and len(before) == 32
 
@@ -192,6 +198,12 @@ def test_kill_and_resume_with_async_labels(tmp_path):
     args = TINY + ["--total-steps", "900", "--run-dir", str(run), "--async-labels"]
     first = _run(args + ["--debug-kill-after-round", "3"])
     assert first.returncode == -9, first.stderr[-2000:]
+    updates = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "reward_update"]
+    assert len(updates) == 4
+    for e in updates:   # the relabelled buffer's rewards and their correlation with the progress
+        r = e["buffer_reward"]
+        assert -1.0 <= r["mean"] <= 1.0 and r["std"] >= 0.0
+        assert r["pearson_progress"] is None or -1.0 <= r["pearson_progress"] <= 1.0
     before = _jsonl(run / "labels.jsonl")
     assert sorted({r["round"] for r in before}) == [0, 1, 2, 3] and len(before) == 32
     second = _run(["--resume", str(run)])

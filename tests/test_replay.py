@@ -99,3 +99,24 @@ def test_stateless_buffer_needs_no_images():
     assert len(buf) == 3 and buf.images is None
     with pytest.raises(ValueError):
         buf.relabel(lambda im: im)
+
+
+def test_reward_summary_correlates_rewards_with_progress():
+    """reward_summary: mean, std and the Pearson r of the stored rewards with the stored
+    (privileged) progress; None where a side is constant."""
+    buf = ReplayBuffer(50, 3, 2, image_shape=None)
+    assert buf.reward_summary() == {"mean": None, "std": None, "pearson_progress": None}
+    rng = np.random.default_rng(0)
+    prog = rng.uniform(0, 1, 40).astype(np.float32)
+    z = np.zeros((40, 3), np.float32)
+    buf.add(z, np.zeros((40, 2), np.float32), 2 * prog - 1, z, np.zeros(40, bool), progress=prog)
+    s = buf.reward_summary()
+    assert s["pearson_progress"] == pytest.approx(1.0, abs=1e-5)
+    assert s["mean"] == pytest.approx(float(np.mean(2 * prog - 1)), abs=1e-5)
+    assert s["std"] == pytest.approx(float(np.std(2 * prog - 1)), abs=1e-5)
+    noise = rng.normal(size=40).astype(np.float32)
+    buf.reward[:40] = torch.as_tensor(-prog + 0.5 * noise)
+    ref = float(np.corrcoef(-prog + 0.5 * noise, prog)[0, 1])
+    assert buf.reward_summary()["pearson_progress"] == pytest.approx(ref, abs=1e-4) and ref < -0.3
+    buf.reward[:40] = 0.25
+    assert buf.reward_summary()["pearson_progress"] is None

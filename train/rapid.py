@@ -939,7 +939,8 @@ class Trainer:
         self.run.append_jsonl("events.jsonl", {
             "event": "reward_update", "round": r, "env_steps": self.env_steps,
             "labels_total": pairs_total, "labels_valid_total": valid_total, "reward_train": train,
-            "relabelled": relabelled, "train_s": round(train_s, 3), "relabel_s": round(relabel_s, 3)})
+            "relabelled": relabelled, "train_s": round(train_s, 3), "relabel_s": round(relabel_s, 3),
+            "buffer_reward": self.buffer.reward_summary()})   # its Pearson r with the privileged progress
         if self.stability is not None and not self.frozen:
             freeze = self.stability.update(self.ensemble, self.buffer)
             self.run.append_jsonl("events.jsonl", {"event": "stability", "round": r, "env_steps": self.env_steps,

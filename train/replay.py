@@ -175,6 +175,23 @@ class ReplayBuffer:
             self.reward[start:stop] = torch.as_tensor(r, dtype=torch.float32, device=self.device).reshape(-1)
         return self.size
 
+    @torch.no_grad()
+    def reward_summary(self) -> dict:
+        """Mean and std of the stored rewards and their Pearson correlation with the stored
+        progress, over every stored entry (reads the device once). The progress is privileged:
+        this is a diagnostic of the learned reward for the logs, never an input of the learner.
+        The correlation is None where either side is constant (or the buffer is empty)."""
+        if self.size == 0:
+            return {"mean": None, "std": None, "pearson_progress": None}
+        r = self.reward[:self.size].double()
+        p = self.progress[:self.size].double()
+        rc, pc = r - r.mean(), p - p.mean()
+        denom = (rc.square().sum() * pc.square().sum()).sqrt()
+        stats = torch.stack([r.mean(), r.std(correction=0), (rc * pc).sum(), denom]).tolist()
+        mean, std, cov, den = stats
+        return {"mean": round(mean, 5), "std": round(std, 5),
+                "pearson_progress": round(cov / den, 5) if den > 1e-12 else None}
+
     # -- persistence (optional: part of a checkpoint when small enough)
     def stored_bytes(self) -> int:
         return self.size * bytes_per_entry(self.obs_dim, self.act_dim, self.image_shape)
