@@ -70,6 +70,10 @@ def test_tiny_run_writes_every_file(tmp_path, monkeypatch):
     updates = [e for e in events if e["event"] == "reward_update"]
     assert [u["labels_total"] for u in updates] == [8, 16, 24, 32, 36]
     assert updates[-1]["relabelled"] == 600          # the whole buffer
+    for e in updates:   # the relabelled buffer's rewards and their correlation with the progress
+        r = e["buffer_reward"]
+        assert -1.0 <= r["mean"] <= 1.0 and r["std"] >= 0.0
+        assert r["pearson_progress"] is None or -1.0 <= r["pearson_progress"] <= 1.0
     assert events[-1]["event"] == "finish"
 
     labels = _jsonl(run / "labels.jsonl")
@@ -101,12 +105,6 @@ def test_kill_and_resume_reuses_stored_labels(tmp_path):
     assert not (run / "summary.json").exists()
     ckpt = json.loads((run / "checkpoint.json").read_text())
     assert ckpt["env_steps"] == 300 and ckpt["rounds_done"] == 2
-    updates = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "reward_update"]
-    assert len(updates) == 4
-    for e in updates:   # the relabelled buffer's rewards and their correlation with the progress
-        r = e["buffer_reward"]
-        assert -1.0 <= r["mean"] <= 1.0 and r["std"] >= 0.0
-        assert r["pearson_progress"] is None or -1.0 <= r["pearson_progress"] <= 1.0
     before = _jsonl(run / "labels.jsonl")
     assert sorted({r["round"] for r in before}) == [0, 1, 2, 3] and len(before) == 32
 
@@ -198,12 +196,6 @@ def test_kill_and_resume_with_async_labels(tmp_path):
     args = TINY + ["--total-steps", "900", "--run-dir", str(run), "--async-labels"]
     first = _run(args + ["--debug-kill-after-round", "3"])
     assert first.returncode == -9, first.stderr[-2000:]
-    updates = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "reward_update"]
-    assert len(updates) == 4
-    for e in updates:   # the relabelled buffer's rewards and their correlation with the progress
-        r = e["buffer_reward"]
-        assert -1.0 <= r["mean"] <= 1.0 and r["std"] >= 0.0
-        assert r["pearson_progress"] is None or -1.0 <= r["pearson_progress"] <= 1.0
     before = _jsonl(run / "labels.jsonl")
     assert sorted({r["round"] for r in before}) == [0, 1, 2, 3] and len(before) == 32
     second = _run(["--resume", str(run)])
