@@ -210,6 +210,31 @@ def test_cuda_graph_training_matches_eager_on_cuda(gemm):
             torch.testing.assert_close(p0, p1, **tol)
 
 
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])
+@pytest.mark.parametrize("layout", ["grouped", "per-member", "channels-last"])
+def test_fused_inference_computes_the_same_rewards(device, layout):
+    """--reward-fused-inference: scoring and pool features through cuDNN's fused convolution +
+    bias + ReLU on CUDA give the plain path's numbers (rounding aside); on the CPU the flag
+    falls back to the plain path; training (autograd) never takes the fused kernels, so a
+    fused ensemble still trains to the same parameters."""
+    rng = np.random.default_rng(3)
+    imgs = torch.as_tensor(rng.integers(0, 256, (37, 128, 128, 3), dtype=np.uint8), device=device)
+    kw = dict(grouped=False if layout == "per-member" else None, channels_last=layout == "channels-last")
+    plain = RewardEnsemble(3, 128, device=device, seed=2, **kw)
+    fused = RewardEnsemble(3, 128, device=device, seed=2, fused_inference=True, **kw)
+    for ens in (plain, fused):   # heads with real weights, so the rewards are not ~0
+        with torch.no_grad():
+            ens.net.head_w.normal_(0, 0.05, generator=torch.Generator(device=device).manual_seed(0))
+    torch.testing.assert_close(fused.member_rewards(imgs, 16), plain.member_rewards(imgs, 16), rtol=1e-3, atol=1e-4)
+    torch.testing.assert_close(fused.features(imgs), plain.features(imgs), rtol=1e-3, atol=1e-4)
+    a, b, y = _brightness_pairs(64, rng)
+    for ens in (plain, fused):
+        ens.train_round(a, b, y, epochs=1, early_stop_acc=2.0, rng=np.random.default_rng(4))
+    for p0, p1 in zip(plain.net.parameters(), fused.net.parameters()):
+        torch.testing.assert_close(p0, p1, rtol=1e-2, atol=3e-4)
+
+
 @pytest.mark.parametrize("gemm", [False, True], ids=["grouped", "gemm"])
 def test_bf16_training_path_learns(gemm):
     """--reward-bf16-training: the grouped (CUDA) path's convolutions, or the gemm path's

@@ -110,7 +110,7 @@ def _pad(variant: str) -> int:
 REWARD_LAYOUTS = ("float32", "bf16-autocast", "float32+channels-last", "bf16-autocast+channels-last",
                   "float32+per-member", "bf16-autocast+per-member", "bf16-autocast+per-member+channels-last",
                   "float32+channels-last+pad4", "bf16-autocast+channels-last+pad8", "float32+gemm",
-                  "float32+gemm+tf32", "bf16-autocast+gemm")
+                  "float32+gemm+tf32", "bf16-autocast+gemm", "float32+fused", "float32+channels-last+fused")
 
 
 def bench_reward(args, device) -> list[dict]:
@@ -127,7 +127,8 @@ def bench_reward(args, device) -> list[dict]:
         torch.backends.cuda.matmul.allow_tf32 = "tf32" in layout.split("+")   # the gemm path's products
         ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, bf16_inference="bf16" in layout,
                              channels_last="channels-last" in layout, grouped=False if "per-member" in layout else None,
-                             first_layer_channels=_pad(layout), gemm="gemm" in layout)
+                             first_layer_channels=_pad(layout), gemm="gemm" in layout,
+                             fused_inference="fused" in layout)
         ens.reward(frames)
         step = timed(lambda: ens.reward(frames), device, max(args.repeats, 20))
         ens.reward(stored[:batch], batch)

@@ -173,6 +173,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "dense convolution per member on its slice of the weights, or gemm: each layer as one matrix "
                         "product on gathered patches (block-diagonal over the members; no cuDNN); auto = grouped on "
                         "CUDA, per member on the CPU")
+    g.add_argument("--reward-fused-inference", action=argparse.BooleanOptionalAction, default=False,
+                   help="reward model on CUDA, float32 scoring, relabelling and pool features with cuDNN convolutions: "
+                        "cuDNN's fused convolution + bias + ReLU kernels (same function, one pass over each layer's "
+                        "output instead of three)")
     g.add_argument("--reward-first-layer-channels", type=int, default=3,
                    help="reward model, grouped convolutions: zero-pad each image's RGB to this many channels before the "
                         "first layer (same numbers; 4 or 8 suit cuDNN's tensor-core kernels; not yet measured)")
@@ -700,6 +704,7 @@ class Trainer:
                                        bf16_training=args.reward_bf16_training,
                                        grouped={"grouped": True, "per-member": False}.get(args.reward_convs),
                                        gemm=args.reward_convs == "gemm",
+                                       fused_inference=args.reward_fused_inference,
                                        first_layer_channels=args.reward_first_layer_channels)
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)

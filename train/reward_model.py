@@ -108,6 +108,8 @@ class StackedRewardCNN(nn.Module):
         # (and the first filters with zero input channels): the same numbers, a channel count
         # that cuDNN's tensor-core kernels handle better (multiples of 4 or 8)
         self.first_layer_channels = 3
+        # inference (no autograd, float32, CUDA): cuDNN's fused convolution + bias + ReLU
+        self.fused_inference = False
 
     def use_grouped(self, x: torch.Tensor) -> bool:
         """Whether the stacked layout (all members in one batch) runs: grouped convolutions or
@@ -134,7 +136,7 @@ class StackedRewardCNN(nn.Module):
                 groups = 1 if (i == 0 and shared) else self.n
                 if i == 0 and self.first_layer_channels > 3:
                     x, w = self._pad_first(x, w, groups)
-                x = F.relu(F.conv2d(x, w, b, stride=CONV_STRIDES[i], groups=groups))
+                x = self._conv_relu(x, w, b, CONV_STRIDES[i], groups)
             return x.reshape(x.shape[0], self.n, -1)
         return torch.stack([self.member_features(k, x if shared else x[:, 3 * k:3 * k + 3].contiguous())
                             for k in range(self.n)], dim=1)
@@ -154,8 +156,17 @@ class StackedRewardCNN(nn.Module):
         """Member ``k``'s conv features (B, F) of x (B, 3, H, W), on its slice of the weights."""
         for i, (w, b) in enumerate(zip(self.conv_w, self.conv_b)):
             o = w.shape[0] // self.n
-            x = F.relu(F.conv2d(x, w[k * o:(k + 1) * o], b[k * o:(k + 1) * o], stride=CONV_STRIDES[i]))
+            x = self._conv_relu(x, w[k * o:(k + 1) * o], b[k * o:(k + 1) * o], CONV_STRIDES[i], 1)
         return x.flatten(1)
+
+    def _conv_relu(self, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, stride: int, groups: int) -> torch.Tensor:
+        """ReLU(conv2d(x, w, b)). With ``fused_inference``, outside autograd and autocast on CUDA
+        in float32: cuDNN's fused convolution + bias + ReLU (one kernel where the plain path runs
+        three passes over the output); the same function, rounding aside."""
+        if (self.fused_inference and x.is_cuda and x.dtype == torch.float32 and not torch.is_grad_enabled()
+                and not torch.is_autocast_enabled(x.device.type)):
+            return torch.cudnn_convolution_relu(x, w, b, (stride, stride), (0, 0), (1, 1), groups)
+        return F.relu(F.conv2d(x, w, b, stride=stride, groups=groups))
 
     def member_reward(self, k: int, x: torch.Tensor) -> torch.Tensor:
         """Member ``k``'s rewards (B,) of x (B, 3, H, W)."""
@@ -221,7 +232,8 @@ class RewardEnsemble:
     def __init__(self, n_members: int = 3, image_size: int = 128, lr: float = 3e-4,
                  device: torch.device | str = "cpu", seed: int | None = None, bf16_inference: bool = False,
                  cuda_graphs: bool = True, channels_last: bool = False, bf16_training: bool = False,
-                 grouped: bool | None = None, first_layer_channels: int = 3, gemm: bool = False):
+                 grouped: bool | None = None, first_layer_channels: int = 3, gemm: bool = False,
+                 fused_inference: bool = False):
         self.device = torch.device(device)
         # inference only (scoring, relabelling, pool features): the convolutions under bfloat16
         # autocast, the linear head and tanh in float32; training always runs in float32
@@ -235,6 +247,8 @@ class RewardEnsemble:
         self.net = StackedRewardCNN([RewardCNN(image_size) for _ in range(n_members)]).to(self.device)
         self.net.grouped = grouped   # None: grouped convolutions on CUDA, per member on the CPU
         self.net.gemm = bool(gemm)    # or every layer as one matrix product (conv_gemm)
+        # scoring, relabelling and features on CUDA in float32: fused convolution + bias + ReLU
+        self.net.fused_inference = bool(fused_inference)
         if first_layer_channels < 3:
             raise ValueError("first_layer_channels must be >= 3 (the RGB channels)")
         if gemm and first_layer_channels != 3:
