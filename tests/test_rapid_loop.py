@@ -225,6 +225,37 @@ def test_overlapped_evaluation_gives_the_same_run(tmp_path):
     assert (_jsonl(tmp_path / "overlap" / "events.jsonl")[-1]["event"] == "finish")
 
 
+def test_overlapped_reward_update_lands_later_and_complete(tmp_path):
+    """--overlap-reward: each round's reward update (after the first labelling) is advanced
+    alongside rollout and lands some env steps later; every round gets exactly one update, in
+    order; the update budget is untouched; at the end the scoring copy holds the trained weights
+    and every stored reward is the final model's reward of its image (the entries stored while
+    an update was in flight were scored again)."""
+    base = TINY + ["--total-steps", "900", "--max-feedback", "48"]
+    plain = rapid.main(base + ["--run-dir", str(tmp_path / "plain")])
+    args = rapid.parse_args(base + ["--run-dir", str(tmp_path / "over"), "--overlap-reward"])
+    trainer = rapid.Trainer(args)
+    over = trainer.train()
+    assert over["complete"] and over["sac_updates"] == plain["sac_updates"] > 0
+    assert over["label_rounds"] == plain["label_rounds"] == 6
+    updates = [e for e in _jsonl(tmp_path / "over" / "events.jsonl") if e["event"] == "reward_update"]
+    assert [e["round"] for e in updates] == list(range(6))
+    assert "overlap" not in updates[0]                 # the first labelling: synchronous
+    lagged = [e["overlap"] for e in updates[1:]]
+    for o in lagged:
+        assert o["started_at_steps"] <= o["trained_at_steps"] <= o["applied_at_steps"]
+    assert any(o["applied_at_steps"] > o["started_at_steps"] for o in lagged)
+    assert any(o["rescored"] > 0 for o in lagged)
+    for e in updates[1:]:
+        assert e["reward_train"]["epochs"] >= 1 and e["relabelled"] > 0
+    assert trainer.reward_job is None and trainer.scorer is not trainer.ensemble
+    for p0, p1 in zip(trainer.scorer.net.parameters(), trainer.ensemble.net.parameters()):
+        assert torch.equal(p0, p1)
+    buf = trainer.buffer
+    torch.testing.assert_close(buf.reward[:len(buf)], trainer.ensemble.reward(buf.images[:len(buf)]),
+                               rtol=1e-5, atol=1e-6)
+
+
 def test_overlapped_updates_see_the_buffer_before_the_step(tmp_path, monkeypatch):
     """--overlap-updates: each iteration's SAC updates are queued before its env step and sample
     the buffer without that step's transitions; the update budget is the same as without it."""

@@ -61,6 +61,24 @@ def test_relabel_covers_wrapped_buffer():
     assert small.relabel(reward_fn, batch_size=3) == 2 and calls == [2]   # fewer than a batch stored
 
 
+@pytest.mark.parametrize("added_since", [0, 3, 8, 14])
+def test_relabel_values_applied_after_more_transitions(added_since):
+    """rapid.py --overlap-reward: the relabel is computed for the buffer as it was, more
+    transitions arrive (overwriting slots of a full ring, or filling new ones), then it is
+    applied: every stored entry ends with the reward of its own current image."""
+    fn = lambda im: im.float().mean(dim=(1, 2, 3)) + 1000.0   # noqa: E731  the id, shifted: not the -99 stored
+    for first in (7, 12):                      # the buffer not yet full / already wrapped
+        buf = ReplayBuffer(10, OBS, ACT, IMG)
+        _add(buf, range(first))
+        then, size_then = buf.total_added, len(buf)
+        values = buf.relabel_values(fn, batch_size=4)
+        assert values.shape == (size_then,) and (buf.reward == -99).sum() == size_then   # nothing written yet
+        _add(buf, range(100, 100 + added_since))   # stored with the old reward (-99)
+        rescored = buf.apply_relabel(values, then, fn, batch_size=4)
+        assert rescored == min(added_since, len(buf))
+        assert torch.equal(buf.reward[:len(buf)], buf.obs[:len(buf), 0] + 1000.0)
+
+
 def test_memory_check_refuses_impossible_capacity():
     per = bytes_per_entry(39, 8, (128, 128, 3))
     assert per == 4 * (2 * 39 + 8 + 2) + 2 + 128 * 128 * 3

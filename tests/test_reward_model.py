@@ -235,6 +235,37 @@ def test_fused_inference_computes_the_same_rewards(device, layout):
         torch.testing.assert_close(p0, p1, rtol=1e-2, atol=3e-4)
 
 
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])
+def test_round_job_polled_alongside_other_work_trains_like_train_round(device):
+    """RewardEnsemble.start_round (rapid.py --overlap-reward): polled without waiting, one epoch
+    per call (on CUDA on a stream of its own while other work is queued on the current stream),
+    it takes the same steps as train_round: the same stats and parameters, early stop
+    included; an inference_copy keeps scoring with the weights it was made from."""
+    rng = np.random.default_rng(11)
+    a, b, y = _brightness_pairs(150, rng)
+    imgs = torch.as_tensor(a[:20], device=device)
+    ref = RewardEnsemble(3, 128, device=device, seed=4)
+    ens = RewardEnsemble(3, 128, device=device, seed=4)
+    before = ens.inference_copy()
+    r0 = before.reward(imgs)
+    stats = ref.train_round(a, b, y, epochs=4, early_stop_acc=0.9, rng=np.random.default_rng(2))
+    stream = torch.cuda.Stream() if device == "cuda" else None
+    job = ens.start_round(a, b, y, epochs=4, early_stop_acc=0.9, rng=np.random.default_rng(2), stream=stream)
+    polls, busy = 0, torch.zeros(256, 256, device=device)
+    while not job.poll():
+        polls += 1
+        busy = busy @ busy.T + 1.0      # work on the current stream meanwhile
+        assert polls < 10_000
+    assert job.done and job.stats == stats and polls >= stats["epochs"]
+    assert ens.rounds_trained == ref.rounds_trained == 1
+    for p0, p1 in zip(ref.net.parameters(), ens.net.parameters()):
+        torch.testing.assert_close(p0, p1, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(before.reward(imgs), r0)          # the copy did not move
+    before.copy_weights_from(ens)
+    torch.testing.assert_close(before.reward(imgs), ens.reward(imgs))
+
+
 @pytest.mark.parametrize("gemm", [False, True], ids=["grouped", "gemm"])
 def test_bf16_training_path_learns(gemm):
     """--reward-bf16-training: the grouped (CUDA) path's convolutions, or the gemm path's

@@ -76,6 +76,7 @@ metrics.jsonl lines after the checkpoint are dropped (they are re-measured).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -153,6 +154,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: a round's pairs go to the labeller in a background thread while rollout and "
                         "SAC go on with the current reward; the reward trains and relabels when the answers are in "
                         "(the first labelling stays synchronous; at most one round in flight)")
+    g.add_argument("--overlap-reward", action=argparse.BooleanOptionalAction, default=False,
+                   help="beyond the paper: after a round's answers, train the reward model and relabel the buffer on a "
+                        "CUDA stream of their own while rollout and SAC go on (with the previous reward, scored by a "
+                        "copy of the previous model); the new rewards land when both are done, entries stored "
+                        "meanwhile scored again by the new model (the first labelling stays synchronous; at most one "
+                        "update in flight; its lag is in the reward_update events)")
     g.add_argument("--query-pool", type=int, default=4000,
                    help="FIFO pool: the most recent stored images that query pairs are drawn from")
     g.add_argument("--reward-epochs", type=int, default=5, help="max passes over all labels per round")
@@ -711,6 +718,11 @@ class Trainer:
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,
                                    image_shape=(IMAGE_SIZE, IMAGE_SIZE, 3), device=self.device)
         self.labels = LabelStore(self.run, self.device)
+        # --overlap-reward: new frames are scored by a copy of the model while it trains
+        self.scorer = self.ensemble.inference_copy() if args.overlap_reward else self.ensemble
+        self.reward_job = None        # --overlap-reward: the reward update in flight
+        self._reward_stream = (torch.cuda.Stream(self.device)
+                               if args.overlap_reward and self.device.type == "cuda" else None)
         self.labeler = labelers.make_labeler(args, self.goal_phrase, self.run.path)
         # the three seams of the RAPID components
         self.schedule = make_schedule(args)        # component 1
@@ -758,6 +770,7 @@ class Trainer:
 
     # -- checkpoints
     def save_checkpoint(self) -> None:
+        self.join_reward()               # the checkpoint holds the model of every finished round
         t = time.time()
         save_buffer = self.buffer.stored_bytes() <= self.args.checkpoint_buffer_gb * 1e9
         if save_buffer:
@@ -788,6 +801,8 @@ class Trainer:
         state = torch.load(path, map_location=self.device, weights_only=False)
         self.agent.load_state_dict(state["sac"])
         self.ensemble.load_state_dict(state["reward"])
+        if self.scorer is not self.ensemble:
+            self.scorer.copy_weights_from(self.ensemble)
         self.schedule.load_state_dict(state["schedule"])
         if self.stability is not None and state.get("stability") is not None:
             self.stability.load_state_dict(state["stability"], self.device)
@@ -829,6 +844,7 @@ class Trainer:
         resume: reused) or drawn from the pool and written to disk *before* anyone is asked;
         which of them still need an answer."""
         a = self.args
+        self.join_reward()               # the pool and the new round see the latest reward model
         r = self.rounds_done
         t = time.time()
         if self.labels.has_round(r):           # a round from before a crash/resume: reuse it
@@ -928,6 +944,9 @@ class Trainer:
 
         self.rounds_done = r + 1
         self.pairs_asked += n
+        if a.overlap_reward and self.labeled_once:
+            self.start_reward_update(r)
+            return
         # train on every label so far, then relabel the whole buffer
         t = time.time()
         ia, ib, y = self.labels.dataset(range(self.rounds_done))
@@ -940,18 +959,91 @@ class Trainer:
         relabel_s = time.time() - t
         self.timers.totals["reward_train"] += train_s
         self.timers.totals["relabel"] += relabel_s
-        pairs_total, valid_total = self.labels.count(range(self.rounds_done))
+        self.reward_updated(r, train, relabelled, train_s, relabel_s)
+
+    def reward_updated(self, r: int, train: dict, relabelled: int, train_s: float, relabel_s: float,
+                       **extra) -> None:
+        """A round's reward update is in the buffer: its event, then the stability check."""
+        pairs_total, valid_total = self.labels.count(range(r + 1))
         self.run.append_jsonl("events.jsonl", {
             "event": "reward_update", "round": r, "env_steps": self.env_steps,
             "labels_total": pairs_total, "labels_valid_total": valid_total, "reward_train": train,
             "relabelled": relabelled, "train_s": round(train_s, 3), "relabel_s": round(relabel_s, 3),
-            "buffer_reward": self.buffer.reward_summary()})   # its Pearson r with the privileged progress
+            "buffer_reward": self.buffer.reward_summary(), **extra})   # its Pearson r with the privileged progress
         if self.stability is not None and not self.frozen:
             freeze = self.stability.update(self.ensemble, self.buffer)
             self.run.append_jsonl("events.jsonl", {"event": "stability", "round": r, "env_steps": self.env_steps,
                                                    **self.stability.last})
             if freeze:
                 self.freeze()
+
+    # -- --overlap-reward: the reward update alongside training
+    def start_reward_update(self, r: int) -> None:
+        """Queue round ``r``'s reward training (every label so far) on the reward stream; the
+        loop advances it (``advance_reward``) and the per-step scoring keeps the previous model."""
+        a = self.args
+        t = time.time()
+        ia, ib, y = self.labels.dataset(range(self.rounds_done))
+        job = self.ensemble.start_round(ia, ib, y, epochs=a.reward_epochs, batch_size=a.reward_batch,
+                                        early_stop_acc=a.reward_early_stop, rng=self.rng, stream=self._reward_stream)
+        self.reward_job = {"round": r, "train": job, "phase": "train", "t0": t, "started_at_steps": self.env_steps}
+        self.timers.totals["reward_train"] += time.time() - t
+        self.advance_reward()
+
+    def advance_reward(self, wait: bool = False) -> None:
+        """Move the reward update in flight on as far as it goes without waiting for the GPU
+        (``wait``: to its end): training epoch by epoch, then the relabelling of the buffer as it
+        is now (into a new tensor, on the reward stream), then, on the main stream, the new
+        rewards into the buffer, the entries stored since scored again, the scoring copy
+        refreshed, the event and the stability check."""
+        job = self.reward_job
+        if job is None:
+            return
+        a = self.args
+        t = time.time()
+        if job["phase"] == "train":
+            done = job["train"].poll(wait)
+            self.timers.totals["reward_train"] += time.time() - t
+            if not done:
+                return
+            job.update(phase="relabel", train_s=time.time() - job["t0"], trained_at_steps=self.env_steps,
+                       t1=time.time(), total_then=self.buffer.total_added, event=None)
+            t = time.time()
+            stream = self._reward_stream
+            if stream is not None:
+                stream.wait_stream(torch.cuda.current_stream(self.device))   # the images stored so far
+            with torch.cuda.stream(stream) if stream is not None else contextlib.nullcontext():
+                job["values"] = self.buffer.relabel_values(lambda im: self.ensemble.reward(im, a.relabel_batch),
+                                                           a.relabel_batch)
+                if stream is not None:
+                    job["event"] = torch.cuda.Event()
+                    job["event"].record()
+            self.timers.totals["relabel"] += time.time() - t
+            if not wait:
+                return
+            t = time.time()
+        event = job["event"]
+        if event is not None:
+            if not wait and not event.query():
+                self.timers.totals["relabel"] += time.time() - t
+                return
+            torch.cuda.current_stream(self.device).wait_event(event)
+            job["values"].record_stream(torch.cuda.current_stream(self.device))
+        rescored = self.buffer.apply_relabel(job["values"], job["total_then"],
+                                             lambda im: self.ensemble.reward(im, a.relabel_batch), a.relabel_batch)
+        self.scorer.copy_weights_from(self.ensemble)
+        self.reward_job = None
+        self.timers.totals["relabel"] += time.time() - t
+        self.reward_updated(job["round"], job["train"].stats, len(job["values"]), job["train_s"],
+                            time.time() - job["t1"],
+                            overlap={"started_at_steps": job["started_at_steps"],
+                                     "trained_at_steps": job["trained_at_steps"],
+                                     "applied_at_steps": self.env_steps, "rescored": rescored})
+
+    def join_reward(self) -> None:
+        """Finish the reward update in flight (``--overlap-reward``), waiting for the GPU."""
+        if self.reward_job is not None:
+            self.advance_reward(wait=True)
 
     def freeze(self) -> None:
         """Component 3 acts: no more queries, reward training or relabelling from now on."""
@@ -1051,6 +1143,7 @@ class Trainer:
                     break
                 obs, autoreset = self.step(obs, autoreset, bar)
                 if self.env_steps >= self.next_query and len(self.buffer) >= 2:
+                    self.join_reward()                         # its stability check may freeze
                     if not self.labeled_once:
                         self.first_labelling()
                     elif a.async_labels:
@@ -1063,6 +1156,7 @@ class Trainer:
                     if self.stopped_reason is not None:
                         break
                 self.collect_round(wait=False)                 # answers in? train and relabel now
+                self.advance_reward()                          # --overlap-reward: the update in flight
                 if self.stopped_reason is not None:
                     break
                 rec = self.advance_eval()
@@ -1076,6 +1170,7 @@ class Trainer:
                 if rec is not None:
                     bar.set_postfix(success=f"{rec['success']:.2f}", labels=rec["labels"], refresh=False)
             self.collect_round(wait=True)      # a round still in flight: its answers are paid for, keep them
+            self.join_reward()                 # and its reward update
             self.finish_eval()                 # an evaluation still in flight: its record
             if self.stopped_reason is not None:
                 self.save_checkpoint()         # resume continues from here
@@ -1124,7 +1219,7 @@ class Trainer:
             o, act, no, te, im, prog, succ = take_rows(keep, obs, action, next_obs, term, images,
                                                       info["progress"], info["success"])
             with self.timers("reward_infer"):
-                reward = self.ensemble.reward(im, a.relabel_batch)
+                reward = self.scorer.reward(im, a.relabel_batch)
         with self.timers("update"):
             self.agent.join_updates()   # the buffer is written from here on
         if n_new:

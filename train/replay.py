@@ -162,18 +162,44 @@ class ReplayBuffer:
     @torch.no_grad()
     def relabel(self, reward_fn, batch_size: int = 256) -> int:
         """Rewrite the reward of every stored entry with ``reward_fn(images uint8 (B,H,W,3)) ->
-        (B,)``, in batches of ``batch_size``; covers all ``size`` slots, wrapped or not.
-        Every batch has ``batch_size`` images once the buffer holds that many (the last one
-        ends at ``size`` and overlaps the one before), so kernels tuned per input shape
-        (cuDNN's benchmark mode) see a single shape. Returns the number of entries relabelled."""
+        (B,)``, in batches of ``batch_size`` (see ``relabel_values``). Returns the number of
+        entries relabelled."""
+        self.reward[:self.size] = self.relabel_values(reward_fn, batch_size)
+        return self.size
+
+    @torch.no_grad()
+    def relabel_values(self, reward_fn, batch_size: int = 256) -> torch.Tensor:
+        """What ``relabel`` writes, as a new tensor (size,): ``reward_fn`` of every stored image
+        (all ``size`` slots, wrapped or not), in batches of ``batch_size``. Every batch has
+        ``batch_size`` images once the buffer holds that many (the last one ends at ``size``
+        and overlaps the one before), so kernels tuned per input shape (cuDNN's benchmark mode)
+        see a single shape."""
         if self.images is None:
             raise ValueError("relabel needs a buffer that stores images")
+        out = torch.empty(self.size, dtype=torch.float32, device=self.device)
         for start in range(0, self.size, batch_size):
             stop = min(start + batch_size, self.size)
             start = max(0, stop - batch_size)
-            r = reward_fn(self.images[start:stop])
-            self.reward[start:stop] = torch.as_tensor(r, dtype=torch.float32, device=self.device).reshape(-1)
-        return self.size
+            out[start:stop] = torch.as_tensor(reward_fn(self.images[start:stop]), dtype=torch.float32,
+                                              device=self.device).reshape(-1)
+        return out
+
+    @torch.no_grad()
+    def apply_relabel(self, values: torch.Tensor, total_added_then: int, reward_fn, batch_size: int = 256) -> int:
+        """Write ``relabel_values``' result, computed when ``total_added`` was ``total_added_then``
+        (while more transitions may have been added since, e.g. on another CUDA stream): slots
+        written since then get ``reward_fn`` of their own images instead (their images changed
+        or are new). Returns how many entries were scored again."""
+        self.reward[:len(values)] = values
+        k = min(self.total_added - int(total_added_then), self.size)
+        if k <= 0:
+            return 0
+        idx = self.recent_indices(k)
+        for start in range(0, k, batch_size):
+            part = idx[start:start + batch_size]
+            self.reward[part] = torch.as_tensor(reward_fn(self.images[part]), dtype=torch.float32,
+                                                device=self.device).reshape(-1)
+        return k
 
     @torch.no_grad()
     def reward_summary(self) -> dict:

@@ -31,6 +31,9 @@ minibatch images are gathered into its input buffers on the device.
 
 from __future__ import annotations
 
+import contextlib
+import copy
+
 import numpy as np
 import torch
 import torch.nn as nn
@@ -367,41 +370,34 @@ class RewardEnsemble:
                     rng: np.random.Generator | None = None) -> dict:
         """Train on every labelled pair (labels -1 are dropped here); images_* uint8 (B, H, W, 3), numpy
         or torch (on any device). Returns training stats."""
-        labels = np.asarray(labels)
-        keep = labels >= 0
-        n = int(keep.sum())
-        stats = {"pairs": n, "epochs": 0, "loss": None, "acc": None}
-        if n == 0:
-            return stats
-        rng = rng or np.random.default_rng()
-        # the labelled images go to the device once per round (uint8); minibatches are gathered
-        # there, and loss/accuracy are summed there and read once per epoch
-        a, b = torch.as_tensor(images_a), torch.as_tensor(images_b)
-        if not keep.all():
-            rows = torch.as_tensor(np.flatnonzero(keep), device=a.device)
-            a, b = a[rows], b[rows]
-        a, b = a.to(self.device).contiguous(), b.to(self.device).contiguous()
-        y_t = torch.as_tensor(labels[keep], dtype=torch.long, device=self.device)
-        m = self.n_members
-        full = n // batch_size
-        self.net.train()
-        for epoch in range(epochs):
-            # each member its own shuffling; minibatch s takes rows s*bs.. of every member's order
-            orders = torch.as_tensor(np.stack([rng.permutation(n) for _ in range(m)]), device=self.device)
-            steps = orders[:, :full * batch_size].reshape(m, full, batch_size).transpose(0, 1).reshape(full, m * batch_size)
-            self._loss_sum.zero_()
-            self._correct.zero_()
-            for s in range(full):
-                self._minibatch(a, b, y_t, steps[s], full=True)
-            if full * batch_size < n:
-                self._minibatch(a, b, y_t, orders[:, full * batch_size:].reshape(-1), full=False)
-            acc = float(self._correct) / (n * m)
-            stats.update(epochs=epoch + 1, loss=float(self._loss_sum) / (n * m), acc=acc)
-            if acc > early_stop_acc:
-                break
-        self.rounds_trained += 1
-        self.net.eval()
-        return stats
+        job = self.start_round(images_a, images_b, labels, epochs, batch_size, early_stop_acc, rng)
+        while not job.poll(wait=True):
+            pass
+        return job.stats
+
+    def start_round(self, images_a, images_b, labels: np.ndarray, epochs: int = 5, batch_size: int = 64,
+                    early_stop_acc: float = 0.97, rng: np.random.Generator | None = None,
+                    stream: "torch.cuda.Stream | None" = None) -> "RoundTraining":
+        """``train_round`` as a job that queues one epoch at a time (on CUDA on ``stream``, after
+        the current stream's queued work) and is advanced by ``poll()``; see ``RoundTraining``."""
+        return RoundTraining(self, images_a, images_b, labels, epochs, batch_size, early_stop_acc,
+                             rng or np.random.default_rng(), stream)
+
+    def inference_copy(self) -> "RewardEnsemble":
+        """A scoring-only ensemble with a copy of the current weights (``reward``, ``member_rewards``
+        and ``features`` work; it cannot train). ``copy_weights_from`` refreshes it."""
+        c = object.__new__(RewardEnsemble)
+        for k in ("device", "bf16_inference", "bf16_training", "n_members", "image_size", "channels_last"):
+            setattr(c, k, getattr(self, k))
+        c.net = copy.deepcopy(self.net).eval()
+        for p_ in c.net.parameters():
+            p_.requires_grad_(False)
+        return c
+
+    @torch.no_grad()
+    def copy_weights_from(self, other: "RewardEnsemble") -> None:
+        for mine, theirs in zip(self.net.parameters(), other.net.parameters()):
+            mine.copy_(theirs)
 
     @torch.no_grad()
     def accuracy(self, images_a, images_b, labels) -> float:
@@ -428,3 +424,103 @@ class RewardEnsemble:
         self.rounds_trained = int(state["rounds_trained"])
         if self._graphs is not None:
             self._graphs.drop()    # the optimiser's state tensors were replaced
+
+
+class RoundTraining:
+    """One reward-training round (``RewardEnsemble.train_round``) as a job that never makes the
+    host wait unless asked to: ``poll()`` queues the next epoch's minibatch steps (on CUDA on
+    ``stream``, else on the current stream) and returns at once; a later ``poll()`` reads the
+    epoch's loss and accuracy once its CUDA event has completed, then stops (accuracy above
+    ``early_stop_acc``, or ``epochs`` done) or queues the next epoch. ``poll(wait=True)`` blocks
+    until the queued epoch is done. ``done`` / ``stats`` as ``train_round`` returns them.
+
+    The same steps, in the same order, with the same shuffles (drawn from ``rng`` as each epoch
+    is queued) as the synchronous round: ``train_round`` is this job polled with ``wait=True``.
+    While a job is in flight the ensemble's weights change under any other reader: score with
+    an ``inference_copy`` meanwhile. On the CPU each epoch runs inside the ``poll`` that queues it
+    (one per call without ``wait``)."""
+
+    def __init__(self, ens: RewardEnsemble, images_a, images_b, labels, epochs: int, batch_size: int,
+                 early_stop_acc: float, rng: np.random.Generator, stream=None):
+        self.ens, self.epochs, self.batch_size, self.early_stop_acc, self.rng = ens, int(epochs), int(batch_size), \
+            float(early_stop_acc), rng
+        self.stream = stream if ens.device.type == "cuda" else None
+        labels = np.asarray(labels)
+        keep = labels >= 0
+        self.n = int(keep.sum())
+        self.stats = {"pairs": self.n, "epochs": 0, "loss": None, "acc": None}
+        self.done = self.n == 0
+        self._event = None
+        if self.done:
+            return
+        # the labelled images go to the device once per round (uint8); minibatches are gathered
+        # there, and loss/accuracy are summed there and read once per epoch
+        self._host = []     # pinned host arrays of copies in flight
+        if self.stream is not None:
+            self.stream.wait_stream(torch.cuda.current_stream(ens.device))   # after what is queued now
+        with self._on_stream():
+            a, b = torch.as_tensor(images_a), torch.as_tensor(images_b)
+            if not keep.all():
+                rows = self._to_device(np.flatnonzero(keep)).to(a.device)
+                a, b = a[rows], b[rows]
+            self.a, self.b = a.to(ens.device).contiguous(), b.to(ens.device).contiguous()
+            self.y = self._to_device(labels[keep].astype(np.int64))
+        ens.net.train()
+
+    def _on_stream(self):
+        return contextlib.nullcontext() if self.stream is None else torch.cuda.stream(self.stream)
+
+    def _to_device(self, arr: np.ndarray) -> torch.Tensor:
+        """A host array on the ensemble's device. On a side stream through pinned memory: a copy
+        from pageable memory would first wait for the stream's queued work, which follows the
+        main stream's, and so stall the host."""
+        t = torch.from_numpy(np.ascontiguousarray(arr))
+        if self.stream is None:
+            return t.to(self.ens.device)
+        t = t.pin_memory()
+        self._host.append(t)
+        return t.to(self.ens.device, non_blocking=True)
+
+    def _queue_epoch(self) -> None:
+        ens, n, m, bs = self.ens, self.n, self.ens.n_members, self.batch_size
+        full = n // bs
+        with self._on_stream():
+            # each member its own shuffling; minibatch s takes rows s*bs.. of every member's order
+            orders = self._to_device(np.stack([self.rng.permutation(n) for _ in range(m)]))
+            steps = orders[:, :full * bs].reshape(m, full, bs).transpose(0, 1).reshape(full, m * bs)
+            ens._loss_sum.zero_()
+            ens._correct.zero_()
+            for s in range(full):
+                ens._minibatch(self.a, self.b, self.y, steps[s], full=True)
+            if full * bs < n:
+                ens._minibatch(self.a, self.b, self.y, orders[:, full * bs:].reshape(-1), full=False)
+            if ens.device.type == "cuda":
+                self._event = torch.cuda.Event()
+                self._event.record()
+            else:
+                self._event = True
+
+    def poll(self, wait: bool = False) -> bool:
+        """Advance the round as far as it goes without waiting (``wait``: until the epoch in
+        flight is done). True once the round is over."""
+        while not self.done:
+            if self._event is None:
+                self._queue_epoch()
+                if not wait:       # one epoch per call (on the CPU it ran inside the call)
+                    return False
+            if self._event is not True:
+                if wait:
+                    self._event.synchronize()
+                elif not self._event.query():
+                    return False
+            self._event = None
+            self._host.clear()
+            n, m = self.n, self.ens.n_members
+            acc = float(self.ens._correct) / (n * m)
+            self.stats.update(epochs=self.stats["epochs"] + 1, loss=float(self.ens._loss_sum) / (n * m), acc=acc)
+            if acc > self.early_stop_acc or self.stats["epochs"] >= self.epochs:
+                self.done = True
+                self.ens.rounds_trained += 1
+                self.ens.net.eval()
+                self.a = self.b = self.y = None
+        return True
