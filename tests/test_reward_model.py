@@ -259,8 +259,10 @@ def test_round_job_polled_alongside_other_work_trains_like_train_round(device):
         assert polls < 10_000
     assert job.done and job.stats == stats and polls >= stats["epochs"]
     assert ens.rounds_trained == ref.rounds_trained == 1
+    # on CUDA cuDNN's algorithms may differ between the two (nondeterministic reductions)
+    tol = dict(rtol=1e-4, atol=1e-6) if device == "cpu" else dict(rtol=1e-3, atol=1e-5)
     for p0, p1 in zip(ref.net.parameters(), ens.net.parameters()):
-        torch.testing.assert_close(p0, p1, rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(p0, p1, **tol)
     torch.testing.assert_close(before.reward(imgs), r0)          # the copy did not move
     before.copy_weights_from(ens)
     torch.testing.assert_close(before.reward(imgs), ens.reward(imgs))
