@@ -256,6 +256,22 @@ def test_overlapped_reward_update_lands_later_and_complete(tmp_path):
                                rtol=1e-5, atol=1e-6)
 
 
+def test_profile_window_writes_tables_and_trace(tmp_path):
+    """--profile-steps START:STOP records torch.profiler over that window of env steps only."""
+    import gzip
+    run = tmp_path / "prof"
+    rapid.main(TINY + ["--total-steps", "400", "--max-feedback", "16", "--profile-steps", "250:300",
+                       "--run-dir", str(run)])
+    text = (run / "profile.txt").read_text()
+    assert text.startswith("env steps 250..300") and "aten::" in text
+    trace = json.loads(gzip.open(run / "profile.json.gz").read())
+    assert trace["traceEvents"] and not (run / "profile.json").exists()
+    ev = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "profile"]
+    assert ev == [{"event": "profile", "from_steps": 250, "to_steps": 300}]
+    with pytest.raises(SystemExit):
+        rapid.parse_args(["--profile-steps", "300:200"])
+
+
 def test_overlapped_updates_see_the_buffer_before_the_step(tmp_path, monkeypatch):
     """--overlap-updates: each iteration's SAC updates are queued before its env step and sample
     the buffer without that step's transitions; the update budget is the same as without it."""

@@ -104,6 +104,17 @@ SCHEDULE_EVENTS = 5   # the first scheduled SAC iterations each get a line in ev
 # --------------------------------------------------------------------------------------------
 # flags
 # --------------------------------------------------------------------------------------------
+def _step_window(text: str) -> str:
+    """``START:STOP`` env steps, 0 <= START < STOP."""
+    try:
+        start, stop = (int(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:STOP (two integers), not {text!r}") from None
+    if not 0 <= start < stop:
+        raise argparse.ArgumentTypeError(f"need 0 <= START < STOP, not {text!r}")
+    return text
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     g = p.add_argument_group("run")
@@ -122,6 +133,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--sync-timers", action="store_true",
                    help="profiling: synchronise the GPU at every timer boundary, so summary.json's timers_s charge GPU "
                         "work to the phase that queued it (slower: host and GPU work no longer overlap)")
+    g.add_argument("--profile-steps", default=None, metavar="START:STOP", type=_step_window,
+                   help="profiling: record torch.profiler (CPU and, on CUDA, every stream's kernels, MuJoCo Warp's "
+                        "included) from env step START to STOP; writes profile.txt (operators and kernels by device "
+                        "time) and profile.json.gz (a Chrome/Perfetto trace) into the run directory")
     g.add_argument("--run-dir", default=None, help="default runs/<env>-<config>-s<seed>-<time>")
     g.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
     g.add_argument("--progress-bar", action=argparse.BooleanOptionalAction, default=None,
@@ -755,6 +770,7 @@ class Trainer:
         self.in_flight = None         # --async-labels: (job, future) of the round being labelled
         self.pending_eval = None      # --overlap-eval: the evaluation being played alongside training
         self._label_thread = None
+        self._profiler, self._profiled, self._profile_from = None, False, None   # --profile-steps
 
     # -- accounting helpers
     def wall_s(self) -> float:
@@ -1141,6 +1157,7 @@ class Trainer:
                 if a.max_wall_s is not None and time.time() - self.t0 > a.max_wall_s:
                     self.stopped_reason = f"--max-wall-s {a.max_wall_s} reached"
                     break
+                self.profile_window()
                 obs, autoreset = self.step(obs, autoreset, bar)
                 if self.env_steps >= self.next_query and len(self.buffer) >= 2:
                     self.join_reward()                         # its stability check may freeze
@@ -1179,6 +1196,7 @@ class Trainer:
             elif self.last_eval_step != self.env_steps:
                 self.evaluate()                # final evaluation
         finally:
+            self.profile_window(end=True)
             if self._label_thread is not None:
                 self._label_thread.shutdown(wait=True)
             bar.close()
@@ -1191,6 +1209,39 @@ class Trainer:
         self.env.close()
         self.eval_env.close()
         return summary
+
+    def profile_window(self, end: bool = False) -> None:
+        """``--profile-steps START:STOP``: start torch.profiler at env step START, stop and write
+        its tables at STOP (or at the end of the run)."""
+        spec = self.args.profile_steps
+        if not spec:
+            return
+        start, stop = (int(x) for x in spec.split(":"))
+        prof = self._profiler
+        if prof is None and not end and start <= self.env_steps < stop and not self._profiled:
+            acts = [torch.profiler.ProfilerActivity.CPU]
+            if self.device.type == "cuda":
+                acts.append(torch.profiler.ProfilerActivity.CUDA)
+            self._profiler = torch.profiler.profile(activities=acts)
+            self._profiler.__enter__()
+            self._profile_from = self.env_steps
+        elif prof is not None and (end or self.env_steps >= stop):
+            common.synchronize(self.device)
+            prof.__exit__(None, None, None)
+            self._profiler, self._profiled = None, True
+            key = "self_device_time_total" if self.device.type == "cuda" else "self_cpu_time_total"
+            table = prof.key_averages().table(sort_by=key, row_limit=60, max_name_column_width=90)
+            (self.run.path / "profile.txt").write_text(
+                f"env steps {self._profile_from}..{self.env_steps}, device {self.device}\n{table}\n")
+            trace = self.run.path / "profile.json"
+            prof.export_chrome_trace(str(trace))
+            import gzip
+            import shutil
+            with open(trace, "rb") as src, gzip.open(str(trace) + ".gz", "wb") as dst:
+                shutil.copyfileobj(src, dst)
+            trace.unlink()
+            self.run.append_jsonl("events.jsonl", {"event": "profile", "from_steps": self._profile_from,
+                                                   "to_steps": self.env_steps})
 
     def step(self, obs, autoreset, bar):
         """One vector step: act, step, render, score and store, and the scheduled SAC updates
