@@ -77,10 +77,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gzip
 import json
 import math
 import os
 import pathlib
+import shutil
 import signal
 import sys
 import time
@@ -1235,8 +1237,6 @@ class Trainer:
                 f"env steps {self._profile_from}..{self.env_steps}, device {self.device}\n{table}\n")
             trace = self.run.path / "profile.json"
             prof.export_chrome_trace(str(trace))
-            import gzip
-            import shutil
             with open(trace, "rb") as src, gzip.open(str(trace) + ".gz", "wb") as dst:
                 shutil.copyfileobj(src, dst)
             trace.unlink()
