@@ -256,6 +256,51 @@ def test_queued_updates_match_updates_in_place(device):
         assert b._update_stream is not None
 
 
+def test_compiled_update_matches_the_eager_update():
+    """compile=True (losses, gradient clipping and Adam steps through torch.compile; here with the
+    aot_eager backend, which traces with Dynamo and AOTAutograd but generates no kernels, so it
+    runs on the CPU): the same numbers as the eager update over updates with and without the
+    actor and target steps, and no recompilation once every function has been traced."""
+    import torch._dynamo
+
+    def agents():
+        torch.manual_seed(0)
+        return SAC(6, 3, SACConfig(hidden=32, depth=3, batch_size=32), compile=True, compile_backend="aot_eager")
+
+    eager = SAC(6, 3, SACConfig(hidden=32, depth=3, batch_size=32)) if torch.manual_seed(0) else None
+    compiled = agents()
+    assert compiled.compiled and compiled.compiled_optimizer and not eager.compiled
+    assert all(g["foreach"] for g in compiled.critic_opt.param_groups)      # the implementation inductor fuses
+    torch._dynamo.reset()
+    frames = []
+    for i in range(6):
+        batch = _batch(32, obs_dim=6, act_dim=3, seed=i)
+        out = []
+        for agent in (eager, compiled):
+            torch.manual_seed(100 + i)
+            out.append({k: float(v) for k, v in agent.update(batch).items()})
+        assert out[1] == pytest.approx(out[0], rel=1e-5, abs=1e-5)
+        frames.append(torch._dynamo.utils.counters["stats"]["unique_graphs"])
+    assert frames[-1] == frames[2] > 0          # updates 1-2 traced everything; nothing since
+    for p, r in zip([*compiled.actor.parameters(), *compiled.critic.parameters(), *compiled.critic_target.parameters()],
+                    [*eager.actor.parameters(), *eager.critic.parameters(), *eager.critic_target.parameters()]):
+        torch.testing.assert_close(p, r, rtol=1e-5, atol=1e-6)
+    # a checkpoint of the compiled agent loads into an eager one (and back) keeping each one's Adam
+    eager.load_state_dict(compiled.state_dict())
+    assert not any(g["foreach"] for g in eager.critic_opt.param_groups)
+    compiled.load_state_dict(eager.state_dict())
+    assert all(g["foreach"] for g in compiled.critic_opt.param_groups)
+    torch.manual_seed(7)
+    a = float(eager.update(_batch(32, obs_dim=6, act_dim=3, seed=9))["critic_loss"])
+    torch.manual_seed(7)
+    assert float(compiled.update(_batch(32, obs_dim=6, act_dim=3, seed=9))["critic_loss"]) == pytest.approx(a, rel=1e-5)
+    # --no-compile-optimizer: the losses compiled, the optimiser steps eager
+    torch.manual_seed(0)
+    partial = SAC(6, 3, SACConfig(hidden=32), compile=True, compile_optimizer=False, compile_backend="aot_eager")
+    assert partial.compiled and not partial.compiled_optimizer
+    assert partial._critic_step_fn == partial._critic_opt_step
+
+
 def test_compile_mode_is_checked():
     """--compile-mode names one of torch.compile's modes (compiling itself happens on CUDA only)."""
     agent = SAC(4, 2, SACConfig(hidden=16), compile=True, compile_mode="max-autotune-no-cudagraphs")

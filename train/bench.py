@@ -83,11 +83,15 @@ def bench_sac(args, device) -> list[dict]:
     if device.type == "cuda":
         modes += [("cuda_graphs", True, False), ("compile+cuda_graphs", True, True),
                   ("compile+cuda_graphs+tf32", True, True), ("compile-autotune+cuda_graphs+tf32", True, True)]
+        # the same with torch's fused Adam kernel and eager clipping (--no-compile-optimizer)
+        modes += [(m + "+fused-adam", g, c) for m, g, c in modes if c]
     modes = [m for m in modes if m[0] in args.sac_modes.split(",")]
     for name, graphs, compiled in modes:
-        torch.backends.cuda.matmul.allow_tf32 = name.endswith("tf32")   # TF32 tensor-core matmuls
+        parts = name.split("+")
+        torch.backends.cuda.matmul.allow_tf32 = "tf32" in parts   # TF32 tensor-core matmuls
         mode = "max-autotune-no-cudagraphs" if "autotune" in name else "default"
-        agent = SAC(OBS_DIM, ACT_DIM, cfg, device, cuda_graphs=graphs, compile=compiled, compile_mode=mode)
+        agent = SAC(OBS_DIM, ACT_DIM, cfg, device, cuda_graphs=graphs, compile=compiled, compile_mode=mode,
+                    compile_optimizer="fused-adam" not in parts)
         t = time.perf_counter()
         agent.update_from(buf, 10)          # warm-up (and, with graphs, the captures)
         common.synchronize(device)
@@ -341,9 +345,10 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--device", default="auto")
     p.add_argument("--parts", default="sac,reward,reward_train,env,labels,pool,loop")
     p.add_argument("--batch-size", type=int, default=512)
-    p.add_argument("--sac-modes", default="eager,cuda_graphs,compile+cuda_graphs,compile+cuda_graphs+tf32",
+    p.add_argument("--sac-modes", default="eager,cuda_graphs,compile+cuda_graphs+tf32+fused-adam,compile+cuda_graphs+tf32",
                    help="sac part: which update paths to time (the CUDA ones only on CUDA; also "
-                        "compile-autotune+cuda_graphs+tf32: --compile-mode max-autotune-no-cudagraphs, minutes to tune)")
+                        "compile-autotune+cuda_graphs+tf32: --compile-mode max-autotune-no-cudagraphs, minutes to tune; "
+                        "a compile mode + '+fused-adam': --no-compile-optimizer, torch's fused Adam kernel)")
     p.add_argument("--updates", type=int, default=250, help="SAC updates per timed block")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--num-envs", type=int, default=50)

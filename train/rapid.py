@@ -721,7 +721,8 @@ class Trainer:
         self.act_dim = act_dim
 
         self.agent = SAC(obs_dim, act_dim, sac_config_from_args(args), self.device, cuda_graphs=args.cuda_graphs,
-                         compile=args.compile, compile_mode=args.compile_mode)
+                         compile=args.compile, compile_mode=args.compile_mode,
+                         compile_optimizer=args.compile_optimizer)
         self.ensemble = RewardEnsemble(3, IMAGE_SIZE, lr=args.reward_lr, device=self.device,
                                        bf16_inference=args.reward_bf16, cuda_graphs=args.cuda_graphs,
                                        channels_last=args.reward_channels_last,

@@ -185,6 +185,9 @@ def add_sac_args(parser: argparse.ArgumentParser) -> None:
                    help="with --compile: torch.compile's mode; max-autotune-no-cudagraphs times Triton matmul kernels "
                         "with the bias and ReLU fused in (minutes of tuning once, cached on disk; our own CUDA graphs "
                         "still replay the update)")
+    g.add_argument("--compile-optimizer", action=argparse.BooleanOptionalAction, default=True,
+                   help="with --compile: compile the gradient clipping and the Adam steps too (foreach Adam fused by "
+                        "inductor; without it, torch's fused Adam kernel, which uses few thread blocks on nets this small)")
     g.add_argument("--overlap-updates", action=argparse.BooleanOptionalAction, default=False,
                    help="beyond the paper: an iteration's SAC updates run before its transitions are stored (they "
                         "sample the buffer as it was before this env step) and, on CUDA, on a stream of their own, "
@@ -232,19 +235,32 @@ class SAC:
 
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig | None = None,
                  device: torch.device | str = "cpu", cuda_graphs: bool = True, compile: bool = False,
-                 compile_mode: str = "default"):
+                 compile_mode: str = "default", compile_optimizer: bool = True, compile_backend: str | None = None):
         self.cfg = config or SACConfig()
         self.device = torch.device(device)
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.cuda_graphs = bool(cuda_graphs) and self.device.type == "cuda"
-        self.compiled = bool(compile) and self.device.type == "cuda"
+        # torch.compile on CUDA (inductor); on any device where a backend is named (tests use
+        # "aot_eager": Dynamo and AOTAutograd trace the functions, no kernels are generated)
+        self.compiled = bool(compile) and (self.device.type == "cuda" or compile_backend is not None)
+        # with compile: the gradient clipping and the optimiser steps compiled too (foreach Adam that
+        # inductor fuses, instead of the fused kernel, whose few thread blocks leave the GPU idle)
+        self.compiled_optimizer = self.compiled and bool(compile_optimizer)
         self._critic_fn, self._actor_fn = self._critic_loss, self._actor_losses
+        self._critic_step_fn, self._actor_step_fn, self._target_fn = \
+            self._critic_opt_step, self._actor_opt_step, self._target_step
         if compile_mode not in COMPILE_MODES:
             raise ValueError(f"compile_mode must be one of {', '.join(COMPILE_MODES)}, not {compile_mode!r}")
         if self.compiled:
-            mode = COMPILE_MODES[compile_mode]
-            self._critic_fn = torch.compile(self._critic_loss, dynamic=False, mode=mode)
-            self._actor_fn = torch.compile(self._actor_losses, dynamic=False, mode=mode)
+            mode, backend = COMPILE_MODES[compile_mode], compile_backend or "inductor"
+            kw = dict(dynamic=False, backend=backend, **({"mode": mode} if backend == "inductor" else {}))
+            self._critic_fn = torch.compile(self._critic_loss, **kw)
+            self._actor_fn = torch.compile(self._actor_losses, **kw)
+            if self.compiled_optimizer:     # elementwise work only: the default mode
+                kw = dict(dynamic=False, backend=backend)
+                self._critic_step_fn = torch.compile(self._critic_opt_step, **kw)
+                self._actor_step_fn = torch.compile(self._actor_opt_step, **kw)
+                self._target_fn = torch.compile(self._target_step, **kw)
         c = self.cfg
         self.actor = Actor(obs_dim, act_dim, c.hidden, c.depth, (c.log_std_min, c.log_std_max)).to(self.device)
         self.actor_opt = self._adam(self.actor.parameters(), c.actor_lr)
@@ -259,9 +275,15 @@ class SAC:
         self.reset_critic()
 
     def _adam(self, params, lr: float) -> torch.optim.Adam:
-        """Adam; on CUDA fused (one kernel for all parameters) and capturable (its step count
-        lives on the device, so a CUDA graph can replay it)."""
-        if self.device.type == "cuda":
+        """Adam; on CUDA capturable (its step count lives on the device, so a CUDA graph can
+        replay it) and fused (one kernel for all parameters), or, when its step is compiled, the
+        foreach implementation, which torch.compile turns into a few kernels spread over the GPU.
+        (The fused kernel gives each 64k-element chunk one thread block: ~10 blocks for these
+        nets, ~70 us per step on an H100, a third of the whole update.)"""
+        cuda = self.device.type == "cuda"
+        if self.compiled_optimizer:
+            return torch.optim.Adam(params, lr=lr, foreach=True, capturable=cuda)
+        if cuda:
             return torch.optim.Adam(params, lr=lr, fused=True, capturable=True)
         return torch.optim.Adam(params, lr=lr)
 
@@ -336,9 +358,23 @@ class SAC:
         alpha_loss = (alpha * (-logp.detach() - self.target_entropy)).mean()
         return actor_loss, alpha_loss, -logp.detach().mean()
 
+    # The optimiser steps, gradient clipping included, as functions that ``compile`` compiles too.
+    def _critic_opt_step(self) -> None:
+        nn.utils.clip_grad_norm_(self.critic.parameters(), self.cfg.grad_clip, foreach=True)
+        self.critic_opt.step()
+
+    def _actor_opt_step(self) -> None:
+        nn.utils.clip_grad_norm_(self.actor.parameters(), self.cfg.grad_clip, foreach=True)
+        self.actor_opt.step()
+        self.alpha_opt.step()
+
+    @torch.no_grad()
+    def _target_step(self) -> None:
+        """Polyak step of the target critic towards the critic."""
+        torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.cfg.tau)
+
     def _update_step(self, batch: dict, update_actor: bool, update_target: bool) -> dict:
         """One SAC update on ``batch`` without any host synchronisation (capturable)."""
-        c = self.cfg
         obs = batch["obs"]
         b = obs.shape[0]
         noise_next = torch.randn(b, self.act_dim, device=obs.device)
@@ -347,8 +383,7 @@ class SAC:
                                                batch["terminated"], noise_next)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
-        nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip, foreach=True)
-        self.critic_opt.step()
+        self._critic_step_fn()
         info = {"critic_loss": critic_loss.detach(), "q": q1_mean}
 
         if update_actor:
@@ -356,15 +391,11 @@ class SAC:
             self.actor_opt.zero_grad(set_to_none=True)
             self.alpha_opt.zero_grad(set_to_none=True)
             (actor_loss + alpha_loss).backward()
-            nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip, foreach=True)
-            self.actor_opt.step()
-            self.alpha_opt.step()
+            self._actor_step_fn()
             info.update(actor_loss=actor_loss.detach(), alpha=self.log_alpha.detach().exp(), entropy=entropy)
 
         if update_target:
-            with torch.no_grad():
-                torch._foreach_lerp_(list(self.critic_target.parameters()),
-                                     list(self.critic.parameters()), c.tau)
+            self._target_fn()
         return info
 
     def update(self, batch: dict) -> dict:
@@ -422,9 +453,12 @@ class SAC:
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.critic_target.load_state_dict(state["critic_target"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
-        self.critic_opt.load_state_dict(state["critic_opt"])
-        self.alpha_opt.load_state_dict(state["alpha_opt"])
+        for opt, key in ((self.actor_opt, "actor_opt"), (self.critic_opt, "critic_opt"), (self.alpha_opt, "alpha_opt")):
+            # a state dict carries its optimiser's implementation flags; keep this agent's own
+            impl = [{k: g[k] for k in ("foreach", "fused", "capturable") if k in g} for g in opt.param_groups]
+            opt.load_state_dict(state[key])
+            for g, flags in zip(opt.param_groups, impl):
+                g.update(flags)
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"].to(self.device))
         self.num_updates = int(state["num_updates"])
@@ -671,7 +705,7 @@ def main(argv=None) -> dict:
     obs_dim = env.single_observation_space.shape[0]
     act_dim = env.single_action_space.shape[0]
     agent = SAC(obs_dim, act_dim, sac_config_from_args(args), device, cuda_graphs=args.cuda_graphs,
-                compile=args.compile, compile_mode=args.compile_mode)
+                compile=args.compile, compile_mode=args.compile_mode, compile_optimizer=args.compile_optimizer)
     buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim, image_shape=None, device=device)
     schedule = UpdatesPerTransition(args.updates_per_step)
     logger = common.ScalarLogger(run.path)
