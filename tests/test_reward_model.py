@@ -237,11 +237,15 @@ def test_fused_inference_computes_the_same_rewards(device, layout):
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs CUDA"))])
-def test_round_job_polled_alongside_other_work_trains_like_train_round(device):
+def test_round_job_polled_alongside_other_work_trains_like_train_round(device, monkeypatch):
     """RewardEnsemble.start_round (rapid.py --overlap-reward): polled without waiting, one epoch
     per call (on CUDA on a stream of its own while other work is queued on the current stream),
     it takes the same steps as train_round: the same stats and parameters, early stop
     included; an inference_copy keeps scoring with the weights it was made from."""
+    # cuDNN's deterministic algorithms on CUDA: its default ones may reduce in a different order
+    # from run to run (an H200 showed 2% on single weights after 4 epochs)
+    monkeypatch.setattr(torch.backends.cudnn, "deterministic", True)
+    monkeypatch.setattr(torch.backends.cudnn, "benchmark", False)
     rng = np.random.default_rng(11)
     a, b, y = _brightness_pairs(150, rng)
     imgs = torch.as_tensor(a[:20], device=device)

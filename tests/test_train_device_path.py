@@ -184,3 +184,30 @@ def test_evaluate_matches_a_step_by_step_reference():
     assert got["success"] == np.mean(ever[:3]) and got["success_final"] == np.mean(final[:3])
     assert abs(got["final_progress"] - np.mean(np.float32(prog[:3]))) < 1e-6
     env.close()
+
+
+def test_queue_depth_is_off_on_the_cpu():
+    q = common.QueueDepth("cpu")
+    for _ in range(5):
+        q.tick()
+    assert q.stats() is None and q.ticks == 0
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_queue_depth_sees_the_gpu_behind_and_caught_up():
+    """Ticks between big queued matmuls: the GPU is behind the host (depth >= 1); ticks after a
+    synchronize each: it has caught up (depth 0)."""
+    x = torch.randn(4096, 4096, device="cuda")
+    behind = common.QueueDepth("cuda")
+    for _ in range(6):
+        behind.tick()
+        for _ in range(4):
+            x = (x @ x).clamp_(-1, 1)
+    torch.cuda.synchronize()
+    s = behind.stats()
+    assert s["ticks"] == 6 and s["max_depth"] >= 2 and s["share_gpu_behind"] >= 0.5
+    idle = common.QueueDepth("cuda")
+    for _ in range(4):
+        idle.tick()
+        torch.cuda.synchronize()
+    assert idle.stats()["mean_depth"] == 0.0

@@ -10,6 +10,7 @@ Everything here is about the plumbing around learning, not learning itself:
 * ``available_memory`` -- free RAM (or free GPU memory) in bytes, for the replay memory check.
 * ``ScalarLogger``     -- TensorBoard scalars when tensorboard is installed, a no-op otherwise.
 * ``make_progress``    -- a tqdm progress bar (env steps/s and ETA), quiet when not on a terminal.
+* ``QueueDepth``       -- how far the host runs ahead of the GPU (is the loop GPU- or host-bound?).
 * ``CudaGraphs``       -- capture a training step once in a CUDA graph and replay it (SAC's
                           update, the reward ensemble's minibatch step).
 
@@ -18,6 +19,7 @@ The scripts in train/ are flat and import each other by putting train/ on ``sys.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import datetime as _dt
 import json
@@ -119,6 +121,45 @@ class Timers:
 
     def rounded(self, digits: int = 2) -> dict:
         return {k: round(v, digits) for k, v in self.totals.items()}
+
+
+class QueueDepth:
+    """How far the host runs ahead of the GPU, sampled once per loop iteration (``tick()``): an
+    event is recorded on the current stream at every tick, and each tick counts the earlier
+    events that the GPU has not reached yet. A depth of one or more at most ticks means the GPU
+    is the limit (the host is queueing work for later iterations while it computes); a depth of
+    zero means the GPU had caught up and was waiting for the host. Non-blocking (event queries);
+    nothing on the CPU, where ``stats()`` is None."""
+
+    def __init__(self, device: torch.device | str, cap: int = 64):
+        self.enabled = torch.device(device).type == "cuda"
+        self.cap = int(cap)
+        self._events: collections.deque = collections.deque()
+        self.ticks = self.depth_sum = self.behind = 0
+        self.max_depth = 0
+
+    def tick(self) -> None:
+        if not self.enabled:
+            return
+        ev = self._events
+        while ev and ev[0].query():
+            ev.popleft()
+        depth = len(ev)
+        self.ticks += 1
+        self.depth_sum += depth
+        self.behind += depth > 0
+        self.max_depth = max(self.max_depth, depth)
+        if len(ev) >= self.cap:      # far behind: forget the oldest (the depth stays at the cap)
+            ev.popleft()
+        e = torch.cuda.Event()
+        e.record()
+        ev.append(e)
+
+    def stats(self) -> dict | None:
+        if not self.enabled or not self.ticks:
+            return None
+        return {"ticks": self.ticks, "mean_depth": round(self.depth_sum / self.ticks, 3),
+                "share_gpu_behind": round(self.behind / self.ticks, 4), "max_depth": self.max_depth}
 
 
 class CudaGraphs:

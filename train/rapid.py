@@ -768,6 +768,7 @@ class Trainer:
         self.clock = EpisodeClock(args.num_envs, self.env.unwrapped.max_episode_steps)
         self.last_done = None         # (terminated, truncated) of the latest step, for clock.check
         self.labelled_at = None       # (env_steps, wall_s) when the first labelling finished
+        self.gpu_queue = common.QueueDepth(self.device)
         self.stopped_reason = None
         self.train_info: dict = {}
         self.in_flight = None         # --async-labels: (job, future) of the round being labelled
@@ -1161,6 +1162,8 @@ class Trainer:
                     self.stopped_reason = f"--max-wall-s {a.max_wall_s} reached"
                     break
                 self.profile_window()
+                if self.labelled_at is not None:
+                    self.gpu_queue.tick()     # the steady loop: is the GPU or the host the limit?
                 obs, autoreset = self.step(obs, autoreset, bar)
                 if self.env_steps >= self.next_query and len(self.buffer) >= 2:
                     self.join_reward()                         # its stability check may freeze
@@ -1330,6 +1333,8 @@ class Trainer:
             "sync_timers": bool(self.args.sync_timers),
             "backend": self.backend, "device": str(self.device),
             "env_steps_per_s_after_first_labelling": self.rate_after_labelling(),
+            # CUDA: loop iterations the GPU was behind the host at (null on the CPU; see QueueDepth)
+            "gpu_queue": self.gpu_queue.stats(),
             "labeler_stats": self.labeler.stats(),
         }
 
