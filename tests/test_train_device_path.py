@@ -113,8 +113,11 @@ def test_bench_script_reports_every_part(tmp_path):
     rows = bench.main(["--device", "cpu", "--parts", "sac,reward,reward_train,env,labels,pool", "--label-rounds", "3",
                        "--updates", "2", "--repeats", "1", "--relabel-images", "8", "--train-pairs", "8",
                        "--candidates", "64", "--num-envs", "4", "--env-counts", "2", "--env-steps", "3",
-                       "--out", str(out)])
+                       "--profile-dir", str(tmp_path / "prof"), "--out", str(out)])
     parts = [r["part"] for r in rows]
+    tables = sorted(p.name for p in (tmp_path / "prof").iterdir())
+    assert tables == ["reward_train_eager.txt", "sac_eager.txt"]
+    assert "aten::addmm" in (tmp_path / "prof" / "sac_eager.txt").read_text()
     assert parts[0] == "device" and {"sac", "reward", "reward_train", "env", "labels", "pool"} <= set(parts)
     assert all(r["ms_per_update"] > 0 for r in rows if r["part"] == "sac")
     env = next(r for r in rows if r["part"] == "env")

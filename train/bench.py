@@ -63,6 +63,23 @@ def timed(fn, device, repeats: int) -> list[float]:
     return out
 
 
+def profile_block(args, device, label: str, fn) -> None:
+    """``--profile-dir``: run ``fn()`` once more under torch.profiler and write its table of
+    kernels (device time, most first; host time on the CPU) to ``<dir>/<label>.txt``."""
+    if not getattr(args, "profile_dir", None):
+        return
+    acts = [torch.profiler.ProfilerActivity.CPU] + ([torch.profiler.ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    common.synchronize(device)
+    with torch.profiler.profile(activities=acts) as prof:
+        fn()
+        common.synchronize(device)
+    key = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
+    out = pathlib.Path(args.profile_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    table = prof.key_averages().table(sort_by=key, row_limit=50, max_name_column_width=100)
+    (out / f"{label}.txt").write_text(f"{label} on {device_name(device)}\n{table}\n")
+
+
 def device_name(device: torch.device) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
@@ -99,6 +116,7 @@ def bench_sac(args, device) -> list[dict]:
         k = args.updates if graphs or device.type == "cuda" else max(5, args.updates // 10)
         secs = timed(lambda: agent.update_from(buf, k), device, args.repeats)
         ms = 1000 * statistics.median(secs) / k
+        profile_block(args, device, f"sac_{name}", lambda: agent.update_from(buf, k))
         torch.backends.cuda.matmul.allow_tf32 = False
         rows.append({"part": "sac", "mode": name, "batch": args.batch_size, "updates_per_block": k,
                      "setup_s": round(setup_s, 2),
@@ -182,6 +200,7 @@ def bench_reward_train(args, device) -> list[dict]:
         fit = lambda: ens.train_round(a, b, y, epochs=1, batch_size=64, early_stop_acc=2.0, rng=rng)  # noqa: E731
         fit()   # warm-up and capture
         secs = timed(fit, device, max(2, args.repeats // 2))
+        profile_block(args, device, f"reward_train_{variant}", fit)
         rows.append({"part": "reward_train", "variant": variant, "cudnn_benchmark": bool(args.cudnn_benchmark),
                      "pairs": n, "epoch_s": round(statistics.median(secs), 4),
                      "ms_per_minibatch": round(1000 * statistics.median(secs) / math.ceil(n / 64), 3)})
@@ -350,6 +369,9 @@ def main(argv=None) -> list[dict]:
                         "compile-autotune+cuda_graphs+tf32: --compile-mode max-autotune-no-cudagraphs, minutes to tune; "
                         "a compile mode + '+fused-adam': --no-compile-optimizer, torch's fused Adam kernel)")
     p.add_argument("--updates", type=int, default=250, help="SAC updates per timed block")
+    p.add_argument("--profile-dir", default=None,
+                   help="sac and reward_train parts: after timing, one more block of each mode/variant under "
+                        "torch.profiler; its kernel table goes to DIR/<part>_<mode>.txt")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--num-envs", type=int, default=50)
     p.add_argument("--relabel-images", type=int, default=20_000)
