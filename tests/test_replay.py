@@ -30,7 +30,18 @@ def test_add_sample_recent():
     assert len(buf) == 30 and buf.total_added == 30
     batch = buf.sample(64)
     assert batch["obs"].shape == (64, OBS) and batch["action"].shape == (64, ACT)
-    assert batch["reward"].shape == (64,) and batch["terminated"].dtype == torch.bool
+    assert batch["reward"].shape == (64,) and batch["terminated"].dtype == torch.float32
+    # every row of the minibatch is one stored entry, its fields together (one gather of rows)
+    rows = ReplayBuffer(50, OBS, ACT, image_shape=None)
+    ids = torch.arange(40, dtype=torch.float32)
+    rows.add(ids[:, None].repeat(1, OBS), -ids[:, None].repeat(1, ACT), ids * 10, ids[:, None].repeat(1, OBS) + 0.5,
+             ids % 3 == 0)
+    b = rows.sample(256)
+    got = b["obs"][:, 0]
+    assert torch.equal(b["obs"], got[:, None].expand(-1, OBS)) and torch.equal(b["next_obs"], b["obs"] + 0.5)
+    assert torch.equal(b["action"], -got[:, None].expand(-1, ACT)) and torch.equal(b["reward"], got * 10)
+    assert torch.equal(b["terminated"], (got % 3 == 0).float()) and got.unique().numel() > 20
+    assert torch.equal(rows.terminated[:40], ids % 3 == 0)      # the bool field too
     recent = buf.recent_indices(5)
     assert buf.obs[recent, 0].tolist() == [25, 26, 27, 28, 29]
 
@@ -81,7 +92,7 @@ def test_relabel_values_applied_after_more_transitions(added_since):
 
 def test_memory_check_refuses_impossible_capacity():
     per = bytes_per_entry(39, 8, (128, 128, 3))
-    assert per == 4 * (2 * 39 + 8 + 2) + 2 + 128 * 128 * 3
+    assert per == 4 * (2 * 39 + 8 + 2) + 4 + 2 + 128 * 128 * 3
     with pytest.raises(ReplayMemoryError) as err:
         ReplayBuffer(10**9, 39, 8, (128, 128, 3))
     msg = str(err.value)

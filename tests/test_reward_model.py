@@ -332,3 +332,35 @@ def test_conv_gemm_is_a_grouped_convolution_in_both_layouts():
         for layout in (torch.contiguous_format, torch.channels_last):
             got = conv_gemm(x.contiguous(memory_format=layout).permute(0, 2, 3, 1), w, b, stride, groups)
             torch.testing.assert_close(got.permute(0, 3, 1, 2), ref, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])
+def test_compiled_adam_step_trains_like_the_plain_one(device, monkeypatch):
+    """compile_optimizer (rapid.py --compile): the Adam step through torch.compile (on the CPU the
+    aot_eager backend, which traces like the GPU path without generating kernels; on CUDA inductor,
+    inside the captured minibatch step) takes the same training round as the plain (fused) step;
+    a checkpoint moves between the two keeping each one's Adam."""
+    import torch._dynamo
+
+    monkeypatch.setattr(torch.backends.cudnn, "deterministic", True)
+    monkeypatch.setattr(torch.backends.cudnn, "benchmark", False)
+    rng = np.random.default_rng(5)
+    a, b, y = _brightness_pairs(80 if device == "cpu" else 200, rng)
+    torch._dynamo.reset()
+    plain = RewardEnsemble(3, 128, seed=3, device=device)
+    compiled = RewardEnsemble(3, 128, seed=3, device=device, compile_optimizer=True,
+                              compile_backend="aot_eager" if device == "cpu" else None)
+    assert compiled.compiled_optimizer and not plain.compiled_optimizer
+    assert all(g["foreach"] for g in compiled.opt.param_groups)
+    s0 = plain.train_round(a, b, y, epochs=2, early_stop_acc=2.0, rng=np.random.default_rng(1))
+    s1 = compiled.train_round(a, b, y, epochs=2, early_stop_acc=2.0, rng=np.random.default_rng(1))
+    assert s1["epochs"] == s0["epochs"] == 2 and s1["acc"] == pytest.approx(s0["acc"])
+    assert s1["loss"] == pytest.approx(s0["loss"], rel=1e-5)
+    for p0, p1 in zip(plain.net.parameters(), compiled.net.parameters()):   # foreach vs for-loop rounding
+        torch.testing.assert_close(p0, p1, rtol=1e-3, atol=1e-5)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] > 0     # it did go through Dynamo
+    plain.load_state_dict(compiled.state_dict())
+    assert not any(g["foreach"] for g in plain.opt.param_groups)
+    compiled.load_state_dict(plain.state_dict())
+    assert all(g["foreach"] for g in compiled.opt.param_groups)

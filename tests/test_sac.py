@@ -301,6 +301,33 @@ def test_compiled_update_matches_the_eager_update():
     assert partial._critic_step_fn == partial._critic_opt_step
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_compiled_optimizer_on_cuda_matches_the_fused_adam_path():
+    """On CUDA, inductor's kernels for clipping + foreach Adam inside the captured update: the same
+    training as torch's fused Adam kernel (--no-compile-optimizer), to float32 rounding."""
+    from replay import ReplayBuffer
+
+    def trained(compile_optimizer: bool):
+        torch.manual_seed(0)
+        agent = SAC(6, 3, SACConfig(hidden=32, batch_size=64), device="cuda", compile=True,
+                    compile_optimizer=compile_optimizer)
+        buf = ReplayBuffer(256, 6, 3, image_shape=None, device="cuda")
+        b = _batch(200, obs_dim=6, act_dim=3)
+        buf.add(b["obs"], b["action"], b["reward"], b["next_obs"], b["terminated"])
+        torch.manual_seed(1)
+        for n in (5, 20):            # eager warm-up, capture, replays
+            info = agent.update_from(buf, n)
+        torch.cuda.synchronize()
+        return agent, {k: float(v) for k, v in info.items()}
+
+    (a, ia), (b, ib) = trained(True), trained(False)
+    assert a.compiled_optimizer and not b.compiled_optimizer and a.num_updates == b.num_updates == 25
+    assert ia == pytest.approx(ib, rel=1e-3, abs=1e-4)
+    for pa, pb in zip([*a.actor.parameters(), *a.critic.parameters(), *a.critic_target.parameters()],
+                      [*b.actor.parameters(), *b.critic.parameters(), *b.critic_target.parameters()]):
+        torch.testing.assert_close(pa, pb, rtol=1e-3, atol=1e-4)
+
+
 def test_compile_mode_is_checked():
     """--compile-mode names one of torch.compile's modes (compiling itself happens on CUDA only)."""
     agent = SAC(4, 2, SACConfig(hidden=16), compile=True, compile_mode="max-autotune-no-cudagraphs")

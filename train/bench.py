@@ -168,7 +168,8 @@ REWARD_TRAIN_VARIANTS = ("eager", "cuda-graph", "cuda-graph+channels-last", "cud
                          "cuda-graph+channels-last+bf16", "cuda-graph+per-member", "cuda-graph+per-member+bf16",
                          "cuda-graph+per-member+channels-last", "cuda-graph+per-member+channels-last+bf16",
                          "cuda-graph+channels-last+pad4", "cuda-graph+channels-last+bf16+pad8", "cuda-graph+gemm",
-                         "cuda-graph+gemm+tf32", "cuda-graph+gemm+bf16")
+                         "cuda-graph+gemm+tf32", "cuda-graph+gemm+bf16", "cuda-graph+compiled-adam",
+                         "cuda-graph+bf16+compiled-adam")
 
 
 def bench_reward_train(args, device) -> list[dict]:
@@ -178,8 +179,9 @@ def bench_reward_train(args, device) -> list[dict]:
     minibatch), "+channels-last" (NHWC convolutions), "+bf16" (bfloat16 autocast), "+per-member"
     (one dense convolution per member instead of grouped ones), "+padN" (the first layer's input
     zero-padded to N channels), "+gemm" (every layer one matrix product on gathered patches),
-    "+tf32" (those products on TF32 tensor cores, rapid.py's ``--tf32``). ``--cudnn-benchmark``
-    lets cuDNN time its algorithms first."""
+    "+tf32" (those products on TF32 tensor cores, rapid.py's ``--tf32``), "+compiled-adam" (the
+    Adam step through torch.compile, as rapid.py's ``--compile`` does). ``--cudnn-benchmark`` lets
+    cuDNN time its algorithms first."""
     torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)
     gen = torch.Generator(device="cpu").manual_seed(2)
     n = args.train_pairs
@@ -195,7 +197,8 @@ def bench_reward_train(args, device) -> list[dict]:
         ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, cuda_graphs="graph" in variant,
                              channels_last="channels-last" in variant, bf16_training="bf16" in variant,
                              grouped=False if "per-member" in variant else None,
-                             first_layer_channels=_pad(variant), gemm="gemm" in variant)
+                             first_layer_channels=_pad(variant), gemm="gemm" in variant,
+                             compile_optimizer="compiled-adam" in variant.split("+"))
         rng = np.random.default_rng(0)
         fit = lambda: ens.train_round(a, b, y, epochs=1, batch_size=64, early_stop_acc=2.0, rng=rng)  # noqa: E731
         fit()   # warm-up and capture

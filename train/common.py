@@ -123,6 +123,31 @@ class Timers:
         return {k: round(v, digits) for k, v in self.totals.items()}
 
 
+def adam(params, lr: float, device: torch.device | str, compiled_step: bool = False) -> torch.optim.Adam:
+    """Adam as the training scripts use it. On CUDA capturable (the step count lives on the
+    device, so a CUDA graph can replay the step) and fused (one kernel for all parameters); when
+    the caller compiles the step (``compiled_step``), the foreach implementation instead, which
+    torch.compile turns into a few kernels spread over the whole GPU. (The fused kernel gives
+    each 64k-element chunk of the parameters one thread block: ~10 blocks for a SAC net or the
+    reward ensemble, ~70 us per step on an H100.) On the CPU torch's default."""
+    cuda = torch.device(device).type == "cuda"
+    if compiled_step:
+        return torch.optim.Adam(params, lr=lr, foreach=True, capturable=cuda)
+    if cuda:
+        return torch.optim.Adam(params, lr=lr, fused=True, capturable=True)
+    return torch.optim.Adam(params, lr=lr)
+
+
+def load_optimizer_state(opt: torch.optim.Optimizer, state: dict) -> None:
+    """``opt.load_state_dict(state)`` keeping ``opt``'s own implementation flags (foreach, fused,
+    capturable): a state dict carries those of the optimiser it came from, which may differ
+    (a checkpoint of a compiled run loaded without ``--compile``, or the reverse)."""
+    impl = [{k: g[k] for k in ("foreach", "fused", "capturable") if k in g} for g in opt.param_groups]
+    opt.load_state_dict(state)
+    for g, flags in zip(opt.param_groups, impl):
+        g.update(flags)
+
+
 class QueueDepth:
     """How far the host runs ahead of the GPU, sampled once per loop iteration (``tick()``): an
     event is recorded on the current stream at every tick, and each tick counts the earlier

@@ -730,7 +730,8 @@ class Trainer:
                                        grouped={"grouped": True, "per-member": False}.get(args.reward_convs),
                                        gemm=args.reward_convs == "gemm",
                                        fused_inference=args.reward_fused_inference,
-                                       first_layer_channels=args.reward_first_layer_channels)
+                                       first_layer_channels=args.reward_first_layer_channels,
+                                       compile_optimizer=args.compile and args.compile_optimizer)
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,

@@ -9,6 +9,10 @@ allocation is lazy at the OS level, a too-large buffer would only fail much late
 constructor first compares ``capacity x bytes_per_entry`` with the free memory of that device and
 stops with a ``ReplayMemoryError`` that says how much is needed and how much is there.
 
+SAC's fields (obs, next_obs, action, reward and terminated as 0/1) share one float32 row per
+entry, each a column view of it: a minibatch is one gather of 512 rows, not five (on the GPU five
+small gathers were ~5% of a SAC update's kernel time).
+
 ``relabel(reward_fn)`` rewrites the reward of *every* stored entry, in batches, including the
 entries written after the ring buffer wrapped around (BPref issue #7 skipped those).
 """
@@ -31,9 +35,10 @@ class ReplayMemoryError(MemoryError):
 
 
 def bytes_per_entry(obs_dim: int, act_dim: int, image_shape: tuple | None) -> int:
-    """Bytes one stored transition takes (float32 obs/next_obs/action/reward/progress, bool flags,
-    uint8 image)."""
-    n = 4 * (2 * obs_dim + act_dim + 1 + 1) + 2  # obs, next_obs, action, reward, progress; terminated, success
+    """Bytes one stored transition takes (float32 obs/next_obs/action/reward/terminated/progress,
+    bool flags, uint8 image)."""
+    # one float32 row of obs, next_obs, action, reward, terminated; progress; terminated, success as bools
+    n = 4 * (2 * obs_dim + act_dim + 2) + 4 + 2
     if image_shape is not None:
         n += int(np.prod(image_shape))
     return n
@@ -74,10 +79,14 @@ class ReplayBuffer:
         if check:
             check_memory(self.capacity, obs_dim, act_dim, self.image_shape, self.device)
         f32 = dict(dtype=torch.float32, device=self.device)
-        self.obs = torch.empty((capacity, obs_dim), **f32)
-        self.next_obs = torch.empty((capacity, obs_dim), **f32)
-        self.action = torch.empty((capacity, act_dim), **f32)
-        self.reward = torch.zeros((capacity,), **f32)
+        o, a = obs_dim, act_dim
+        # SAC's fields as column views of one row per entry (see the module docstring)
+        self._rows = torch.zeros((capacity, 2 * o + a + 2), **f32)
+        self.obs = self._rows[:, :o]
+        self.next_obs = self._rows[:, o:2 * o]
+        self.action = self._rows[:, 2 * o:2 * o + a]
+        self.reward = self._rows[:, 2 * o + a]
+        self._terminated_f = self._rows[:, 2 * o + a + 1]    # what sample() returns
         self.progress = torch.zeros((capacity,), **f32)
         self.terminated = torch.zeros((capacity,), dtype=torch.bool, device=self.device)
         self.success = torch.zeros((capacity,), dtype=torch.bool, device=self.device)
@@ -115,8 +124,9 @@ class ReplayBuffer:
             parts.append((slice(0, b - first), slice(first, b)))
         fields = [(self.obs, obs), (self.next_obs, self._t(next_obs, torch.float32)),
                   (self.action, self._t(action, torch.float32)),
-                  (self.reward, self._t(reward, torch.float32).reshape(b)),
-                  (self.terminated, self._t(terminated, torch.bool).reshape(b))]
+                  (self.reward, self._t(reward, torch.float32).reshape(b))]
+        term = self._t(terminated, torch.bool).reshape(b)
+        fields += [(self.terminated, term), (self._terminated_f, term)]
         if progress is not None:
             fields.append((self.progress, self._t(progress, torch.float32).reshape(b)))
         if success is not None:
@@ -138,15 +148,18 @@ class ReplayBuffer:
         self.total_added += b
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> dict:
-        """A uniform random minibatch (with replacement) for SAC: dict of tensors on the device.
+        """A uniform random minibatch (with replacement) for SAC: dict of tensors on the device
+        (``terminated`` as float32 0/1), column views of one gathered block of rows.
 
         The indices are drawn on the device from the stored size as a device scalar, so the
         call never synchronises with the host and a CUDA graph can capture it (a captured
         sample keeps drawing from the current size as the buffer fills)."""
         u = torch.rand(batch_size, device=self.device, dtype=torch.float64, generator=generator)
         idx = (u * self._size_t).long()
-        return {"obs": self.obs[idx], "action": self.action[idx], "reward": self.reward[idx],
-                "next_obs": self.next_obs[idx], "terminated": self.terminated[idx]}
+        rows = self._rows[idx]
+        o, a = self.obs_dim, self.act_dim
+        return {"obs": rows[:, :o], "next_obs": rows[:, o:2 * o], "action": rows[:, 2 * o:2 * o + a],
+                "reward": rows[:, 2 * o + a], "terminated": rows[:, 2 * o + a + 1]}
 
     def recent_indices(self, k: int) -> torch.Tensor:
         """Slot indices of the ``k`` most recently added entries, oldest first."""

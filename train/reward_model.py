@@ -236,7 +236,7 @@ class RewardEnsemble:
                  device: torch.device | str = "cpu", seed: int | None = None, bf16_inference: bool = False,
                  cuda_graphs: bool = True, channels_last: bool = False, bf16_training: bool = False,
                  grouped: bool | None = None, first_layer_channels: int = 3, gemm: bool = False,
-                 fused_inference: bool = False):
+                 fused_inference: bool = False, compile_optimizer: bool = False, compile_backend: str | None = None):
         self.device = torch.device(device)
         # inference only (scoring, relabelling, pool features): the convolutions under bfloat16
         # autocast, the linear head and tanh in float32; training always runs in float32
@@ -268,15 +268,23 @@ class RewardEnsemble:
         if channels_last:
             for w in self.net.conv_w:
                 w.data = w.data.contiguous(memory_format=torch.channels_last)
-        # on CUDA: fused and capturable Adam (a CUDA graph replays the whole minibatch step)
+        # on CUDA: capturable Adam (a CUDA graph replays the whole minibatch step), fused, or with
+        # ``compile_optimizer`` its foreach form with the step through torch.compile (on CUDA, or on
+        # any device where ``compile_backend`` is named: tests use "aot_eager")
         self.cuda_graphs = bool(cuda_graphs) and self.device.type == "cuda"
-        extra = dict(fused=True, capturable=True) if self.device.type == "cuda" else {}
-        self.opt = torch.optim.Adam(self.net.parameters(), lr=lr, **extra)
+        self.compiled_optimizer = bool(compile_optimizer) and (self.device.type == "cuda" or compile_backend is not None)
+        self.opt = common.adam(self.net.parameters(), lr, self.device, compiled_step=self.compiled_optimizer)
+        self._opt_step = self._adam_step
+        if self.compiled_optimizer:
+            self._opt_step = torch.compile(self._adam_step, dynamic=False, backend=compile_backend or "inductor")
         self._graphs = common.CudaGraphs(self.device) if self.cuda_graphs else None
         self._static: dict = {}        # per minibatch size: the graph's input buffers
         self._loss_sum = torch.zeros((), device=self.device)
         self._correct = torch.zeros((), dtype=torch.long, device=self.device)
         self.rounds_trained = 0
+
+    def _adam_step(self) -> None:
+        self.opt.step()
 
     def _layout(self, x: torch.Tensor) -> torch.Tensor:
         return x.contiguous(memory_format=torch.channels_last) if self.channels_last else x
@@ -339,7 +347,7 @@ class RewardEnsemble:
         loss = bradley_terry_loss(ra.reshape(-1), rb.reshape(-1), labels) * n
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        self.opt.step()
+        self._opt_step()
         with torch.no_grad():
             self._loss_sum += loss.detach() * b
             self._correct += ((rb > ra).long() == y).sum()
@@ -420,7 +428,7 @@ class RewardEnsemble:
             raise ValueError("this reward-model state is from before the stacked ensemble (2026-12-14); "
                              "it cannot be loaded by this version")
         self.net.load_state_dict(state["net"])
-        self.opt.load_state_dict(state["opt"])
+        common.load_optimizer_state(self.opt, state["opt"])
         self.rounds_trained = int(state["rounds_trained"])
         if self._graphs is not None:
             self._graphs.drop()    # the optimiser's state tensors were replaced

@@ -180,14 +180,16 @@ def add_sac_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--cuda-graphs", action=argparse.BooleanOptionalAction, default=True,
                    help="on CUDA: capture the SAC update in CUDA graphs and replay them (no effect on the CPU)")
     g.add_argument("--compile", action=argparse.BooleanOptionalAction, default=False,
-                   help="on CUDA: torch.compile the SAC loss functions (fused kernels; compiling takes a minute once)")
+                   help="on CUDA: torch.compile the SAC loss functions and optimiser steps, and in rapid.py the reward "
+                        "model's optimiser step (fused kernels; compiling takes a minute once)")
     g.add_argument("--compile-mode", choices=list(COMPILE_MODES), default="default",
                    help="with --compile: torch.compile's mode; max-autotune-no-cudagraphs times Triton matmul kernels "
                         "with the bias and ReLU fused in (minutes of tuning once, cached on disk; our own CUDA graphs "
                         "still replay the update)")
     g.add_argument("--compile-optimizer", action=argparse.BooleanOptionalAction, default=True,
                    help="with --compile: compile the gradient clipping and the Adam steps too (foreach Adam fused by "
-                        "inductor; without it, torch's fused Adam kernel, which uses few thread blocks on nets this small)")
+                        "inductor; without it, torch's fused Adam kernel, which uses few thread blocks on nets this "
+                        "small); in rapid.py the reward model's Adam step as well")
     g.add_argument("--overlap-updates", action=argparse.BooleanOptionalAction, default=False,
                    help="beyond the paper: an iteration's SAC updates run before its transitions are stored (they "
                         "sample the buffer as it was before this env step) and, on CUDA, on a stream of their own, "
@@ -275,17 +277,7 @@ class SAC:
         self.reset_critic()
 
     def _adam(self, params, lr: float) -> torch.optim.Adam:
-        """Adam; on CUDA capturable (its step count lives on the device, so a CUDA graph can
-        replay it) and fused (one kernel for all parameters), or, when its step is compiled, the
-        foreach implementation, which torch.compile turns into a few kernels spread over the GPU.
-        (The fused kernel gives each 64k-element chunk one thread block: ~10 blocks for these
-        nets, ~70 us per step on an H100, a third of the whole update.)"""
-        cuda = self.device.type == "cuda"
-        if self.compiled_optimizer:
-            return torch.optim.Adam(params, lr=lr, foreach=True, capturable=cuda)
-        if cuda:
-            return torch.optim.Adam(params, lr=lr, fused=True, capturable=True)
-        return torch.optim.Adam(params, lr=lr)
+        return common.adam(params, lr, self.device, compiled_step=self.compiled_optimizer)
 
     # -- critic reset (used after the first labelling: the critic learned from an untrained reward)
     def reset_critic(self) -> None:
@@ -454,11 +446,7 @@ class SAC:
         self.critic.load_state_dict(state["critic"])
         self.critic_target.load_state_dict(state["critic_target"])
         for opt, key in ((self.actor_opt, "actor_opt"), (self.critic_opt, "critic_opt"), (self.alpha_opt, "alpha_opt")):
-            # a state dict carries its optimiser's implementation flags; keep this agent's own
-            impl = [{k: g[k] for k in ("foreach", "fused", "capturable") if k in g} for g in opt.param_groups]
-            opt.load_state_dict(state[key])
-            for g, flags in zip(opt.param_groups, impl):
-                g.update(flags)
+            common.load_optimizer_state(opt, state[key])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"].to(self.device))
         self.num_updates = int(state["num_updates"])
