@@ -1,6 +1,7 @@
 """The CNN preference-reward ensemble: architecture, Bradley-Terry gradient, learning a synthetic
 preference, early stopping."""
 
+import math
 import pathlib
 import sys
 import time
@@ -357,8 +358,18 @@ def test_compiled_adam_step_trains_like_the_plain_one(device, monkeypatch):
     s1 = compiled.train_round(a, b, y, epochs=2, early_stop_acc=2.0, rng=np.random.default_rng(1))
     assert s1["epochs"] == s0["epochs"] == 2 and s1["acc"] == pytest.approx(s0["acc"])
     assert s1["loss"] == pytest.approx(s0["loss"], rel=1e-5)
-    for p0, p1 in zip(plain.net.parameters(), compiled.net.parameters()):   # foreach vs for-loop rounding
-        torch.testing.assert_close(p0, p1, rtol=1e-3, atol=1e-5)
+    # the same function: rewards of held-out images agree
+    held = torch.as_tensor(_brightness_pairs(16, np.random.default_rng(9))[0], device=device)
+    torch.testing.assert_close(compiled.reward(held), plain.reward(held), rtol=1e-3, atol=1e-4)
+    # and the same weights up to rounding. Adam divides by sqrt(v): where a gradient is at noise
+    # level (a weight whose feature is nearly always zero) a last-bit difference can flip the sign
+    # of its step, so a few weights may sit one step (lr) apart; an H100 showed 18 of 6,144 head
+    # weights after 8 steps. Everything else matches to float32 rounding.
+    lr = compiled.opt.param_groups[0]["lr"]
+    steps = 2 * math.ceil(len(y) / 64)
+    for p0, p1 in zip(plain.net.parameters(), compiled.net.parameters()):
+        off = ~torch.isclose(p1, p0, rtol=1e-3, atol=1e-5)
+        assert off.float().mean() <= 0.01 and (p1 - p0).abs().max() <= 2 * lr * steps
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] > 0     # it did go through Dynamo
     plain.load_state_dict(compiled.state_dict())
     assert not any(g["foreach"] for g in plain.opt.param_groups)
