@@ -131,7 +131,9 @@ def _kernels(wp):
 class WarpVectorEnv(FrankaVectorEnv):
     """``FrankaVectorEnv`` on MuJoCo Warp. Extra kwargs: ``device`` ("cuda" when available,
     else "cpu"; any torch/warp device string such as "cuda:1"), ``nconmax``/``njmax`` (contact and
-    constraint-row capacity per world).
+    constraint-row capacity per world), ``stream_priority`` (CUDA: the priority of the env's own
+    stream, 0 the default or -1 high; with other work on the GPU, a high-priority env's physics
+    kernels are scheduled first whenever the GPU has a free SM).
 
     Non-finite actions: on warp's CPU device ``step()`` raises ``ValueError`` at once, as the CPU
     backend does. On a CUDA device the check is asynchronous, so that ``step()`` never waits for
@@ -149,8 +151,11 @@ class WarpVectorEnv(FrankaVectorEnv):
     _is_warp = True
     metadata = dict(FrankaVectorEnv.metadata, backend="warp", array_namespace="torch", zero_copy=True)
 
-    def __init__(self, task, num_envs=1, *, device=None, nconmax=NCONMAX, njmax=NJMAX, **kwargs):
+    def __init__(self, task, num_envs=1, *, device=None, nconmax=NCONMAX, njmax=NJMAX, stream_priority=0, **kwargs):
         kwargs.pop("backend", None)
+        if stream_priority not in (0, -1):
+            raise ValueError(f"stream_priority must be 0 (default) or -1 (high), got {stream_priority!r}")
+        self._stream_priority = int(stream_priority)
         self._wp, self._mjw, self._torch = _import_warp()
         torch = self._torch
         if device is None:
@@ -226,7 +231,11 @@ class WarpVectorEnv(FrankaVectorEnv):
         if self._async_nan:
             # warp works on a stream of its own (CUDA graphs cannot be captured on torch's legacy
             # default stream); events order it after torch's writes and torch's reads after it
-            self._stream = wp.Stream(self._wdev)
+            try:
+                self._stream = wp.Stream(self._wdev, priority=self._stream_priority)
+            except TypeError:  # pragma: no cover - a warp without stream priorities
+                warnings.warn("warp backend: this warp has no stream priorities; stream_priority ignored")
+                self._stream = wp.Stream(self._wdev)
             self._stream_t = wp.stream_to_torch(self._stream)
             # asynchronous NaN check: per world, the first step whose action was not finite
             # (-1: none), copied each step into pinned host memory behind an event

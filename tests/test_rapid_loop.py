@@ -304,3 +304,17 @@ def test_overlapped_updates_see_the_buffer_before_the_step(tmp_path, monkeypatch
     ref = [e for e in _jsonl(tmp_path / "plain" / "events.jsonl") if e["event"] == "sac_updates"]
     strip = lambda es: [{k: e[k] for k in ("env_steps", "transitions", "updates")} for e in es]  # noqa: E731
     assert strip(events) == strip(ref)
+
+
+def test_stream_priorities_change_nothing_on_the_cpu(tmp_path):
+    """--stream-priorities is a CUDA scheduling hint: on the CPU no stream is made and the run is
+    the same run (same metrics, same stored rewards) as without it."""
+    base = TINY + ["--total-steps", "400", "--max-feedback", "16"]
+    plain = rapid.main(base + ["--run-dir", str(tmp_path / "plain")])
+    trainer = rapid.Trainer(rapid.parse_args(base + ["--run-dir", str(tmp_path / "prio"), "--stream-priorities"]))
+    assert trainer._loop_stream is None and trainer.agent.stream_priority == 0
+    prio = trainer.train()
+    assert prio["sac_updates"] == plain["sac_updates"] and prio["gpu_queue"] is None
+    strip = lambda m: {k: v for k, v in m.items() if k != "wall_s"}  # noqa: E731
+    assert [strip(m) for m in _jsonl(tmp_path / "prio" / "metrics.jsonl")] == \
+        [strip(m) for m in _jsonl(tmp_path / "plain" / "metrics.jsonl")]

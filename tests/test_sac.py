@@ -328,6 +328,24 @@ def test_compiled_optimizer_on_cuda_matches_the_fused_adam_path():
         torch.testing.assert_close(pa, pb, rtol=1e-3, atol=1e-4)
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_queued_updates_run_on_a_stream_of_the_asked_priority():
+    from replay import ReplayBuffer
+
+    buf = ReplayBuffer(64, 4, 2, image_shape=None, device="cuda")
+    b = _batch(40)
+    buf.add(b["obs"], b["action"], b["reward"], b["next_obs"], b["terminated"])
+    import common
+
+    got = []
+    for prio in (0, common.high_stream_priority()):
+        agent = SAC(4, 2, SACConfig(hidden=32, batch_size=16), device="cuda", stream_priority=prio)
+        agent.queue_updates(buf, 2)
+        agent.join_updates()
+        got.append(agent._update_stream.priority)
+    assert got[0] == 0 and got[1] < 0          # clamped to the highest priority torch offers
+
+
 def test_compile_mode_is_checked():
     """--compile-mode names one of torch.compile's modes (compiling itself happens on CUDA only)."""
     agent = SAC(4, 2, SACConfig(hidden=16), compile=True, compile_mode="max-autotune-no-cudagraphs")

@@ -284,3 +284,11 @@ def test_cuda_ordinary_steps_never_synchronise():
 def test_unknown_device_kwargs_rejected():
     with pytest.raises(TypeError, match="colour"):
         gym.make_vec("FrankaOpenDrawer-v0", num_envs=1, backend="warp", device="cpu", colour=1)
+
+
+def test_stream_priority_is_checked():
+    """stream_priority: 0 (default) or -1 (high) for the env's CUDA stream; anything else is refused."""
+    with pytest.raises(ValueError, match="stream_priority"):
+        gym.make_vec("FrankaOpenDrawer-v0", num_envs=1, backend="warp", device="cpu", stream_priority=3)
+    with pytest.raises(TypeError, match="stream_priority"):     # a warp-backend kwarg only
+        gym.make_vec("FrankaOpenDrawer-v0", num_envs=1, stream_priority=-1)

@@ -148,6 +148,12 @@ def load_optimizer_state(opt: torch.optim.Optimizer, state: dict) -> None:
         g.update(flags)
 
 
+def high_stream_priority() -> int:
+    """A CUDA stream priority that torch maps to the highest one it offers (priorities count
+    down: 0 is the default and lowest; a value beyond the range is clamped to its end)."""
+    return -(1 << 20)
+
+
 class QueueDepth:
     """How far the host runs ahead of the GPU, sampled once per loop iteration (``tick()``): an
     event is recorded on the current stream at every tick, and each tick counts the earlier

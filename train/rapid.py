@@ -177,6 +177,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "copy of the previous model); the new rewards land when both are done, entries stored "
                         "meanwhile scored again by the new model (the first labelling stays synchronous; at most one "
                         "update in flight; its lag is in the reward_update events)")
+    g.add_argument("--stream-priorities", action=argparse.BooleanOptionalAction, default=False,
+                   help="on CUDA: the loop's own work, its SAC updates and the training env's physics on "
+                        "high-priority CUDA streams, the evaluation's and --overlap-reward's work on default-priority "
+                        "ones, so that the GPU schedules the loop's latency-bound kernels first and fills the gaps with "
+                        "the rest (the same work and order; only the GPU's choice of what to run next changes)")
     g.add_argument("--query-pool", type=int, default=4000,
                    help="FIFO pool: the most recent stored images that query pairs are drawn from")
     g.add_argument("--reward-epochs", type=int, default=5, help="max passes over all labels per round")
@@ -711,8 +716,12 @@ class Trainer:
         # envs: training envs render the next-state images; eval envs need no camera
         if args.relabel_batch is None:
             args.relabel_batch = 4096 if self.device.type == "cuda" else 256
+        # --stream-priorities: the loop's latency-bound chains first (see train())
+        prioritise = bool(args.stream_priorities) and self.device.type == "cuda"
+        high = common.high_stream_priority() if prioritise else 0
+        self._loop_stream = torch.cuda.Stream(self.device, priority=high) if prioritise else None
         self.env = make_vec_env(args.env, args.num_envs, render=True, image_size=IMAGE_SIZE,
-                                backend=self.backend, device=self.device)
+                                backend=self.backend, device=self.device, stream_priority=-1 if prioritise else 0)
         self.eval_env = make_vec_env(args.env, max(1, min(args.eval_envs, args.eval_episodes)),
                                      backend=self.backend, device=self.device)
         self.goal_phrase = getattr(self.env.unwrapped, "goal_phrase", args.env)
@@ -722,7 +731,7 @@ class Trainer:
 
         self.agent = SAC(obs_dim, act_dim, sac_config_from_args(args), self.device, cuda_graphs=args.cuda_graphs,
                          compile=args.compile, compile_mode=args.compile_mode,
-                         compile_optimizer=args.compile_optimizer)
+                         compile_optimizer=args.compile_optimizer, stream_priority=high)
         self.ensemble = RewardEnsemble(3, IMAGE_SIZE, lr=args.reward_lr, device=self.device,
                                        bf16_inference=args.reward_bf16, cuda_graphs=args.cuda_graphs,
                                        channels_last=args.reward_channels_last,
@@ -1145,6 +1154,19 @@ class Trainer:
 
     # -- the loop
     def train(self) -> dict:
+        """The loop (``_train``); with ``--stream-priorities`` on a high-priority CUDA stream of its
+        own, ordered after and before the work of the stream current when it is called."""
+        if self._loop_stream is None:
+            return self._train()
+        current = torch.cuda.current_stream(self.device)
+        self._loop_stream.wait_stream(current)
+        try:
+            with torch.cuda.stream(self._loop_stream):
+                return self._train()
+        finally:
+            current.wait_stream(self._loop_stream)
+
+    def _train(self) -> dict:
         a = self.args
         self.t0 = time.time()
         if self.resuming:

@@ -237,7 +237,8 @@ class SAC:
 
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig | None = None,
                  device: torch.device | str = "cpu", cuda_graphs: bool = True, compile: bool = False,
-                 compile_mode: str = "default", compile_optimizer: bool = True, compile_backend: str | None = None):
+                 compile_mode: str = "default", compile_optimizer: bool = True, compile_backend: str | None = None,
+                 stream_priority: int = 0):
         self.cfg = config or SACConfig()
         self.device = torch.device(device)
         self.obs_dim, self.act_dim = obs_dim, act_dim
@@ -273,6 +274,7 @@ class SAC:
         self.info: dict = {}
         self._graphs = common.CudaGraphs(self.device, GRAPH_WARMUP) if self.cuda_graphs else None
         self._update_stream = None   # queue_updates: the CUDA stream the updates run on
+        self.stream_priority = int(stream_priority)   # its priority: 0 default, -1 high
         self.critic = None
         self.reset_critic()
 
@@ -422,7 +424,7 @@ class SAC:
         if self.device.type != "cuda":
             return self.update_from(buffer, n)
         if self._update_stream is None:
-            self._update_stream = torch.cuda.Stream(self.device)
+            self._update_stream = torch.cuda.Stream(self.device, priority=self.stream_priority)
         self._update_stream.wait_stream(torch.cuda.current_stream(self.device))
         with torch.cuda.stream(self._update_stream):
             return self.update_from(buffer, n)
@@ -629,10 +631,11 @@ def evaluate(agent: SAC, eval_env, episodes: int, seed: int) -> dict:
 
 
 def make_vec_env(env_id: str, num_envs: int, render: bool = False, image_size: int = 128,
-                 backend: str = "mujoco", device: torch.device | str | None = None):
+                 backend: str = "mujoco", device: torch.device | str | None = None, stream_priority: int = 0):
     """``gymnasium.make_vec`` for the franka_pref_envs ids (imports the package to register them).
     ``backend="warp"`` builds the MuJoCo Warp env on ``device`` (its arrays are torch tensors
-    there); ``mujoco`` the CPU one (numpy)."""
+    there; ``stream_priority`` -1 gives its CUDA stream high priority); ``mujoco`` the CPU one
+    (numpy)."""
     import gymnasium
     try:
         import franka_pref_envs  # noqa: F401  (registers the ids)
@@ -643,6 +646,8 @@ def make_vec_env(env_id: str, num_envs: int, render: bool = False, image_size: i
         kwargs.update(render_mode="rgb_array", width=image_size, height=image_size)
     if backend == "warp":
         kwargs.update(backend="warp", device=str(device or "cpu"))
+        if stream_priority:
+            kwargs.update(stream_priority=int(stream_priority))
     return gymnasium.make_vec(env_id, num_envs=num_envs, **kwargs)
 
 
