@@ -202,7 +202,8 @@ class CudaGraphs:
     and they let autograd, cuBLAS/cuDNN and the optimisers allocate their state before a capture.
     After that a key's first call records ``fn`` into a graph (its own memory pool) and every
     call replays it: one launch instead of hundreds, no host synchronisation. ``fn`` returns
-    None, a tensor, or a dict of tensors; a graph's outputs are cloned inside it, so they hold the
+    None, a tensor, or a dict of tensors; a graph's outputs are copied inside it (a dict of
+    same-dtype scalars as one stacked tensor, the values views of it), so they hold the
     values of the latest replay.
 
     Optimisers in ``fn`` must be ``capturable`` (their step counts on the device), random numbers
@@ -255,8 +256,14 @@ class CudaGraphs:
                 out = fn()
                 if torch.is_tensor(out):
                     out = out.clone()
-                elif out is not None:
-                    out = {k: v.clone() for k, v in out.items()}
+                elif out:
+                    vals = list(out.values())
+                    if all(v.dim() == 0 and v.dtype == vals[0].dtype for v in vals):
+                        # scalars (SAC's diagnostics): one stacked copy, the outputs views of it
+                        packed = torch.stack(vals)
+                        out = {k: packed[i] for i, k in enumerate(out)}
+                    else:
+                        out = {k: v.clone() for k, v in out.items()}
             return out
 
         torch.cuda.synchronize(self.device)
