@@ -326,7 +326,8 @@ def bench_loop(args, device) -> list[dict]:
                      "num_envs": args.num_envs, "env_steps": summary["env_steps"], "backend": summary["backend"],
                      "steps_per_s_after_first_labelling": summary["env_steps_per_s_after_first_labelling"],
                      "wall_s": summary["wall_s"], "process_wall_s": round(wall, 1), "timers_s": summary["timers_s"],
-                     "sac_updates": summary["sac_updates"], "labeler_calls": summary["labeler_calls"]})
+                     "sac_updates": summary["sac_updates"], "labeler_calls": summary["labeler_calls"],
+                     "gpu_queue": summary.get("gpu_queue")})
     return rows
 
 
