@@ -145,6 +145,8 @@ def bench_reward(args, device) -> list[dict]:
     stored = torch.randint(0, 256, (args.relabel_images, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
     batch = 4096 if device.type == "cuda" else 256
     layouts = REWARD_LAYOUTS if device.type == "cuda" else REWARD_LAYOUTS[:1]   # bf16 is slow on CPUs
+    if args.reward_layouts:
+        layouts = [x for x in layouts if x in args.reward_layouts.split(",")]
     for layout in layouts:
         torch.backends.cuda.matmul.allow_tf32 = "tf32" in layout.split("+")   # the gemm path's products
         ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, bf16_inference="bf16" in layout,
@@ -383,6 +385,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--label-rounds", type=int, default=60, help="labels part: rounds of 40 pairs")
     p.add_argument("--reward-train-variants", default=",".join(REWARD_TRAIN_VARIANTS),
                    help="reward_train part: which training paths to time (the CUDA ones only on CUDA)")
+    p.add_argument("--reward-layouts", default=None,
+                   help=f"reward part: which inference layouts to time (default all on CUDA: {','.join(REWARD_LAYOUTS)})")
     p.add_argument("--cudnn-benchmark", action="store_true", help="reward and reward_train parts: torch.backends.cudnn.benchmark")
     p.add_argument("--train-pairs", type=int, default=2000, help="reward_train part: labelled pairs of the timed epoch")
     p.add_argument("--env-counts", default="10,50", help="env part: env counts to time")
