@@ -36,9 +36,8 @@ class ReplayMemoryError(MemoryError):
 
 def bytes_per_entry(obs_dim: int, act_dim: int, image_shape: tuple | None) -> int:
     """Bytes one stored transition takes (float32 obs/next_obs/action/reward/terminated/progress,
-    bool flags, uint8 image)."""
-    # one float32 row of obs, next_obs, action, reward, terminated; progress; terminated, success as bools
-    n = 4 * (2 * obs_dim + act_dim + 2) + 4 + 2
+    the success flag, uint8 image)."""
+    n = 4 * (2 * obs_dim + act_dim + 2) + 4 + 1  # one row of obs, next_obs, action, reward, terminated; progress; success
     if image_shape is not None:
         n += int(np.prod(image_shape))
     return n
@@ -86,9 +85,8 @@ class ReplayBuffer:
         self.next_obs = self._rows[:, o:2 * o]
         self.action = self._rows[:, 2 * o:2 * o + a]
         self.reward = self._rows[:, 2 * o + a]
-        self._terminated_f = self._rows[:, 2 * o + a + 1]    # what sample() returns
+        self._terminated_f = self._rows[:, 2 * o + a + 1]    # 0/1, what sample() returns
         self.progress = torch.zeros((capacity,), **f32)
-        self.terminated = torch.zeros((capacity,), dtype=torch.bool, device=self.device)
         self.success = torch.zeros((capacity,), dtype=torch.bool, device=self.device)
         self.images = (torch.empty((capacity, *self.image_shape), dtype=torch.uint8, device=self.device)
                        if self.image_shape is not None else None)
@@ -96,6 +94,11 @@ class ReplayBuffer:
         self.size = 0         # entries stored (<= capacity)
         self._size_t = torch.zeros((), dtype=torch.float64, device=self.device)  # size, for sample()
         self.total_added = 0  # entries ever added (for "recent" queries and logs)
+
+    @property
+    def terminated(self) -> torch.Tensor:
+        """The terminated flags of every slot as bools (computed from the 0/1 column)."""
+        return self._terminated_f != 0
 
     def __len__(self) -> int:
         return self.size
@@ -125,8 +128,7 @@ class ReplayBuffer:
         fields = [(self.obs, obs), (self.next_obs, self._t(next_obs, torch.float32)),
                   (self.action, self._t(action, torch.float32)),
                   (self.reward, self._t(reward, torch.float32).reshape(b))]
-        term = self._t(terminated, torch.bool).reshape(b)
-        fields += [(self.terminated, term), (self._terminated_f, term)]
+        fields.append((self._terminated_f, self._t(terminated, torch.bool).reshape(b)))
         if progress is not None:
             fields.append((self.progress, self._t(progress, torch.float32).reshape(b)))
         if success is not None:

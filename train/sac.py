@@ -274,7 +274,7 @@ class SAC:
         self.info: dict = {}
         self._graphs = common.CudaGraphs(self.device, GRAPH_WARMUP) if self.cuda_graphs else None
         self._update_stream = None   # queue_updates: the CUDA stream the updates run on
-        self.stream_priority = int(stream_priority)   # its priority: 0 default, -1 high
+        self.stream_priority = int(stream_priority)   # its priority: 0 default, negative higher
         self.critic = None
         self.reset_critic()
 
