@@ -310,7 +310,8 @@ def test_stream_priorities_change_nothing_on_the_cpu(tmp_path):
     """--stream-priorities is a CUDA scheduling hint: on the CPU no stream is made and the run is
     the same run (same metrics, same stored rewards) as without it."""
     base = TINY + ["--total-steps", "400", "--max-feedback", "16"]
-    plain = rapid.main(base + ["--run-dir", str(tmp_path / "plain")])
+    assert rapid.parse_args(base).stream_priorities     # on by default
+    plain = rapid.main(base + ["--run-dir", str(tmp_path / "plain"), "--no-stream-priorities"])
     trainer = rapid.Trainer(rapid.parse_args(base + ["--run-dir", str(tmp_path / "prio"), "--stream-priorities"]))
     assert trainer._loop_stream is None and trainer.agent.stream_priority == 0
     prio = trainer.train()
