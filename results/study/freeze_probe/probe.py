@@ -1,0 +1,142 @@
+"""Why do our C5 runs never freeze? An offline probe of the stability rule (CPU, ~15 min).
+
+The labelling rounds of rapid.py without SAC: one fixed set of Push Button frames (scripted
+expert, noisy expert and random rollouts, as the offline VLM benchmark builds them), 40 pairs per
+round drawn uniformly from it, the real ``OracleLabeler``, ``RewardEnsemble.train_round`` (5
+epochs, minibatch 64, early stop 0.97, continuing from the previous round's weights, as in
+rapid.py) and ``StabilityMonitor`` (512 anchors, rho >= 0.99, delta <= 0.025, patience 2). The
+same frames, pairs and seeds for every labeller variant; only the labels differ:
+
+  noiseless      the oracle our GPU runs used (never "no preference")
+  equal0.02      the oracle, -1 when |progress_a - progress_b| <= 0.02 (dropped, as a VLM's -1)
+  gemma-one      the oracle with the flip rate of --oracle-like gemma-3-12b --prompt one (0.349)
+  gemma-two      ... --prompt two (0.291)
+  gemma-one+equal0.02   both: the flips, and -1 on near ties
+  image-noise    not a labeller of train/: mistakes that repeat, as a VLM's do. Each frame gets a
+                 fixed perceived utility u + sigma * z (u = progress + success, z ~ N(0, 1) drawn
+                 once per frame), and every pair is answered by it; sigma is set so that the
+                 held-out clear pairs are answered with Gemma 3 12B's 65.1%
+
+Per round it writes the labels kept, train accuracy, epochs run, anchor rho / delta / streak,
+the anchors' mean reward, and the ensemble's accuracy on 500 held-out clear pairs
+(|progress_a - progress_b| > 0.1 or one success) and on up to 500 hard ones (neither a success,
+progress 0.01-0.1 apart). Usage (from the repository root):
+
+  python results/study/freeze_probe/probe.py --rounds 30 --out results/study/freeze_probe/rounds.jsonl
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
+sys.path.insert(0, os.path.join(ROOT, "train"))
+
+from labelers import OracleLabeler, oracle_like_mistake  # noqa: E402
+from rapid import StabilityMonitor  # noqa: E402
+from reward_model import RewardEnsemble  # noqa: E402
+from vlm_benchmark import collect_frames  # noqa: E402
+
+VARIANTS = {
+    "noiseless": dict(),
+    "equal0.02": dict(equal=0.02),
+    "gemma-one": dict(mistake=oracle_like_mistake("gemma-3-12b", "one")),
+    "gemma-two": dict(mistake=oracle_like_mistake("gemma-3-12b", "two")),
+    "gemma-one+equal0.02": dict(mistake=oracle_like_mistake("gemma-3-12b", "one"), equal=0.02),
+}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="FrankaPushButton-v0")
+    p.add_argument("--num-envs", type=int, default=16)
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--frame-every", type=int, default=2)
+    p.add_argument("--rounds", type=int, default=30)
+    p.add_argument("--pairs", type=int, default=40)
+    p.add_argument("--variants", default=",".join([*VARIANTS, "image-noise"]))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+
+    t0 = time.time()
+    frames, progress, success, _ = collect_frames(a.task, a.num_envs, a.episodes, a.frame_every, a.seed)
+    n = len(frames)
+    print(f"{n} frames in {time.time() - t0:.0f} s; progress quantiles 10/50/90%: "
+          f"{np.quantile(progress, [0.1, 0.5, 0.9]).round(3).tolist()}, success {success.mean():.2f}", flush=True)
+    rng = np.random.default_rng(a.seed + 1)
+    # held-out clear pairs and the anchors (evenly spaced, as rapid.py takes them over the buffer)
+    ta, tb = rng.integers(0, n, 4000), rng.integers(0, n, 4000)
+    clear = (np.abs(progress[ta] - progress[tb]) > 0.1) | (success[ta] != success[tb])
+    ta, tb = ta[clear][:500], tb[clear][:500]
+    tl = np.where(success[ta] != success[tb], success[tb], progress[tb] > progress[ta]).astype(np.int8)
+    # and held-out hard pairs: neither succeeded, progress apart by 0.01-0.1 (the bulk of random data)
+    ha, hb = rng.integers(0, n, 20000), rng.integers(0, n, 20000)
+    d = np.abs(progress[ha] - progress[hb])
+    hard = ~success[ha] & ~success[hb] & (d > 0.01) & (d < 0.1)
+    ha, hb = ha[hard][:500], hb[hard][:500]
+    hl = (progress[hb] > progress[ha]).astype(np.int8)
+    anchors = torch.as_tensor(frames[np.linspace(0, n - 1, 512).round().astype(int)])
+    # image-noise: one z per frame; sigma by bisection to 65.1% on the clear pairs
+    utility = progress + success
+    z = np.random.default_rng(a.seed + 2).standard_normal(n)
+
+    def clear_accuracy(sigma):
+        u = utility + sigma * z
+        return float(np.mean((u[tb] > u[ta]).astype(np.int8) == tl))
+
+    lo, hi = 0.0, 10.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if clear_accuracy(mid) > 0.651 else (lo, mid)
+    sigma = 0.5 * (lo + hi)
+    perceived = utility + sigma * z
+    perceived -= perceived.min()      # the oracle's progress is >= 0 (its skip rule reads values below 0)
+    print(f"image-noise: sigma {sigma:.4f}, clear-pair accuracy {clear_accuracy(sigma):.3f}", flush=True)
+    pairs = [(rng.integers(0, n, a.pairs), rng.integers(0, n, a.pairs)) for _ in range(a.rounds)]
+    out = open(a.out, "w") if a.out else None
+    for name in a.variants.split(","):
+        # image-noise: the oracle's rule (no noise) on the perceived utility, success folded in
+        labeler = OracleLabeler(seed=a.seed, **VARIANTS.get(name, {}))
+        model = RewardEnsemble(3, 128, seed=a.seed, device="cpu")
+        monitor = StabilityMonitor(512, 0.99, 0.025, 2)
+        monitor.anchor_images = anchors
+        ia, ib, lab = [], [], []
+        freeze = None
+        for r, (pa, pb) in enumerate(pairs):
+            if name == "image-noise":
+                labels = labeler.label(frames[pa], frames[pb], perceived[pa], perceived[pb], None, None)
+            else:
+                labels = labeler.label(frames[pa], frames[pb], progress[pa], progress[pb], success[pa], success[pb])
+            keep = labels >= 0
+            ia.append(pa[keep]); ib.append(pb[keep]); lab.append(labels[keep])
+            A, B, L = np.concatenate(ia), np.concatenate(ib), np.concatenate(lab)
+            t1 = time.time()
+            stats = model.train_round(frames[A], frames[B], L, epochs=5, batch_size=64, early_stop_acc=0.97,
+                                      rng=np.random.default_rng(a.seed + r))
+            anchor_r = model.reward(anchors)
+            froze = monitor.observe(anchor_r)
+            if froze and freeze is None:
+                freeze = r
+            row = {"variant": name, "round": r, "labels": int(len(L)), "train_acc": round(float(stats["acc"]), 4),
+                   "epochs": int(stats["epochs"]), **{k: monitor.last[k] for k in ("rho", "delta", "streak")},
+                   "anchor_mean": round(float(anchor_r.mean()), 4), "anchor_std": round(float(anchor_r.std()), 4),
+                   "clear_acc": round(float(model.accuracy(frames[ta], frames[tb], tl)), 4),
+                   "hard_acc": round(float(model.accuracy(frames[ha], frames[hb], hl)), 4),
+                   "train_s": round(time.time() - t1, 2), "frozen": freeze is not None}
+            print(json.dumps(row), flush=True)
+            if out:
+                out.write(json.dumps(row) + "\n"); out.flush()
+        print(f"{name}: first freeze at round {freeze}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
