@@ -123,11 +123,16 @@ def main(argv=None):
             stats = model.train_round(frames[A], frames[B], L, epochs=5, batch_size=64, early_stop_acc=0.97,
                                       rng=np.random.default_rng(a.seed + r))
             anchor_r = model.reward(anchors)
+            previous = monitor.previous
             froze = monitor.observe(anchor_r)
+            # delta with each round's mean taken out: the part of the change that is not the level
+            cur = anchor_r.double().cpu()
+            centred = None if previous is None else float(((cur - cur.mean()) - (previous - previous.mean())).abs().mean())
             if froze and freeze is None:
                 freeze = r
             row = {"variant": name, "round": r, "labels": int(len(L)), "train_acc": round(float(stats["acc"]), 4),
                    "epochs": int(stats["epochs"]), **{k: monitor.last[k] for k in ("rho", "delta", "streak")},
+                   "delta_centred": None if centred is None else round(centred, 6),
                    "anchor_mean": round(float(anchor_r.mean()), 4), "anchor_std": round(float(anchor_r.std()), 4),
                    "clear_acc": round(float(model.accuracy(frames[ta], frames[tb], tl)), 4),
                    "hard_acc": round(float(model.accuracy(frames[ha], frames[hb], hl)), 4),
