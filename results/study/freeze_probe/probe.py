@@ -65,6 +65,9 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
+    unknown = set(a.variants.split(",")) - {*VARIANTS, "image-noise"}
+    if unknown:
+        p.error(f"unknown --variants {sorted(unknown)}; known: {', '.join([*VARIANTS, 'image-noise'])}")
     torch.set_num_threads(max(1, os.cpu_count() or 1))
 
     t0 = time.time()
@@ -105,7 +108,7 @@ def main(argv=None):
     out = open(a.out, "w") if a.out else None
     for name in a.variants.split(","):
         # image-noise: the oracle's rule (no noise) on the perceived utility, success folded in
-        labeler = OracleLabeler(seed=a.seed, **VARIANTS.get(name, {}))
+        labeler = OracleLabeler(seed=a.seed, **VARIANTS.get(name, {}))   # image-noise: no noise of its own
         model = RewardEnsemble(3, 128, seed=a.seed, device="cpu")
         monitor = StabilityMonitor(512, 0.99, 0.025, 2)
         monitor.anchor_images = anchors
