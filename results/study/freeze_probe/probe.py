@@ -12,6 +12,8 @@ same frames, pairs and seeds for every labeller variant; only the labels differ:
   gemma-one      the oracle with the flip rate of --oracle-like gemma-3-12b --prompt one (0.349)
   gemma-two      ... --prompt two (0.291)
   gemma-one+equal0.02   both: the flips, and -1 on near ties
+  boltzmann      the oracle's Boltzmann-rational teacher (--oracle-beta): mistakes likelier the
+                 nearer the pair, beta set so that the held-out clear pairs expect 65.1%
   image-noise    not a labeller of train/: mistakes that repeat, as a VLM's do. Each frame gets a
                  fixed perceived utility u + sigma * z (u = progress + success, z ~ N(0, 1) drawn
                  once per frame), and every pair is answered by it; sigma is set so that the
@@ -61,13 +63,13 @@ def main(argv=None):
     p.add_argument("--frame-every", type=int, default=2)
     p.add_argument("--rounds", type=int, default=30)
     p.add_argument("--pairs", type=int, default=40)
-    p.add_argument("--variants", default=",".join([*VARIANTS, "image-noise"]))
+    p.add_argument("--variants", default=",".join([*VARIANTS, "image-noise", "boltzmann"]))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
-    unknown = set(a.variants.split(",")) - {*VARIANTS, "image-noise"}
+    unknown = set(a.variants.split(",")) - {*VARIANTS, "image-noise", "boltzmann"}
     if unknown:
-        p.error(f"unknown --variants {sorted(unknown)}; known: {', '.join([*VARIANTS, 'image-noise'])}")
+        p.error(f"unknown --variants {sorted(unknown)}; known: {', '.join([*VARIANTS, 'image-noise', 'boltzmann'])}")
     torch.set_num_threads(max(1, os.cpu_count() or 1))
 
     t0 = time.time()
@@ -104,11 +106,19 @@ def main(argv=None):
     perceived = utility + sigma * z
     perceived -= perceived.min()      # the oracle's progress is >= 0 (its skip rule reads values below 0)
     print(f"image-noise: sigma {sigma:.4f}, clear-pair accuracy {clear_accuracy(sigma):.3f}", flush=True)
+    # boltzmann: beta by bisection to an expected 65.1% on the clear pairs
+    gap = np.abs(utility[tb] - utility[ta])
+    lo, hi = 0.0, 100.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if np.mean(1 / (1 + np.exp(-mid * gap))) > 0.651 else (mid, hi)
+    variants = dict(VARIANTS, boltzmann=dict(beta=0.5 * (lo + hi)))
+    print(f"boltzmann: beta {0.5 * (lo + hi):.4f}", flush=True)
     pairs = [(rng.integers(0, n, a.pairs), rng.integers(0, n, a.pairs)) for _ in range(a.rounds)]
     out = open(a.out, "w") if a.out else None
     for name in a.variants.split(","):
         # image-noise: the oracle's rule (no noise) on the perceived utility, success folded in
-        labeler = OracleLabeler(seed=a.seed, **VARIANTS.get(name, {}))   # image-noise: no noise of its own
+        labeler = OracleLabeler(seed=a.seed, **variants.get(name, {}))   # image-noise: no noise of its own
         model = RewardEnsemble(3, 128, seed=a.seed, device="cpu")
         monitor = StabilityMonitor(512, 0.99, 0.025, 2)
         monitor.anchor_images = anchors
