@@ -143,7 +143,7 @@ def main(argv=None):
             centred = None if previous is None else float(((cur - cur.mean()) - (previous - previous.mean())).abs().mean())
             if froze and freeze is None:
                 freeze = r
-            row = {"variant": name, "round": r, "labels": int(len(L)), "train_acc": round(float(stats["acc"]), 4),
+            row = {"task": a.task, "variant": name, "round": r, "labels": int(len(L)), "train_acc": round(float(stats["acc"]), 4),
                    "epochs": int(stats["epochs"]), **{k: monitor.last[k] for k in ("rho", "delta", "streak")},
                    "delta_centred": None if centred is None else round(centred, 6),
                    "anchor_mean": round(float(anchor_r.mean()), 4), "anchor_std": round(float(anchor_r.std()), 4),
