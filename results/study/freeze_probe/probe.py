@@ -25,6 +25,11 @@ the anchors' mean reward, and the ensemble's accuracy on 500 held-out clear pair
 progress 0.01-0.1 apart). Usage (from the repository root):
 
   python results/study/freeze_probe/probe.py --rounds 30 --out results/study/freeze_probe/rounds.jsonl
+  python results/study/freeze_probe/probe.py --sampling representative --variants noiseless,equal0.02 ...
+
+``--sampling`` draws the pairs from a window of recent frames that slides forward each round,
+uniformly (``fifo``) or from the 50 that farthest-point sampling picks (``representative``,
+C5's pool, with rapid.py's own feature and selection functions).
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "..")
 sys.path.insert(0, os.path.join(ROOT, "train"))
 
 from labelers import OracleLabeler, oracle_like_mistake  # noqa: E402
-from rapid import StabilityMonitor  # noqa: E402
+from rapid import StabilityMonitor, farthest_point_sample, pixel_features  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
 from vlm_benchmark import collect_frames  # noqa: E402
 
@@ -64,6 +69,13 @@ def main(argv=None):
     p.add_argument("--rounds", type=int, default=30)
     p.add_argument("--pairs", type=int, default=40)
     p.add_argument("--variants", default=",".join([*VARIANTS, "image-noise", "boltzmann"]))
+    p.add_argument("--sampling", choices=["uniform", "fifo", "representative"], default="uniform",
+                   help="uniform: pairs from all frames; fifo / representative: from a window of the most recent "
+                        "frames that slides forward each round (the frames in rollout order), uniformly (RL-VLM-F's "
+                        "pool) or from the --pool-size frames farthest-point sampling picks on 16x16 grayscale "
+                        "features (RAPID's)")
+    p.add_argument("--window", type=int, default=1000, help="fifo / representative: frames in the window")
+    p.add_argument("--pool-size", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
@@ -114,7 +126,20 @@ def main(argv=None):
         lo, hi = (lo, mid) if np.mean(1 / (1 + np.exp(-mid * gap))) > 0.651 else (mid, hi)
     variants = dict(VARIANTS, boltzmann=dict(beta=0.5 * (lo + hi)))
     print(f"boltzmann: beta {0.5 * (lo + hi):.4f}", flush=True)
-    pairs = [(rng.integers(0, n, a.pairs), rng.integers(0, n, a.pairs)) for _ in range(a.rounds)]
+    if a.sampling == "uniform":
+        pairs = [(rng.integers(0, n, a.pairs), rng.integers(0, n, a.pairs)) for _ in range(a.rounds)]
+    else:
+        # the window's end moves from `window` frames to the last frame over the rounds
+        ends = np.linspace(min(a.window, n), n, a.rounds).round().astype(int)
+        feats = pixel_features(torch.as_tensor(frames)) if a.sampling == "representative" else None
+        pairs = []
+        for end in ends:
+            cand = np.arange(max(0, end - a.window), end)
+            if feats is not None:
+                cand = cand[farthest_point_sample(feats[cand], a.pool_size).numpy()]
+            i = rng.integers(0, len(cand), a.pairs)
+            j = (i + rng.integers(1, len(cand), a.pairs)) % len(cand)    # two distinct entries
+            pairs.append((cand[i], cand[j]))
     out = open(a.out, "w") if a.out else None
     for name in a.variants.split(","):
         # image-noise: the oracle's rule (no noise) on the perceived utility, success folded in
@@ -143,7 +168,7 @@ def main(argv=None):
             centred = None if previous is None else float(((cur - cur.mean()) - (previous - previous.mean())).abs().mean())
             if froze and freeze is None:
                 freeze = r
-            row = {"task": a.task, "variant": name, "round": r, "labels": int(len(L)), "train_acc": round(float(stats["acc"]), 4),
+            row = {"task": a.task, "sampling": a.sampling, "variant": name, "round": r, "labels": int(len(L)), "train_acc": round(float(stats["acc"]), 4),
                    "epochs": int(stats["epochs"]), **{k: monitor.last[k] for k in ("rho", "delta", "streak")},
                    "delta_centred": None if centred is None else round(centred, 6),
                    "anchor_mean": round(float(anchor_r.mean()), 4), "anchor_std": round(float(anchor_r.std()), 4),
