@@ -66,6 +66,21 @@ def _import_warp():
     return wp, mjw, torch
 
 
+# What ``mjw.kinematics`` writes: body, inertia, joint, geom and site poses. mujoco-warp 4.1
+# stores orientations as quaternions only (``xiquat``, ``geom_xquat``, ``site_xquat``; the
+# rotation matrices ``xmat``, ``ximat``, ``geom_xmat`` and ``site_xmat`` are gone), 4.0 holds
+# both; the fields are looked up by name so that either release works.
+_KINEMATICS_FIELDS = (
+    "xpos", "xquat", "xmat", "xipos", "xiquat", "ximat", "xanchor", "xaxis",
+    "geom_xpos", "geom_xquat", "geom_xmat", "site_xpos", "site_xquat", "site_xmat",
+)
+
+
+def _kinematics_outputs(d):
+    """The arrays of ``d`` that kinematics writes, in this mujoco-warp release."""
+    return [getattr(d, name) for name in _KINEMATICS_FIELDS if getattr(d, name, None) is not None]
+
+
 def _kernels(wp):
     """The env's own warp kernels (built once, on first use, since warp is imported lazily)."""
     global _KERNELS
@@ -192,8 +207,7 @@ class WarpVectorEnv(FrankaVectorEnv):
         # what the restore's kinematics writes, as float32 (world, k) views, and room to keep the
         # other worlds' values (kinematics runs on every world; only the blown-up ones may change)
         self._kin_views, self._kin_saved = [], []
-        for a in (d.xpos, d.xquat, d.xmat, d.xipos, d.ximat, d.xanchor, d.xaxis,
-                  d.geom_xpos, d.geom_xmat, d.site_xpos, d.site_xmat):
+        for a in _kinematics_outputs(d):
             if a.size == 0:
                 continue
             assert a.is_contiguous and a.shape[0] == n
