@@ -96,8 +96,8 @@ import common  # noqa: E402
 import labelers  # noqa: E402
 from replay import ReplayBuffer  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
-from sac import (SAC, EpisodeClock, Evaluation, UpdatesPerTransition, add_sac_args, apply_tf32, make_vec_env,  # noqa: E402
-                 random_actions, sac_config_from_args, take_rows)
+from sac import (SAC, EpisodeClock, Evaluation, UpdatesPerTransition, add_sac_args, add_scene_args,  # noqa: E402
+                 apply_tf32, make_vec_env, random_actions, sac_config_from_args, scene_from_args, take_rows)
 
 IMAGE_SIZE = 128
 SCHEDULE_EVENTS = 5   # the first scheduled SAC iterations each get a line in events.jsonl
@@ -157,13 +157,22 @@ def build_parser() -> argparse.ArgumentParser:
                         "(paper 50; 0 = no budget, the baseline's fixed ratio)")
     g.add_argument("--first-updates", type=int, default=100,
                    help="SAC updates right after the first labelling (after the critic reset)")
-    g.add_argument("--replay-capacity", type=int, default=100_000,
-                   help="transitions with images (paper 500k = ~25 GB of RAM)")
+    g.add_argument("--replay-capacity", type=int, default=None,
+                   help="transitions with images (default: the paper's 500k = ~25 GB on CUDA, 100k = ~5 GB on the CPU)")
     g.add_argument("--checkpoint-buffer-gb", type=float, default=2.0,
                    help="save the replay buffer with each checkpoint when it holds at most this many GB")
     add_sac_args(p)
 
+    add_scene_args(p)
+
     g = p.add_argument_group("preferences and reward model")
+    g.add_argument("--reward", choices=["learned", "privileged"], default="learned",
+                   help="what SAC learns from: the reward model trained on preferences (default) or the env's "
+                        "privileged progress in [0, 1] (an upper bound through the identical loop: no labeller, "
+                        "no reward model; config.json records reward_source)")
+    g.add_argument("--train-first-round", action=argparse.BooleanOptionalAction, default=False,
+                   help="train the reward model on the first round's labels at once (the paper's code does not: "
+                        "its first labels are trained on from the second round on, with the next round's)")
     g.add_argument("--query-every", type=int, default=4000, help="env steps between label rounds (paper 4000)")
     g.add_argument("--pairs-per-round", type=int, default=40, help="pairs labelled per round (paper 40)")
     g.add_argument("--max-feedback", type=int, default=20_000, help="stop querying after this many pairs")
@@ -410,6 +419,11 @@ class StabilityMonitor:
     ``streak`` counts consecutive stable checks (an unstable one resets it to 0); at
     ``streak == patience`` the monitor says freeze. The first check only records r_1. A constant
     prediction has no correlation (NaN) and is never stable.
+
+    A round that gave the model nothing new to learn (no valid label: every answer -1, or the
+    first round, which is not trained on) is not a check: :meth:`skip` records it and leaves the
+    streak and the reference rewards as they were. Otherwise a labeller that answers mostly -1
+    would freeze the run on an untrained reward (nothing moves when nothing is learned).
     """
 
     def __init__(self, n_anchors: int = 512, rho_min: float = 0.99, delta_max: float = 0.025, patience: int = 2):
@@ -453,6 +467,13 @@ class StabilityMonitor:
         if self.anchor_images is None:
             self.set_anchors(buffer)
         return self.observe(ensemble.reward(self.anchor_images))
+
+    def skip(self, buffer: ReplayBuffer, reason: str) -> None:
+        """A round that is not a check (see the class docstring): the anchors are taken if this
+        is the first round, nothing else changes."""
+        if self.anchor_images is None:
+            self.set_anchors(buffer)
+        self.last = {"check": None, "skipped": reason, "stable": False, "streak": self.streak}
 
     def state_dict(self) -> dict:
         return {"anchor_images": None if self.anchor_images is None else self.anchor_images.cpu(),
@@ -705,10 +726,16 @@ class Trainer:
         run_path = args.run_dir or common.default_run_dir(args.env, args.config, args.seed)
         self.run = common.RunDir(run_path)
         args.run_dir = str(self.run.path)
+        if args.replay_capacity is None:
+            args.replay_capacity = 500_000 if self.device.type == "cuda" else 100_000
+        self.privileged = args.reward == "privileged"
         if not self.resuming:
             if (self.run / "checkpoint.pt").exists() or (self.run / "labels.jsonl").exists():
                 raise SystemExit(f"{self.run.path} already holds a run: use --resume {self.run.path}")
             config = dict(vars(args), device_resolved=str(self.device), backend_resolved=self.backend,
+                          reward_source="privileged progress" if self.privileged else f"learned from {args.labeler} preferences",
+                          scene={"hide_robot": bool(args.hide_robot), "randomize_objects": bool(args.randomize_objects),
+                                 "home_noise": float(args.home_noise)},
                           script="train/rapid.py",
                           pool=args.sampling, **common.code_version())
             key = os.environ.get(getattr(args, "api_key_env", "") or "", "")
@@ -721,10 +748,12 @@ class Trainer:
         prioritise = bool(args.stream_priorities) and self.device.type == "cuda"
         high = common.high_stream_priority() if prioritise else 0
         self._loop_stream = torch.cuda.Stream(self.device, priority=high) if prioritise else None
+        scene = scene_from_args(args)
         self.env = make_vec_env(args.env, args.num_envs, render=True, image_size=IMAGE_SIZE,
-                                backend=self.backend, device=self.device, stream_priority=-1 if prioritise else 0)
+                                backend=self.backend, device=self.device, stream_priority=-1 if prioritise else 0,
+                                scene=scene)
         self.eval_env = make_vec_env(args.env, max(1, min(args.eval_envs, args.eval_episodes)),
-                                     backend=self.backend, device=self.device)
+                                     backend=self.backend, device=self.device, scene=scene)
         self.goal_phrase = getattr(self.env.unwrapped, "goal_phrase", args.env)
         obs_dim = self.env.single_observation_space.shape[0]
         act_dim = self.env.single_action_space.shape[0]
@@ -978,11 +1007,15 @@ class Trainer:
         if a.overlap_reward and self.labeled_once:
             self.start_reward_update(r)
             return
-        # train on every label so far, then relabel the whole buffer
+        # train on every label so far, then relabel the whole buffer (the first round's labels,
+        # as in the paper's code, wait for the second round unless --train-first-round)
         t = time.time()
-        ia, ib, y = self.labels.dataset(range(self.rounds_done))
-        train = self.ensemble.train_round(ia, ib, y, epochs=a.reward_epochs, batch_size=a.reward_batch,
-                                          early_stop_acc=a.reward_early_stop, rng=self.rng)
+        if self.labeled_once or a.train_first_round:
+            ia, ib, y = self.labels.dataset(range(self.rounds_done))
+            train = self.ensemble.train_round(ia, ib, y, epochs=a.reward_epochs, batch_size=a.reward_batch,
+                                              early_stop_acc=a.reward_early_stop, rng=self.rng)
+        else:
+            train = {"trained": False, "reason": "first round: its labels are trained on from the next round on"}
         train_s = time.time() - t
         t = time.time()
         relabelled = self.buffer.relabel(lambda im: self.ensemble.reward(im, a.relabel_batch), a.relabel_batch)
@@ -1002,6 +1035,13 @@ class Trainer:
             "relabelled": relabelled, "train_s": round(train_s, 3), "relabel_s": round(relabel_s, 3),
             "buffer_reward": self.buffer.reward_summary(), **extra})   # its Pearson r with the privileged progress
         if self.stability is not None and not self.frozen:
+            _, valid_round = self.labels.count(range(r, r + 1))
+            if not train.get("trained", True) or valid_round == 0:
+                self.stability.skip(self.buffer, "not trained on (first round)" if not train.get("trained", True)
+                                    else "no valid label this round")
+                self.run.append_jsonl("events.jsonl", {"event": "stability", "round": r, "env_steps": self.env_steps,
+                                                       **self.stability.last})
+                return
             freeze = self.stability.update(self.ensemble, self.buffer)
             self.run.append_jsonl("events.jsonl", {"event": "stability", "round": r, "env_steps": self.env_steps,
                                                    **self.stability.last})
@@ -1086,7 +1126,10 @@ class Trainer:
                                                "image_bytes_freed": freed, "wall_s": round(self.wall_s(), 2)})
 
     def first_labelling(self) -> None:
-        self.label_round()
+        """The end of the seed phase: the first label round (none with ``--reward privileged``),
+        the critic reset and the first SAC updates."""
+        if not self.privileged:
+            self.label_round()
         if self.stopped_reason is not None:
             return
         self.agent.reset_critic()
@@ -1193,6 +1236,8 @@ class Trainer:
                     self.join_reward()                         # its stability check may freeze
                     if not self.labeled_once:
                         self.first_labelling()
+                    elif self.privileged:
+                        pass                                   # the upper bound asks no one
                     elif a.async_labels:
                         self.collect_round(wait=True)          # at most one round in flight
                         if not self.frozen and self.pairs_asked < a.max_feedback and self.stopped_reason is None:
@@ -1298,7 +1343,8 @@ class Trainer:
             o, act, no, te, im, prog, succ = take_rows(keep, obs, action, next_obs, term, images,
                                                       info["progress"], info["success"])
             with self.timers("reward_infer"):
-                reward = self.scorer.reward(im, a.relabel_batch)
+                reward = (torch.as_tensor(prog, dtype=torch.float32, device=self.device) if self.privileged
+                          else self.scorer.reward(im, a.relabel_batch))
         with self.timers("update"):
             self.agent.join_updates()   # the buffer is written from here on
         if n_new:

@@ -631,17 +631,19 @@ def evaluate(agent: SAC, eval_env, episodes: int, seed: int) -> dict:
 
 
 def make_vec_env(env_id: str, num_envs: int, render: bool = False, image_size: int = 128,
-                 backend: str = "mujoco", device: torch.device | str | None = None, stream_priority: int = 0):
+                 backend: str = "mujoco", device: torch.device | str | None = None, stream_priority: int = 0,
+                 scene: dict | None = None):
     """``gymnasium.make_vec`` for the franka_pref_envs ids (imports the package to register them).
     ``backend="warp"`` builds the MuJoCo Warp env on ``device`` (its arrays are torch tensors
     there; ``stream_priority`` -1 gives its CUDA stream high priority); ``mujoco`` the CPU one
-    (numpy)."""
+    (numpy). ``scene``: the env's scene options (``hide_robot``, ``randomize_objects``,
+    ``home_noise``; see :func:`scene_from_args`), passed on as keyword arguments."""
     import gymnasium
     try:
         import franka_pref_envs  # noqa: F401  (registers the ids)
     except ImportError:
         pass
-    kwargs = {}
+    kwargs = dict(scene or {})
     if render:
         kwargs.update(render_mode="rgb_array", width=image_size, height=image_size)
     if backend == "warp":
@@ -649,6 +651,29 @@ def make_vec_env(env_id: str, num_envs: int, render: bool = False, image_size: i
         if stream_priority:
             kwargs.update(stream_priority=int(stream_priority))
     return gymnasium.make_vec(env_id, num_envs=num_envs, **kwargs)
+
+
+SCENE_DEFAULTS = {"hide_robot": False, "randomize_objects": True, "home_noise": 0.0}
+
+
+def add_scene_args(parser: argparse.ArgumentParser) -> None:
+    """The scene flags: what the camera draws and how episodes start (see the README's "The
+    scene"). They decide what a labeller can see, so every run records them in config.json."""
+    g = parser.add_argument_group("scene (what the camera and the labeller see; recorded in config.json)")
+    g.add_argument("--hide-robot", action=argparse.BooleanOptionalAction, default=SCENE_DEFAULTS["hide_robot"],
+                   help="the camera does not draw the robot (physics unchanged), as the paper's --hide_robot")
+    g.add_argument("--randomize-objects", action=argparse.BooleanOptionalAction,
+                   default=SCENE_DEFAULTS["randomize_objects"],
+                   help="random object placement per episode (--no-randomize-objects: one fixed pose, as the paper)")
+    g.add_argument("--home-noise", type=float, default=SCENE_DEFAULTS["home_noise"],
+                   help="rad: uniform offset of each arm joint at reset (the paper: 0.1)")
+
+
+def scene_from_args(args) -> dict:
+    """The env keyword arguments of the scene flags (only those that differ from the envs'
+    defaults, so older envs without them keep working for default scenes)."""
+    scene = {k: getattr(args, k, v) for k, v in SCENE_DEFAULTS.items()}
+    return {k: v for k, v in scene.items() if v != SCENE_DEFAULTS[k]}
 
 
 # --------------------------------------------------------------------------------------------
@@ -675,6 +700,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="stop (evaluate, write the summary) after this many seconds")
     p.add_argument("--run-dir", default=None)
     p.add_argument("--progress-bar", action=argparse.BooleanOptionalAction, default=None)
+    add_scene_args(p)
     add_sac_args(p)
     return p.parse_args(argv)
 
@@ -693,8 +719,9 @@ def main(argv=None) -> dict:
     backend = common.resolve_backend(args.backend, device)
     config["backend_resolved"] = backend
     run.write_json("config.json", common.strip_secrets(config))
-    env = make_vec_env(args.env, args.num_envs, backend=backend, device=device)
-    eval_env = make_vec_env(args.env, min(args.eval_episodes, 10), backend=backend, device=device)
+    env = make_vec_env(args.env, args.num_envs, backend=backend, device=device, scene=scene_from_args(args))
+    eval_env = make_vec_env(args.env, min(args.eval_episodes, 10), backend=backend, device=device,
+                            scene=scene_from_args(args))
     obs_dim = env.single_observation_space.shape[0]
     act_dim = env.single_action_space.shape[0]
     agent = SAC(obs_dim, act_dim, sac_config_from_args(args), device, cuda_graphs=args.cuda_graphs,

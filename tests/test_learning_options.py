@@ -1,0 +1,119 @@
+"""rapid.py's options of the learning issue, on the real env and oracle: the privileged upper
+bound (--reward privileged), the first round trained on only with the second (as the paper's
+code), rounds without a valid label not counted by the stability rule, and the scene flags."""
+
+import json
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+TRAIN = pathlib.Path(__file__).resolve().parents[1] / "train"
+sys.path.insert(0, str(TRAIN))
+torch.set_num_threads(1)
+pytest.importorskip("franka_pref_envs")
+import rapid  # noqa: E402
+from replay import ReplayBuffer  # noqa: E402
+
+TINY = ["--env", "FrankaPushButton-v0", "--num-envs", "2", "--seed-steps", "200", "--query-every", "100",
+        "--pairs-per-round", "8", "--eval-every", "400", "--eval-episodes", "2", "--eval-envs", "2",
+        "--batch-size", "32", "--first-updates", "5", "--updates-per-step", "0.25",
+        "--replay-capacity", "2000", "--reward-epochs", "2", "--device", "cpu", "--no-progress-bar",
+        "--no-tensorboard", "--labeler", "oracle", "--anchors", "32"]
+
+
+def _jsonl(path):
+    return [json.loads(line) for line in pathlib.Path(path).read_text().splitlines() if line.strip()]
+
+
+def _trainer(argv):
+    return rapid.Trainer(rapid.parse_args(argv))
+
+
+def test_privileged_reward_is_the_progress_and_asks_no_one(tmp_path):
+    run = tmp_path / "run"
+    trainer = _trainer(TINY + ["--total-steps", "400", "--reward", "privileged", "--run-dir", str(run)])
+    summary = trainer.train()
+    assert summary["complete"] and summary["labeler_calls"] == 0 and summary["labels"] == 0
+    assert summary["sac_updates"] > 0                      # SAC trained after the seed phase
+    config = json.loads((run / "config.json").read_text())
+    assert config["reward"] == "privileged" and config["reward_source"] == "privileged progress"
+    events = _jsonl(run / "events.jsonl")
+    assert not [e for e in events if e["event"] in ("label_round", "reward_update")]
+    assert [e for e in events if e["event"] == "critic_reset"]
+    buf = trainer.buffer
+    idx = buf.stored_indices()
+    assert len(idx) == 400
+    torch.testing.assert_close(buf.reward[idx], buf.progress[idx])  # stored reward = progress
+    assert float(buf.progress[idx].std()) > 0                     # and it is not a constant
+
+
+def test_learned_first_round_waits_and_no_label_rounds_never_freeze(tmp_path):
+    # every answer -1 (the oracle's tie margin covers the whole progress range): the reward model
+    # never learns anything, so no round may count as a stable check, however small the patience
+    run = tmp_path / "run"
+    summary = _trainer(TINY + ["--total-steps", "600", "--stability", "--stability-patience", "1",
+                               "--oracle-equal", "10", "--run-dir", str(run)]).train()
+    assert summary["freeze_step"] is None and summary["labels_valid"] == 0 and summary["label_rounds"] == 5
+    events = _jsonl(run / "events.jsonl")
+    updates = [e for e in events if e["event"] == "reward_update"]
+    assert updates[0]["reward_train"]["trained"] is False          # the first round waits
+    checks = [e for e in events if e["event"] == "stability"]
+    assert len(checks) == 5 and all(c["stable"] is False for c in checks)
+    assert checks[0]["skipped"].startswith("not trained")
+    assert all(c["skipped"] == "no valid label this round" for c in checks[1:])
+
+
+def test_learned_rounds_with_labels_are_checked(tmp_path):
+    run = tmp_path / "run"
+    _trainer(TINY + ["--total-steps", "500", "--stability", "--run-dir", str(run)]).train()
+    events = _jsonl(run / "events.jsonl")
+    updates = [e for e in events if e["event"] == "reward_update"]
+    assert updates[0]["reward_train"]["trained"] is False
+    assert updates[1]["reward_train"]["pairs"] == 16              # rounds 0 and 1 together
+    checks = [e for e in events if e["event"] == "stability"]
+    assert checks[0].get("skipped") and checks[1]["check"] == 1 and checks[2]["check"] == 2
+    assert checks[2]["rho"] is not None
+
+
+def test_train_first_round_flag(tmp_path):
+    run = tmp_path / "run"
+    _trainer(TINY + ["--total-steps", "300", "--train-first-round", "--run-dir", str(run)]).train()
+    first = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "reward_update"][0]
+    assert first["reward_train"]["pairs"] == 8
+
+
+def test_skip_leaves_streak_and_reference():
+    buf = ReplayBuffer(64, 3, 8, image_shape=(8, 8, 3))
+    buf.add(np.zeros((10, 3)), np.zeros((10, 8)), np.zeros(10), np.zeros((10, 3)), np.zeros(10, bool),
+            images=np.random.default_rng(0).integers(0, 255, (10, 8, 8, 3), dtype=np.uint8))
+    mon = rapid.StabilityMonitor(n_anchors=5, patience=2)
+    mon.skip(buf, "not trained on (first round)")
+    assert mon.anchor_images is not None and mon.previous is None and mon.checks == 0
+    x = torch.linspace(0, 1, 5)
+    assert not mon.observe(x) and not mon.observe(x)          # streak 1
+    mon.skip(buf, "no valid label this round")
+    assert mon.streak == 1 and torch.equal(mon.previous, x.double()) and mon.last["stable"] is False
+    assert mon.observe(x)                                     # the skip neither broke nor added
+
+
+def test_scene_flags_reach_the_envs_and_the_config(tmp_path):
+    run = tmp_path / "run"
+    trainer = _trainer(TINY + ["--total-steps", "200", "--hide-robot", "--no-randomize-objects",
+                               "--home-noise", "0.1", "--run-dir", str(run)])
+    config = json.loads((run / "config.json").read_text())
+    assert config["scene"] == {"hide_robot": True, "randomize_objects": False, "home_noise": 0.1}
+    for env in (trainer.env, trainer.eval_env):
+        assert env.unwrapped.metadata["scene"] == config["scene"]
+    trainer.env.close(), trainer.eval_env.close()
+
+
+def test_replay_capacity_default_follows_the_device(tmp_path):
+    argv = [a for a in TINY]
+    i = argv.index("--replay-capacity")
+    del argv[i:i + 2]
+    trainer = _trainer(argv + ["--total-steps", "200", "--run-dir", str(tmp_path / "run")])
+    assert trainer.args.replay_capacity == 100_000 and trainer.buffer.capacity == 100_000
+    trainer.env.close(), trainer.eval_env.close()
