@@ -6,6 +6,11 @@
     frames = envs.unwrapped.render_batch()   # (50, 128, 128, 3) uint8, one call for all envs
     views = envs.render()                    # gymnasium's convention: a tuple of 50 frames (views)
 
+Scene options, kwargs of ``make_vec`` and ``make`` on both backends (``FrankaVectorEnv`` has the
+full list; ``env.metadata["scene"]`` records them): ``hide_robot=True`` (the camera does not draw
+the robot; physics unchanged), ``randomize_objects=False`` (the objects at the task's nominal pose
+at every reset), ``home_noise=0.1`` (radians of uniform noise on each arm joint's start angle).
+
 Rewards are always 0: the reward is what you learn (from images and preferences).
 ``info["success"]`` and ``info["progress"]`` are privileged, for evaluation and scripted oracles.
 """

@@ -8,6 +8,21 @@ progress, the expert's targets) is batched over envs and written once in the tas
 Contract (see DESIGN.md): actions ``Box(-1, 1, (8,))`` -- seven joint-position targets as scaled
 offsets from the home pose, then the gripper (> 0 closes); observations float32 state; reward
 always 0; ``info["success"]``/``info["progress"]`` per env; truncation at ``max_episode_steps``.
+
+Reset: the arm at ``panda.HOME_QPOS`` with the position-actuator targets there, the fingers
+open, the task's objects placed by ``Task.sample`` from the env's own generator (one per env,
+spawned from the reset seed). Scene options (kwargs, the same on both backends, recorded in
+``metadata["scene"]``):
+
+* ``randomize_objects=False``: every reset puts the objects at the task's one nominal pose (the
+  centre of its sampling ranges) instead of a random draw;
+* ``home_noise`` (rad, default 0): each arm joint starts at its home angle plus U(-home_noise,
+  home_noise), drawn from the env's generator after the objects and clipped to the joint range;
+  the actuator targets start at that pose. 0 draws nothing (resets as without the option);
+* ``hide_robot=True``: the camera does not draw the robot (arm, hand, fingers). Its drawn geoms
+  are moved to a geom group that no renderer draws (``HIDDEN_GROUP``) right after the model is
+  compiled; geom groups play no part in collisions or dynamics, so the physics, observations,
+  success and progress are those of the visible robot.
 """
 
 from __future__ import annotations
@@ -22,7 +37,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 from . import panda
 from .tasks import get_task
-from .tasks.base import State, scene_xml
+from .tasks.base import State, geoms_of, scene_xml
 
 TIMESTEP = 0.005  # s, physics step
 FRAME_SKIP = 8  # physics steps per control step -> 40 ms control period (25 Hz)
@@ -33,6 +48,8 @@ _BAD_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADCTRL,
 )
 _MODES = {m.value: m for m in AutoresetMode}
+ROBOT_ROOT_BODY = "panda_base"  # the Panda's root body (panda.panda_parts): arm, hand, fingers
+HIDDEN_GROUP = 5  # a geom group that neither camera draws (both draw groups 0-2 only)
 
 
 def _default_threads(num_envs: int) -> int:
@@ -48,6 +65,12 @@ class FrankaVectorEnv(VectorEnv):
     ("mujoco"; "warp" where MuJoCo Warp is installed), ``num_threads`` (CPU threads stepping the
     physics; default: the machine's cores), ``frame_skip`` (physics steps per control step, 8),
     ``render_samples`` (multisample anti-aliasing of the CPU camera: 0 (default, fastest), 2, 4 or 8).
+
+    Scene options (see the module docstring; recorded in ``metadata["scene"]``): ``hide_robot``
+    (False; True: the camera does not draw the robot, physics unchanged), ``randomize_objects``
+    (True; False: the objects at the task's nominal pose at every reset), ``home_noise`` (0.0;
+    radians: the arm starts at the home pose plus per-joint uniform noise in [-home_noise,
+    home_noise], drawn from the env's seeded generator, clipped to the joint range).
     """
 
     metadata = {
@@ -72,14 +95,25 @@ class FrankaVectorEnv(VectorEnv):
         num_threads: int | None = None,
         frame_skip: int = FRAME_SKIP,
         render_samples: int = 0,
+        hide_robot: bool = False,
+        randomize_objects: bool = True,
+        home_noise: float = 0.0,
         **unknown,
     ):
         if unknown:
             raise TypeError(
                 f"unknown keyword argument(s) for Franka envs: {', '.join(sorted(unknown))}; "
                 "accepted: num_envs, render_mode, width, height, max_episode_steps, "
-                "autoreset_mode, backend, num_threads, frame_skip, render_samples"
+                "autoreset_mode, backend, num_threads, frame_skip, render_samples, "
+                "hide_robot, randomize_objects, home_noise"
             )
+        for name, v in (("hide_robot", hide_robot), ("randomize_objects", randomize_objects)):
+            if not isinstance(v, (bool, np.bool_)):
+                raise TypeError(f"{name} must be True or False, got {v!r}")
+        if isinstance(home_noise, (bool, np.bool_)) or not isinstance(home_noise, (int, float, np.integer, np.floating)):
+            raise TypeError(f"home_noise must be a number (radians), got {home_noise!r}")
+        if not np.isfinite(home_noise) or home_noise < 0:
+            raise ValueError(f"home_noise must be finite and >= 0 (radians), got {home_noise!r}")
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if render_mode not in (None, "rgb_array"):
@@ -112,6 +146,11 @@ class FrankaVectorEnv(VectorEnv):
         self.autoreset_mode = autoreset_mode
         self.metadata = dict(self.metadata)
         self.metadata["autoreset_mode"] = autoreset_mode
+        self.hide_robot = bool(hide_robot)
+        self.randomize_objects = bool(randomize_objects)
+        self.home_noise = float(home_noise)
+        self.metadata["scene"] = {"hide_robot": self.hide_robot, "randomize_objects": self.randomize_objects,
+                                  "home_noise": self.home_noise}
         self.goal_phrase = self.task.goal_phrase
         self.control_dt = TIMESTEP * self.frame_skip
 
@@ -120,6 +159,11 @@ class FrankaVectorEnv(VectorEnv):
         self.model = mujoco.MjModel.from_xml_string(
             scene_xml(self.task, TIMESTEP, (self.width, self.height), offsamples=render_samples)
         )
+        # the robot's drawn geoms; hide_robot moves them to a group no camera draws, on the host
+        # model, before the warp backend copies it (put_model) and before any renderer exists
+        self._robot_geoms = geoms_of(self.model, [ROBOT_ROOT_BODY])
+        if self.hide_robot:
+            self.model.geom_group[self._robot_geoms] = HIDDEN_GROUP
         self._index_model()
 
         obs_dim = 7 + 7 + 1 + 3 + self._obj_dim + 8
@@ -219,16 +263,22 @@ class FrankaVectorEnv(VectorEnv):
 
     def _initial_state(self, d: mujoco.MjData, rng: np.random.Generator) -> np.ndarray:
         """Put ``d`` in a fresh initial state drawn from the task's reset distribution (robot
-        at home, fingers open, objects placed); returns the episode's goal point. Both backends
-        draw their initial states through this one function."""
+        at home, or near it with ``home_noise``; fingers open; objects placed, at their nominal
+        pose without ``randomize_objects``); returns the episode's goal point. Both backends
+        draw their initial states through this one function. Draws from ``rng``: the objects
+        first (none when not randomized), then the seven joint offsets (only if home_noise > 0)."""
         m, t = self.model, self.task
         mujoco.mj_resetData(m, d)
-        d.qpos[self._arm_qadr] = panda.HOME_QPOS
+        cfg = t.sample(rng, randomize=self.randomize_objects)
+        q0 = panda.HOME_QPOS
+        if self.home_noise > 0:
+            noise = rng.uniform(-self.home_noise, self.home_noise, len(q0))
+            q0 = np.clip(q0 + noise, self._q_lo, self._q_hi)
+        d.qpos[self._arm_qadr] = q0
         d.qpos[self._finger_qadr] = panda.FINGER_OPEN
         d.qpos[self._finger_qadr + 1] = -panda.FINGER_OPEN
-        d.ctrl[:7] = panda.HOME_QPOS
+        d.ctrl[:7] = q0
         d.ctrl[7] = panda.FINGER_OPEN
-        cfg = t.sample(rng)
         for body, pos in cfg.get("mocap", {}).items():
             d.mocap_pos[self._mocap[body]] = pos
         for joint, pose in cfg.get("free", {}).items():
@@ -414,7 +464,8 @@ class FrankaVectorEnv(VectorEnv):
 
 class FrankaEnv(gym.Env):
     """Single-env view of a task (for ``gymnasium.make`` and ``check_env``): a vector env of one,
-    with autoreset disabled; ``gymnasium.make`` adds the ``TimeLimit``."""
+    with autoreset disabled; ``gymnasium.make`` adds the ``TimeLimit``. Takes the vector env's
+    kwargs (``hide_robot``, ``randomize_objects``, ``home_noise``, ...) but ``num_envs``."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": FrankaVectorEnv.metadata["render_fps"]}
 
@@ -428,6 +479,7 @@ class FrankaEnv(gym.Env):
             max_episode_steps=10**9, num_threads=1, **kwargs,
         )
         self.render_mode = render_mode
+        self.metadata = dict(self.metadata, scene=dict(self._venv.metadata["scene"]))
         self.goal_phrase = self._venv.goal_phrase
         self.observation_space = self._venv.single_observation_space
         self.action_space = self._venv.single_action_space

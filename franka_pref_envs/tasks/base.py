@@ -49,6 +49,12 @@ def xp_concat(parts, axis=-1):
     return torch.cat(parts, dim=axis)
 
 
+def uniform(rng, lo: float, hi: float, randomize: bool = True) -> float:
+    """One draw from U(lo, hi), or, with ``randomize=False``, the range's centre without touching
+    ``rng`` (a task's nominal placement; see ``Task.sample``)."""
+    return float(rng.uniform(lo, hi)) if randomize else 0.5 * (lo + hi)
+
+
 def tolerance(dist, margin):
     """1 at dist <= 0, falling smoothly to ~0.1 at ``margin`` with a long tail (a reward-shaping
     kernel in the spirit of MetaWorld's ``tolerance`` with a long-tail sigmoid)."""
@@ -190,9 +196,17 @@ class Task:
         )
 
     # -- reset ------------------------------------------------------------------------------
-    def sample(self, rng: np.random.Generator) -> dict:
-        """Random initial configuration of one env: {"mocap": {body: xyz}, "free": {joint:
-        7-vector}, "qpos": {joint: value}, "goal": xyz}."""
+    def sample(self, rng: np.random.Generator, randomize: bool = True) -> dict:
+        """Initial configuration of one env's objects: {"mocap": {body: xyz}, "free": {joint:
+        7-vector}, "qpos": {joint: value}, "goal": xyz}.
+
+        ``randomize=True`` (the default): a random draw from the task's reset distribution.
+        ``randomize=False`` (the env's ``randomize_objects=False``): the task's one nominal
+        placement, the centre of each of its sampling ranges (free bodies at the identity
+        orientation), the same for every env and every reset; ``rng`` is not used, and the
+        task's placement rules (minimum distances) hold for it. With ``randomize=True`` the
+        draws are exactly those of the task's sampler before the option existed, so seeded
+        resets are unchanged."""
         raise NotImplementedError
 
     # -- evaluation (batched) ---------------------------------------------------------------

@@ -23,11 +23,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .base import Camera, State, Task, geoms_of, tolerance, xp_clip, xp_concat, xp_norm
+from .base import Camera, State, Task, geoms_of, tolerance, uniform, xp_clip, xp_concat, xp_norm
 
 TRAVEL = 0.16  # m, drawer slide range
 SUCCESS_DIST = 0.03  # m, handle to fully-open goal
 CABINET_Y = 0.74  # y of the cabinet's centre
+CABINET_X = (-0.1, 0.1)  # range of the cabinet's x
 HANDLE_OUT = 0.07  # handle bar in front of the drawer face
 HANDLE_Z = 0.075
 
@@ -77,8 +78,9 @@ class OpenDrawer(Task):
       </body>
     </body>"""
 
-    def sample(self, rng):
-        x = rng.uniform(-0.1, 0.1)
+    def sample(self, rng, randomize=True):
+        """The cabinet's x in CABINET_X (its centre, 0, when not ``randomize``)."""
+        x = uniform(rng, *CABINET_X, randomize)
         handle_closed_y = CABINET_Y - 0.10 - 0.006 - HANDLE_OUT
         return {
             "mocap": {"cabinet": (x, CABINET_Y, 0.0)},

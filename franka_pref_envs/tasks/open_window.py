@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .base import Camera, State, Task, geoms_of, tolerance, xp_clip, xp_concat, xp_norm
+from .base import Camera, State, Task, geoms_of, tolerance, uniform, xp_clip, xp_concat, xp_norm
 
 TRAVEL = 0.20  # m, sash slide range (along +x)
 SUCCESS_DIST = 0.05  # m, handle x to its fully-open x
@@ -107,9 +107,10 @@ class OpenWindow(Task):
       </body>
     </body>"""
 
-    def sample(self, rng):
-        x = rng.uniform(*WINDOW_X)
-        y = rng.uniform(*WINDOW_Y)
+    def sample(self, rng, randomize=True):
+        """The window's x and y in WINDOW_X, WINDOW_Y (their centres when not ``randomize``)."""
+        x = uniform(rng, *WINDOW_X, randomize)
+        y = uniform(rng, *WINDOW_Y, randomize)
         return {
             "mocap": {"window": (x, y, 0.0)},
             "qpos": {"window_slide": 0.0},

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .base import Camera, State, Task, geoms_of, tolerance, xp_clip, xp_concat, xp_norm
+from .base import Camera, State, Task, geoms_of, tolerance, uniform, xp_clip, xp_concat, xp_norm
 
 TRAVEL = 0.04  # m, button slide range (down)
 SUCCESS_DEPTH = 0.03  # m, pressed at least this far
@@ -79,9 +79,10 @@ class PushButton(Task):
       </body>
     </body>"""
 
-    def sample(self, rng):
-        x = rng.uniform(*BOX_X)
-        y = rng.uniform(*BOX_Y)
+    def sample(self, rng, randomize=True):
+        """The box's x and y in BOX_X, BOX_Y (their centres when not ``randomize``)."""
+        x = uniform(rng, *BOX_X, randomize)
+        y = uniform(rng, *BOX_Y, randomize)
         return {
             "mocap": {"button_box": (x, y, 0.0)},
             "qpos": {"button_slide": 0.0},

@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .base import Camera, State, Task, geoms_of, tolerance, xp_clip, xp_concat, xp_norm
+from .base import Camera, State, Task, geoms_of, tolerance, uniform, xp_clip, xp_concat, xp_norm
 
 BALL_R = 0.026  # m, ball radius (MetaWorld)
 BALL_MASS = 0.04  # kg (MetaWorld)
@@ -136,15 +136,23 @@ class Soccer(Task):
       <site name="ball_center" pos="0 0 0" size="0.005" group="3"/>
     </body>"""
 
-    def sample(self, rng):
+    def sample(self, rng, randomize=True):
+        """Ball and goal in their x/y ranges, at least MIN_DIST apart (rejection sampling), the
+        ball at a random orientation. Not ``randomize``: the ranges' centres (ball (0, 0.49), goal
+        (0, 0.69), 0.2 m apart) and the identity orientation."""
         while True:
-            ball = np.array([rng.uniform(*BALL_X), rng.uniform(*BALL_Y)])
-            goal = np.array([rng.uniform(*GOAL_X), rng.uniform(*GOAL_Y)])
+            ball = np.array([uniform(rng, *BALL_X, randomize), uniform(rng, *BALL_Y, randomize)])
+            goal = np.array([uniform(rng, *GOAL_X, randomize), uniform(rng, *GOAL_Y, randomize)])
             if np.linalg.norm(ball - goal) >= MIN_DIST:
                 break
-        # the ball rests on the table; a random orientation shows a different pattern each time
-        q = rng.normal(size=4)
-        q /= np.linalg.norm(q)
+            if not randomize:
+                raise RuntimeError("soccer: the nominal ball and goal are closer than MIN_DIST")
+        if randomize:
+            # the ball rests on the table; a random orientation shows a different pattern each time
+            q = rng.normal(size=4)
+            q /= np.linalg.norm(q)
+        else:
+            q = np.array([1.0, 0.0, 0.0, 0.0])
         return {
             "mocap": {"goal": (goal[0], goal[1], 0.0)},
             "free": {"ball_free": (ball[0], ball[1], BALL_R, *q)},

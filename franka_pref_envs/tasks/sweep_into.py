@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .base import Camera, State, Task, geoms_of, tolerance, xp_clip, xp_concat, xp_norm
+from .base import Camera, State, Task, geoms_of, tolerance, uniform, xp_clip, xp_concat, xp_norm
 
 CUBE_HALF = 0.02  # m, cube half-size (MetaWorld)
 CUBE_MASS = 0.01  # kg (MetaWorld)
@@ -119,12 +119,16 @@ class SweepInto(Task):
       <site name="cube_center" pos="0 0 0" size="0.005" group="3"/>
     </body>"""
 
-    def sample(self, rng):
+    def sample(self, rng, randomize=True):
+        """The cube's x and y in CUBE_X, CUBE_Y, at least MIN_DIST from the (fixed) hole. Not
+        ``randomize``: the ranges' centre, (0, 0.47), 0.21 m from the hole."""
         hole = np.array([HOLE_X, HOLE_Y])
         while True:  # the ranges already keep MIN_DIST; the loop guards against edits
-            xy = np.array([rng.uniform(*CUBE_X), rng.uniform(*CUBE_Y)])
+            xy = np.array([uniform(rng, *CUBE_X, randomize), uniform(rng, *CUBE_Y, randomize)])
             if np.linalg.norm(xy - hole) >= MIN_DIST:
                 break
+            if not randomize:
+                raise RuntimeError("sweep_into: the nominal cube is closer to the hole than MIN_DIST")
         # resting on the table, faces aligned with the table edges
         return {
             "free": {"cube_free": (xy[0], xy[1], CUBE_HALF, 1.0, 0.0, 0.0, 0.0)},
