@@ -1,0 +1,157 @@
+"""analysis/audit_reward.py on a real tiny run of train/rapid.py (Push Button with the robot
+hidden, 2 envs, 600 env steps, three label rounds of the scripted oracle): audit.json's structure
+and sanity, the figure, the run's scene reaching the audit's env, clean errors on directories that
+are no run, and the privileged-reward runs it skips."""
+
+import json
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "train"))
+sys.path.insert(0, str(ROOT / "analysis"))
+torch.set_num_threads(1)
+pytest.importorskip("franka_pref_envs")
+import audit_reward  # noqa: E402
+import rapid  # noqa: E402
+
+TINY = ["--env", "FrankaPushButton-v0", "--num-envs", "2", "--total-steps", "600", "--seed-steps", "200",
+        "--query-every", "200", "--pairs-per-round", "8", "--query-pool", "200", "--eval-every", "600",
+        "--eval-episodes", "2", "--batch-size", "32", "--first-updates", "5", "--updates-per-step", "0.25",
+        "--replay-capacity", "2000", "--reward-epochs", "2", "--device", "cpu", "--no-progress-bar",
+        "--no-tensorboard", "--labeler", "oracle", "--hide-robot"]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    run = tmp_path_factory.mktemp("audit") / "run"
+    rapid.main(TINY + ["--run-dir", str(run)])
+    assert (run / "checkpoint.pt").exists()
+    return run
+
+
+@pytest.mark.slow
+def test_audit_of_a_tiny_run(run_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    audit_reward.main([str(run_dir), "--episodes", "2", "--num-envs", "2", "--seed", "3", "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert "reached, not done" in printed and "margin" in printed
+    assert not (run_dir / "audit.json").exists()           # --out: nothing in the run directory
+    report = json.loads((out / "audit.json").read_text())
+    assert set(report) >= {"run", "audit", "classes", "margin", "spearman", "policy", "labels", "buffer_pearson",
+                           "figure"}
+    assert report["run"]["env"] == "FrankaPushButton-v0" and report["run"]["env_steps"] == 600
+    assert report["run"]["label_rounds"] == 3
+    hidden = dict(audit_reward.SCENE_DEFAULTS, hide_robot=True)
+    assert report["run"]["scene"] == hidden and report["audit"]["env_scene"] == hidden   # what the env was made with
+    assert report["audit"]["episodes"] == 2 and report["audit"]["episode_steps"] == 125
+
+    classes = report["classes"]
+    assert list(classes) == list(audit_reward.CLASSES)
+    for name, c in classes.items():
+        assert c["n"] > 0, name
+        assert np.isfinite(c["reward_mean"]) and c["reward_std"] >= 0 and -1 < c["reward_mean"] < 1
+    assert classes["random"]["n"] == 2 * 125
+    # the classes are what they say: done at progress 1, hovering at full reach without progress
+    assert classes["done"]["progress_mean"] == 1.0
+    assert classes["reached, not done"]["reach_mean"] > 0.9 and classes["reached, not done"]["progress_mean"] < 0.26
+    assert classes["random"]["progress_mean"] < classes["reached, not done"]["progress_mean"]
+
+    m = report["margin"]
+    done, hover = classes["done"]["reward_mean"], classes["reached, not done"]["reward_mean"]
+    assert m["done_minus_reached"] == pytest.approx(done - hover, abs=1e-4)
+    assert m["reward_std_all"] > 0 and np.isfinite(m["in_reward_std"]) and 0 <= m["p_done_above_reached"] <= 1
+
+    s = report["spearman"]
+    for rho in (s["scripted_frames"], s["policy"], s["labelled_pairs"]["rho"]):
+        assert rho is None or -1 <= rho <= 1
+    assert s["scripted_frames"] is not None
+    assert s["labelled_pairs"]["images"] == 2 * 24 and s["labelled_pairs"]["rounds"] == 3
+    assert report["policy"]["n"] == 2 * 125 and report["policy"]["episodes"] == 2
+    assert 0 <= report["policy"]["success"] <= 1
+
+    labels = report["labels"]
+    assert labels["overall"]["pairs"] == 24 and [r["round"] for r in labels["per_round"]] == [0, 1, 2]
+    for row in [labels["overall"], *labels["per_round"]]:
+        for key in ("no_preference", "progress_gap_lt_0.005", "progress_gap_lt_0.02", "success_either"):
+            assert 0 <= row[key] <= 1, key
+        assert row["progress_gap_lt_0.005"] <= row["progress_gap_lt_0.02"]
+    assert labels["overall"]["no_preference"] == 0.0            # the oracle always prefers one side
+    curve = report["buffer_pearson"]
+    assert [c["round"] for c in curve] == [0, 1, 2] and [c["env_steps"] for c in curve] == [200, 400, 600]
+    assert (out / "audit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_progress_parts_recompose_the_progress():
+    """reach and done recompose the task's progress (0.25 reach (1 - done) + done) on expert frames."""
+    from franka_pref_envs import experts
+    from franka_pref_envs.tasks import TASK_IDS
+
+    for task_id in TASK_IDS:
+        import gymnasium
+
+        env = gymnasium.make_vec(task_id, num_envs=2)
+        env.reset(seed=0)
+        for _ in range(40):
+            env.step(experts.expert_action(env))
+        venv = env.unwrapped
+        p, reach, done = audit_reward.progress_parts(venv.task, venv.state())
+        assert np.allclose(0.25 * reach * (1 - done) + done, p, atol=1e-6), task_id
+        assert np.all((0 <= reach) & (reach <= 1) & (0 <= done) & (done <= 1))
+        env.close()
+
+
+def test_rank_statistics():
+    assert audit_reward.spearman([1, 2, 3, 4], [10, 20, 25, 100]) == pytest.approx(1.0)
+    assert audit_reward.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    assert audit_reward.spearman([1, 1, 1, 1], [1, 2, 3, 4]) is None
+    assert list(audit_reward.ranks([3.0, 1.0, 3.0])) == [1.5, 0.0, 1.5]
+    assert audit_reward.share_above([2, 3], [0, 1]) == 1.0 and audit_reward.share_above([1], [1]) == 0.5
+
+
+def test_bad_run_dirs_are_clear_errors(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        audit_reward.main([str(tmp_path / "missing")])
+    assert e.value.code == 2 and "not a directory" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        audit_reward.main([str(tmp_path)])
+    assert e.value.code == 2 and "config.json" in capsys.readouterr().err
+    (tmp_path / "config.json").write_text(json.dumps({"env": "FrankaPushButton-v0"}))
+    with pytest.raises(SystemExit) as e:
+        audit_reward.main([str(tmp_path)])
+    assert e.value.code == 2 and "checkpoint.pt" in capsys.readouterr().err
+
+
+def test_privileged_runs_are_skipped(tmp_path, capsys):
+    (tmp_path / "config.json").write_text(json.dumps({"env": "FrankaPushButton-v0", "reward": "privileged"}))
+    (tmp_path / "checkpoint.pt").write_bytes(b"")
+    assert audit_reward.main([str(tmp_path)]) is None
+    assert "privileged" in capsys.readouterr().out
+    assert not (tmp_path / "audit.json").exists() and not (tmp_path / "audit.png").exists()
+
+
+def test_scene_of_reads_both_layouts():
+    assert audit_reward.scene_of({}) == audit_reward.SCENE_DEFAULTS
+    assert audit_reward.scene_of({"hide_robot": True, "home_noise": 0.1})["hide_robot"] is True
+    nested = audit_reward.scene_of({"scene": {"randomize_objects": False}})
+    assert nested == {"hide_robot": False, "randomize_objects": False, "home_noise": 0.0}
+
+
+def test_hidden_robot_scene_reaches_the_env():
+    """The scene flags reach the audit's env: with the robot hidden the hover still hovers
+    (physics unchanged), the frames differ."""
+    hidden = audit_reward.make_env("FrankaPushButton-v0", 1, dict(audit_reward.SCENE_DEFAULTS, hide_robot=True))
+    shown = audit_reward.make_env("FrankaPushButton-v0", 1, audit_reward.SCENE_DEFAULTS)
+    try:
+        h = audit_reward.rollout(hidden, "hover", 1, seed=5)
+        s = audit_reward.rollout(shown, "hover", 1, seed=5)
+    finally:
+        hidden.close()
+        shown.close()
+    assert np.allclose(h["progress"], s["progress"])
+    assert (audit_reward.classify(h, "hover") == "reached, not done").sum() > 50
+    assert not np.array_equal(h["images"], s["images"])
