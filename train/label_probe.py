@@ -1,0 +1,194 @@
+"""Which labels can a reward model learn from, in which scene? An offline probe (CPU).
+
+The question of the learning issue: our C5 runs learned nothing because the learned reward
+tracked the true progress at r = 0.35-0.55. This probe replays rapid.py's labelling rounds
+without SAC, on frames of the early phase of a run, and measures, per scene and labelling rule:
+
+  informative   the share of asked pairs that get a preference (a -1 answer is dropped, as the
+                paper's code drops it)
+  fit           the reward ensemble's train accuracy on the labels kept (last round)
+  rho           Spearman's rho between the learned reward and the privileged progress on
+                held-out frames (other envs, same phase), after each round; also against the
+                task part of the progress alone (the object's state: the reach term taken out)
+
+Frames (per scene, ``--envs`` envs, one episode each kind):
+  seed      uniform random actions (rapid.py's seed phase)
+  early     an early policy's stand-in: the scripted expert's actions blended with uniform noise,
+            the blend weight of the noise spread over the envs from 0.3 to 1.0 (some envs reach
+            and touch the object, most wander)
+
+Scenes: ``drawn-random`` (robot drawn, objects randomised: today's default), ``drawn-fixed``
+(robot drawn, one object pose, 0.1 rad joint noise at reset), ``hidden-fixed`` (the paper's: robot
+not drawn, one object pose, 0.1 rad).
+
+Rules (the oracle of train/labelers.py, what it compares):
+  progress      the privileged progress (reach + task), every pair answered (today's oracle)
+  margin0.01    the same, -1 when both states have the same success and differ by <= 0.01
+  object        the task part only (what a robot-free frame shows), -1 when equal within 1e-3
+
+Rounds: ``--rounds`` rounds of 40 pairs drawn uniformly from the training frames of the phase
+(``--phase seed``: seed frames only; ``early``: seed and early frames), ``RewardEnsemble.train_round``
+as rapid.py calls it (5 epochs, minibatch 64, early stop 0.97), weights kept across rounds; the
+first round is trained on with the second (as rapid.py's default, after the paper's code).
+
+    python train/label_probe.py --task FrankaPushButton-v0 --out results/learning/label_probe/button.jsonl
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from labelers import OracleLabeler  # noqa: E402
+from reward_model import RewardEnsemble  # noqa: E402
+
+SCENES = {
+    "drawn-random": dict(hide_robot=False, randomize_objects=True, home_noise=0.0),
+    "drawn-fixed": dict(hide_robot=False, randomize_objects=False, home_noise=0.1),
+    "hidden-fixed": dict(hide_robot=True, randomize_objects=False, home_noise=0.1),
+}
+RULES = ("progress", "margin0.01", "object")
+FAR = 100.0  # m: a gripper this far away has no reach term left in any task's progress
+
+
+def spearman(x, y) -> float:
+    """Spearman's rank correlation (average ranks for ties); NaN for a constant input."""
+    def ranks(v):
+        v = np.asarray(v, dtype=np.float64)
+        order = np.argsort(v, kind="mergesort")
+        r = np.empty(len(v))
+        r[order] = np.arange(len(v))
+        # average the ranks of ties
+        _, inv, counts = np.unique(v, return_inverse=True, return_counts=True)
+        sums = np.bincount(inv, weights=r)
+        return sums[inv] / counts[inv]
+    rx, ry = ranks(x), ranks(y)
+    if rx.std() == 0 or ry.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def task_progress(venv) -> np.ndarray:
+    """The task part of the progress: the task's own ``progress`` with the gripper moved far away
+    (every task's reach kernel is ~0 there), i.e. what the object's state alone scores."""
+    s = venv.state()
+    s.ee = np.full_like(np.asarray(s.ee), FAR)
+    return np.asarray(venv.task.progress(s), dtype=np.float64)
+
+
+def collect(task: str, scene: dict, envs: int, kind: str, seed: int):
+    """One episode per env of ``kind`` (seed / early); every step's frame, progress, task
+    progress, success and env index."""
+    import gymnasium
+
+    import franka_pref_envs  # noqa: F401
+    from franka_pref_envs.experts import expert_action
+
+    rng = np.random.default_rng(seed)
+    env = gymnasium.make_vec(task, num_envs=envs, render_mode="rgb_array", **scene)
+    venv = env.unwrapped
+    w = np.linspace(0.3, 1.0, envs)[:, None]
+    out = {k: [] for k in ("frames", "progress", "task", "success", "env")}
+    try:
+        env.reset(seed=seed)
+        for _ in range(int(venv.max_episode_steps)):
+            rand = rng.uniform(-1, 1, (envs, 8)).astype(np.float32)
+            act = rand if kind == "seed" else ((1 - w) * expert_action(env) + w * rand).astype(np.float32)
+            _, _, _, _, info = env.step(np.clip(act, -1, 1))
+            out["frames"].append(np.array(venv.render_batch()))
+            out["progress"].append(np.asarray(info["progress"], np.float64))
+            out["task"].append(task_progress(venv))
+            out["success"].append(np.asarray(info["success"], bool))
+            out["env"].append(np.arange(envs))
+    finally:
+        env.close()
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def labels_for(rule: str, d: dict, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
+    if rule == "object":
+        oracle = OracleLabeler(equal=1e-3)
+        return oracle.label(d["frames"][ia], d["frames"][ib], d["task"][ia], d["task"][ib],
+                            d["success"][ia], d["success"][ib])
+    oracle = OracleLabeler(equal=0.01 if rule == "margin0.01" else 0.0)
+    return oracle.label(d["frames"][ia], d["frames"][ib], d["progress"][ia], d["progress"][ib],
+                        d["success"][ia], d["success"][ib])
+
+
+def probe(d: dict, train_idx: np.ndarray, held: np.ndarray, rule: str, rounds: int, seed: int, meta: dict):
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    ens = RewardEnsemble(3, 128, device="cpu")
+    ia_all, ib_all, y_all, rows = [], [], [], []
+    for r in range(rounds):
+        ia = rng.choice(train_idx, 40)
+        ib = rng.choice(train_idx, 40)
+        keep = ia != ib
+        ia, ib = ia[keep], ib[keep]
+        y = labels_for(rule, d, ia, ib)
+        ia_all.append(ia), ib_all.append(ib), y_all.append(y)
+        row = dict(meta, round=r, asked=int(sum(len(v) for v in y_all)),
+                   informative=float(np.mean(np.concatenate(y_all) >= 0)))
+        if r >= 1:    # the first round is trained on with the second
+            A, B, Y = np.concatenate(ia_all), np.concatenate(ib_all), np.concatenate(y_all)
+            stats = ens.train_round(d["frames"][A], d["frames"][B], Y, epochs=5, batch_size=64,
+                                    early_stop_acc=0.97, rng=rng) if (Y >= 0).any() else {"acc": None}
+            with torch.no_grad():
+                rew = ens.reward(d["frames"][held]).cpu().numpy()
+            row.update(train_acc=stats.get("acc"), reward_std=float(rew.std()),
+                       rho_progress=spearman(rew, d["progress"][held]),
+                       rho_task=spearman(rew, d["task"][held]))
+        rows.append(row)
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="FrankaPushButton-v0")
+    p.add_argument("--scenes", default=",".join(SCENES))
+    p.add_argument("--rules", default=",".join(RULES))
+    p.add_argument("--phases", default="seed,early")
+    p.add_argument("--envs", type=int, default=20, help="envs per kind of rollout (one episode each)")
+    p.add_argument("--rounds", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--out", required=True, help="JSON lines, one per round of every variant")
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+    for scene_name in a.scenes.split(","):
+        scene = SCENES[scene_name]
+        t = time.time()
+        parts = [collect(a.task, scene, a.envs, kind, a.seed + i) for i, kind in enumerate(("seed", "early"))]
+        print(f"{scene_name}: frames in {time.time() - t:.0f} s", flush=True)
+        for phase in a.phases.split(","):
+            use = parts[:1] if phase == "seed" else parts
+            d = {k: np.concatenate([u[k] for u in use]) for k in use[0]}
+            kind = np.concatenate([np.full(len(u["env"]), i) for i, u in enumerate(use)])
+            held_env = d["env"] >= int(0.8 * a.envs)          # the last fifth of the envs: held out
+            train_idx, held = np.flatnonzero(~held_env), np.flatnonzero(held_env)
+            desc = {"progress_q50": float(np.median(d["progress"])), "progress_max": float(d["progress"].max()),
+                    "task_max": float(d["task"].max()), "success_share": float(d["success"].mean()),
+                    "frames": int(len(d["env"])), "early_frames": int((kind == 1).sum())}
+            for rule in a.rules.split(","):
+                t = time.time()
+                meta = dict(task=a.task, scene=scene_name, phase=phase, rule=rule, **scene, **desc)
+                rows = probe(d, train_idx, held, rule, a.rounds, a.seed, meta)
+                with open(a.out, "a") as f:
+                    for row in rows:
+                        f.write(json.dumps(row) + "\n")
+                last = rows[-1]
+                print(f"{scene_name:13s} {phase:5s} {rule:10s} informative {last['informative']:.2f} "
+                      f"acc {last.get('train_acc')} rho {last.get('rho_progress'):.3f} "
+                      f"rho_task {last.get('rho_task'):.3f} ({time.time() - t:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
