@@ -122,10 +122,11 @@ def labels_for(rule: str, d: dict, ia: np.ndarray, ib: np.ndarray) -> np.ndarray
                         d["success"][ia], d["success"][ib])
 
 
-def probe(d: dict, train_idx: np.ndarray, held: np.ndarray, rule: str, rounds: int, seed: int, meta: dict):
+def probe(d: dict, train_idx: np.ndarray, held: np.ndarray, rule: str, rounds: int, seed: int, meta: dict,
+          output: str = "tanh"):
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    ens = RewardEnsemble(3, 128, device="cpu")
+    ens = RewardEnsemble(3, 128, device="cpu", output=output)
     ia_all, ib_all, y_all, rows = [], [], [], []
     for r in range(rounds):
         ia = rng.choice(train_idx, 40)
@@ -159,6 +160,7 @@ def main(argv=None):
     p.add_argument("--rounds", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--outputs", default="tanh", help="reward heads to compare: tanh, linear or both (tanh,linear)")
     p.add_argument("--out", required=True, help="JSON lines, one per round of every variant")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -177,15 +179,15 @@ def main(argv=None):
             desc = {"progress_q50": float(np.median(d["progress"])), "progress_max": float(d["progress"].max()),
                     "task_max": float(d["task"].max()), "success_share": float(d["success"].mean()),
                     "frames": int(len(d["env"])), "early_frames": int((kind == 1).sum())}
-            for rule in a.rules.split(","):
+            for rule, output in [(r, o) for r in a.rules.split(",") for o in a.outputs.split(",")]:
                 t = time.time()
-                meta = dict(task=a.task, scene=scene_name, phase=phase, rule=rule, **scene, **desc)
-                rows = probe(d, train_idx, held, rule, a.rounds, a.seed, meta)
+                meta = dict(task=a.task, scene=scene_name, phase=phase, rule=rule, output=output, **scene, **desc)
+                rows = probe(d, train_idx, held, rule, a.rounds, a.seed, meta, output)
                 with open(a.out, "a") as f:
                     for row in rows:
                         f.write(json.dumps(row) + "\n")
                 last = rows[-1]
-                print(f"{scene_name:13s} {phase:5s} {rule:10s} informative {last['informative']:.2f} "
+                print(f"{scene_name:13s} {phase:5s} {rule:10s} {output:6s} informative {last['informative']:.2f} "
                       f"acc {last.get('train_acc')} rho {last.get('rho_progress'):.3f} "
                       f"rho_task {last.get('rho_task'):.3f} ({time.time() - t:.0f} s)", flush=True)
 

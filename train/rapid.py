@@ -170,6 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what SAC learns from: the reward model trained on preferences (default) or the env's "
                         "privileged progress in [0, 1] (an upper bound through the identical loop: no labeller, "
                         "no reward model; config.json records reward_source)")
+    g.add_argument("--reward-output", choices=["tanh", "linear"], default="tanh",
+                   help="the reward head's output: tanh (bounded to (-1, 1), the paper's) or linear (unbounded, "
+                        "so that the Bradley-Terry fit need not saturate the reward to separate pairs)")
     g.add_argument("--train-first-round", action=argparse.BooleanOptionalAction, default=False,
                    help="train the reward model on the first round's labels at once (the paper's code does not: "
                         "its first labels are trained on from the second round on, with the next round's)")
@@ -770,7 +773,8 @@ class Trainer:
                                        gemm=args.reward_convs == "gemm",
                                        fused_inference=args.reward_fused_inference,
                                        first_layer_channels=args.reward_first_layer_channels,
-                                       compile_optimizer=args.compile and args.compile_optimizer)
+                                       compile_optimizer=args.compile and args.compile_optimizer,
+                                       output=args.reward_output)
         if self.device.type == "cuda":
             torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,

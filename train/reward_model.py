@@ -51,8 +51,9 @@ def feature_dim(image_size: int) -> int:
 
 
 class RewardCNN(nn.Module):
-    def __init__(self, image_size: int = 128):
+    def __init__(self, image_size: int = 128, output: str = "tanh"):
         super().__init__()
+        self.output = output
         self.convs = nn.Sequential(
             nn.Conv2d(3, 16, 5, stride=3), nn.ReLU(inplace=True),
             nn.Conv2d(16, 32, 3, stride=2), nn.ReLU(inplace=True),
@@ -68,8 +69,9 @@ class RewardCNN(nn.Module):
         return self.convs(x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: float (B, 3, H, W) in [0, 1] -> reward (B,) in (-1, 1)."""
-        return torch.tanh(self.head(self.convs(x))).squeeze(-1)
+        """x: float (B, 3, H, W) in [0, 1] -> reward (B,) (in (-1, 1) under the tanh output)."""
+        z = self.head(self.convs(x)).squeeze(-1)
+        return z if self.output == "linear" else torch.tanh(z)
 
 
 def to_input(images, device) -> torch.Tensor:
@@ -173,18 +175,22 @@ class StackedRewardCNN(nn.Module):
 
     def member_reward(self, k: int, x: torch.Tensor) -> torch.Tensor:
         """Member ``k``'s rewards (B,) of x (B, 3, H, W)."""
-        return torch.tanh(self.member_features(k, x) @ self.head_w[k] + self.head_b[k])
+        return self.squash(self.member_features(k, x) @ self.head_w[k] + self.head_b[k])
 
     def head(self, feats: torch.Tensor) -> torch.Tensor:
-        """(B, n, F) features -> (n, B) rewards in (-1, 1)."""
-        return torch.tanh(torch.einsum("bnf,nf->nb", feats.float(), self.head_w) + self.head_b[:, None])
+        """(B, n, F) features -> (n, B) rewards (in (-1, 1) under the default tanh output)."""
+        return self.squash(torch.einsum("bnf,nf->nb", feats.float(), self.head_w) + self.head_b[:, None])
+
+    def squash(self, z: torch.Tensor) -> torch.Tensor:
+        """The output nonlinearity: tanh (the paper's, RL-VLM-F's), or none (``output = "linear"``)."""
+        return z if getattr(self, "output", "tanh") == "linear" else torch.tanh(z)
 
     def forward(self, x: torch.Tensor, shared: bool = True) -> torch.Tensor:
         return self.head(self.features(x, shared))
 
     def member(self, k: int, image_size: int = 128) -> RewardCNN:
         """Member ``k`` as a separate ``RewardCNN`` (a copy of its weights)."""
-        net = RewardCNN(image_size).to(self.head_w.device)
+        net = RewardCNN(image_size, getattr(self, "output", "tanh")).to(self.head_w.device)
         convs = [c for c in net.convs if isinstance(c, nn.Conv2d)]
         with torch.no_grad():
             for c, w, b in zip(convs, self.conv_w, self.conv_b):
@@ -236,8 +242,11 @@ class RewardEnsemble:
                  device: torch.device | str = "cpu", seed: int | None = None, bf16_inference: bool = False,
                  cuda_graphs: bool = True, channels_last: bool = False, bf16_training: bool = False,
                  grouped: bool | None = None, first_layer_channels: int = 3, gemm: bool = False,
-                 fused_inference: bool = False, compile_optimizer: bool = False, compile_backend: str | None = None):
+                 fused_inference: bool = False, compile_optimizer: bool = False, compile_backend: str | None = None,
+                 output: str = "tanh"):
         self.device = torch.device(device)
+        if output not in ("tanh", "linear"):
+            raise ValueError(f"output must be 'tanh' (bounded, the paper's) or 'linear', got {output!r}")
         # inference only (scoring, relabelling, pool features): the convolutions under bfloat16
         # autocast, the linear head and tanh in float32; training always runs in float32
         self.bf16_inference = bool(bf16_inference)
@@ -248,6 +257,7 @@ class RewardEnsemble:
             torch.manual_seed(seed)
         self.n_members = int(n_members)
         self.net = StackedRewardCNN([RewardCNN(image_size) for _ in range(n_members)]).to(self.device)
+        self.net.output = output     # the head's nonlinearity: tanh (rewards in (-1, 1)) or linear (unbounded)
         self.net.grouped = grouped   # None: grouped convolutions on CUDA, per member on the CPU
         self.net.gemm = bool(gemm)    # or every layer as one matrix product (conv_gemm)
         # scoring, relabelling and features on CUDA in float32: fused convolution + bias + ReLU
@@ -421,12 +431,15 @@ class RewardEnsemble:
     # -- checkpointing
     def state_dict(self) -> dict:
         return {"net": self.net.state_dict(), "opt": self.opt.state_dict(),
-                "rounds_trained": self.rounds_trained}
+                "rounds_trained": self.rounds_trained, "output": self.net.output}
 
     def load_state_dict(self, state: dict) -> None:
         if "members" in state:
             raise ValueError("this reward-model state is from before the stacked ensemble (2026-12-14); "
                              "it cannot be loaded by this version")
+        if state.get("output", "tanh") != self.net.output:
+            raise ValueError(f"this reward-model state has output {state.get('output', 'tanh')!r}, "
+                             f"the model {self.net.output!r}")
         self.net.load_state_dict(state["net"])
         common.load_optimizer_state(self.opt, state["opt"])
         self.rounds_trained = int(state["rounds_trained"])
