@@ -341,19 +341,21 @@ def test_tiny_run_per_preset(name, tmp_path):
     if not stability:
         assert not checks and "freeze" not in kinds and s["freeze_step"] is None
     if name == "C4":
-        assert [c["streak"] for c in checks] == [0, 1, 2]
+        # the first round is not trained on (as the paper's code), so it is no check
+        assert checks[0]["skipped"].startswith("not trained") and checks[0]["check"] is None
+        assert [c["streak"] for c in checks] == [0, 0, 1, 2]
         freeze = events[kinds.index("freeze")]
-        assert freeze["env_steps"] == 550 == s["freeze_step"] and freeze["image_bytes_freed"] > 0
-        assert [r["env_steps"] for r in rounds] == [250, 400, 550]      # no round at 700: frozen
-        assert s["labels"] == 18 and s["labeler_calls"] == 18
+        assert freeze["env_steps"] == 700 == s["freeze_step"] and freeze["image_bytes_freed"] > 0
+        assert [r["env_steps"] for r in rounds] == [250, 400, 550, 700]
+        assert s["labels"] == 24 and s["labeler_calls"] == 24
         metrics = _jsonl(run / "metrics.jsonl")
         assert metrics[-1]["frozen"] is True
         with np.load(run / "replay.npz") as z:
             assert "images" not in z.files and len(z["obs"]) == 700
         # resuming a frozen run: stays frozen, buffer without images, no more queries
         s2 = rapid.main(["--resume", str(run), "--total-steps", "850"])
-        assert s2["complete"] and s2["env_steps"] == 850 and s2["freeze_step"] == 550 and s2["labeler_calls"] == 18
-        assert [e["event"] for e in _jsonl(run / "events.jsonl")].count("label_round") == 3
+        assert s2["complete"] and s2["env_steps"] == 850 and s2["freeze_step"] == 700 and s2["labeler_calls"] == 24
+        assert [e["event"] for e in _jsonl(run / "events.jsonl")].count("label_round") == 4
 
     # component 4: every round's pairs come from a pool of 10 chosen by farthest-point sampling
     if sampling == "representative":
