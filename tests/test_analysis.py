@@ -62,7 +62,9 @@ def _plan():
     if _presets_available():
         small = ["--update-cap", "4", "--anchors", "64", "--candidates", "200", "--pool-size", "16"]
         a = ["--config", "C3"] + small
-        b = ["--config", "C5"] + small + ["--stability-rho", "-1", "--stability-delta", "100", "--stability-patience", "1"]
+        # C5 trains on its first round at once here, so that its second round is already a check
+        b = ["--config", "C5"] + small + ["--stability-rho", "-1", "--stability-delta", "100", "--stability-patience", "1",
+                                          "--train-first-round"]
         variant = b + ["--feature-res", "32"]
         button = ["--config", "C3-two"] + small
     else:
