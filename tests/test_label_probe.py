@@ -1,0 +1,51 @@
+"""train/label_probe.py on the real env, oracle and reward ensemble (a tiny probe)."""
+
+import json
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+TRAIN = pathlib.Path(__file__).resolve().parents[1] / "train"
+sys.path.insert(0, str(TRAIN))
+pytest.importorskip("franka_pref_envs")
+import label_probe  # noqa: E402
+
+
+def test_spearman_matches_ranks():
+    x = np.array([1.0, 2.0, 3.0, 4.0])
+    assert label_probe.spearman(x, x ** 3) == pytest.approx(1.0)
+    assert label_probe.spearman(x, -x) == pytest.approx(-1.0)
+    assert label_probe.spearman(np.array([1.0, 1.0, 2.0]), np.array([0.0, 0.0, 5.0])) == pytest.approx(1.0)
+    assert np.isnan(label_probe.spearman(x, np.ones(4)))
+
+
+def test_task_progress_is_the_object_part():
+    import gymnasium
+
+    from franka_pref_envs.experts import expert_action
+
+    env = gymnasium.make_vec("FrankaPushButton-v0", num_envs=2, randomize_objects=False)
+    try:
+        _, info = env.reset(seed=0)
+        assert np.allclose(label_probe.task_progress(env.unwrapped), 0.0, atol=1e-6)  # nothing pressed yet
+        assert (info["progress"] > 0).all()                                   # but the reach term counts
+        for _ in range(90):
+            _, _, _, _, info = env.step(expert_action(env))
+        task = label_probe.task_progress(env.unwrapped)
+        assert info["success"].all() and np.allclose(task, info["progress"])  # solved: all of it is the task
+    finally:
+        env.close()
+
+
+def test_tiny_probe_writes_rounds(tmp_path):
+    out = tmp_path / "probe.jsonl"
+    label_probe.main(["--task", "FrankaPushButton-v0", "--scenes", "drawn-fixed", "--rules", "progress,object",
+                      "--phases", "seed", "--envs", "5", "--rounds", "2", "--threads", "1", "--out", str(out)])
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [(r["rule"], r["round"]) for r in rows] == [("progress", 0), ("progress", 1), ("object", 0), ("object", 1)]
+    prog = rows[1]
+    assert prog["informative"] == 1.0 and 0 <= prog["train_acc"] <= 1 and -1 <= prog["rho_progress"] <= 1
+    assert prog["randomize_objects"] is False and prog["home_noise"] == 0.1 and prog["hide_robot"] is False
+    assert rows[3]["informative"] == 0.0 and rows[3]["train_acc"] is None     # nothing moved: every pair -1
