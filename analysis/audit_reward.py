@@ -144,7 +144,8 @@ def build_ensemble(config: dict, state: dict, device):
                          bf16_inference=bool(config.get("reward_bf16", False)), cuda_graphs=False,
                          channels_last=bool(config.get("reward_channels_last", False)),
                          grouped={"grouped": True, "per-member": False}.get(convs), gemm=convs == "gemm",
-                         first_layer_channels=int(config.get("reward_first_layer_channels", 3) or 3))
+                         first_layer_channels=int(config.get("reward_first_layer_channels", 3) or 3),
+                         output=state["reward"].get("output", config.get("reward_output", "tanh")))
     ens.load_state_dict(state["reward"])
     return ens
 

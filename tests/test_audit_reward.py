@@ -155,3 +155,18 @@ def test_hidden_robot_scene_reaches_the_env():
     assert np.allclose(h["progress"], s["progress"])
     assert (audit_reward.classify(h, "hover") == "reached, not done").sum() > 50
     assert not np.array_equal(h["images"], s["images"])
+
+
+def test_the_ensemble_is_rebuilt_with_the_runs_output():
+    # a run with --reward-output linear: its checkpoint loads into a linear ensemble (a tanh one
+    # would refuse it), and scores as the trained model did
+    from reward_model import RewardEnsemble
+
+    trained = RewardEnsemble(3, 128, device="cpu", seed=0, output="linear")
+    state = {"reward": trained.state_dict()}
+    ens = audit_reward.build_ensemble({"reward_output": "linear"}, state, "cpu")
+    assert ens.net.output == "linear"
+    images = np.random.default_rng(0).integers(0, 255, (4, 128, 128, 3), dtype=np.uint8)
+    torch.testing.assert_close(ens.reward(images), trained.reward(images))
+    with pytest.raises(ValueError, match="output"):
+        RewardEnsemble(3, 128, device="cpu").load_state_dict(state["reward"])
