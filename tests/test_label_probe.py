@@ -49,3 +49,13 @@ def test_tiny_probe_writes_rounds(tmp_path):
     assert prog["informative"] == 1.0 and 0 <= prog["train_acc"] <= 1 and -1 <= prog["rho_progress"] <= 1
     assert prog["randomize_objects"] is False and prog["home_noise"] == 0.1 and prog["hide_robot"] is False
     assert rows[3]["informative"] == 0.0 and rows[3]["train_acc"] is None     # nothing moved: every pair -1
+
+
+def test_envelope_of_random_actions(tmp_path):
+    out = tmp_path / "env.jsonl"
+    label_probe.main(["--envelope", "--task", "FrankaOpenDrawer-v0", "--scenes", "drawn-fixed", "--envs", "2",
+                      "--out", str(out)])
+    row = json.loads(out.read_text())
+    assert row["frames"] == 2 * 2 * 125 and len(row["ee_mean"]) == 3 and all(s > 0 for s in row["ee_std"])
+    assert 0 < row["dist_min"] <= row["dist_q01"] <= row["dist_median"]
+    assert row["randomize_objects"] is False

@@ -32,6 +32,10 @@ as rapid.py calls it (5 epochs, minibatch 64, early stop 0.97), weights kept acr
 first round is trained on with the second (as rapid.py's default, after the paper's code).
 
     python train/label_probe.py --task FrankaPushButton-v0 --out results/learning/label_probe/button.jsonl
+
+``--envelope`` measures instead where uniform random actions take the gripper (the seed phase's
+reach): its mean and spread and its distance to the task's object, over ``--envs`` envs and two
+episodes, in the scene ``--scenes`` names first (the object's site: ``Task.sites[0]``).
 """
 
 from __future__ import annotations
@@ -112,6 +116,34 @@ def collect(task: str, scene: dict, envs: int, kind: str, seed: int):
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
+def envelope(task: str, scene: dict, envs: int, seed: int) -> dict:
+    """Where the seed phase's uniform random actions take the gripper, against the object."""
+    import gymnasium
+
+    import franka_pref_envs  # noqa: F401
+
+    env = gymnasium.make_vec(task, num_envs=envs, **scene)
+    venv = env.unwrapped
+    rng = np.random.default_rng(seed)
+    ee, dist, task_max = [], [], 0.0
+    try:
+        env.reset(seed=seed)
+        for _ in range(2 * int(venv.max_episode_steps)):
+            env.step(rng.uniform(-1, 1, (envs, 8)).astype(np.float32))
+            s = venv.state()
+            ee.append(np.array(s.ee))
+            dist.append(np.linalg.norm(np.asarray(s.ee) - np.asarray(s.site_pos)[:, 0], axis=1))
+            task_max = max(task_max, float(task_progress(venv).max()))
+        obj = np.asarray(venv.state().site_pos)[:, 0].mean(0)
+    finally:
+        env.close()
+    ee, dist = np.concatenate(ee), np.concatenate(dist)
+    return {"task": task, **scene, "frames": int(len(dist)), "object_site": obj.round(4).tolist(),
+            "ee_mean": ee.mean(0).round(4).tolist(), "ee_std": ee.std(0).round(4).tolist(),
+            "dist_min": round(float(dist.min()), 4), "dist_q01": round(float(np.quantile(dist, 0.01)), 4),
+            "dist_median": round(float(np.median(dist)), 4), "task_progress_max": round(task_max, 6)}
+
+
 def labels_for(rule: str, d: dict, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
     if rule == "object":
         oracle = OracleLabeler(equal=1e-3)
@@ -161,8 +193,16 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--outputs", default="tanh", help="reward heads to compare: tanh, linear or both (tanh,linear)")
+    p.add_argument("--envelope", action="store_true",
+                   help="measure where random actions take the gripper (no labels, no training)")
     p.add_argument("--out", required=True, help="JSON lines, one per round of every variant")
     a = p.parse_args(argv)
+    if a.envelope:
+        row = envelope(a.task, SCENES[a.scenes.split(",")[0]], a.envs, a.seed)
+        print(json.dumps(row))
+        with open(a.out, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        return
     torch.set_num_threads(a.threads)
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
     for scene_name in a.scenes.split(","):
