@@ -25,6 +25,8 @@ Rules (the oracle of train/labelers.py, what it compares):
   progress      the privileged progress (reach + task), every pair answered (today's oracle)
   margin0.01    the same, -1 when both states have the same success and differ by <= 0.01
   object        the task part only (what a robot-free frame shows), -1 when equal within 1e-3
+  dist0.02      the progress, but -1 where the eye could not tell: same success, the same task
+                part (within 1e-3) and gripper-object distances within 2 cm of each other
 
 Rounds: ``--rounds`` rounds of 40 pairs drawn uniformly from the training frames of the phase
 (``--phase seed``: seed frames only; ``early``: seed and early frames), ``RewardEnsemble.train_round``
@@ -58,7 +60,7 @@ SCENES = {
     "drawn-fixed": dict(hide_robot=False, randomize_objects=False, home_noise=0.1),
     "hidden-fixed": dict(hide_robot=True, randomize_objects=False, home_noise=0.1),
 }
-RULES = ("progress", "margin0.01", "object")
+RULES = ("progress", "margin0.01", "object", "dist0.02")
 FAR = 100.0  # m: a gripper this far away has no reach term left in any task's progress
 
 
@@ -99,7 +101,7 @@ def collect(task: str, scene: dict, envs: int, kind: str, seed: int):
     env = gymnasium.make_vec(task, num_envs=envs, render_mode="rgb_array", **scene)
     venv = env.unwrapped
     w = np.linspace(0.3, 1.0, envs)[:, None]
-    out = {k: [] for k in ("frames", "progress", "task", "success", "env")}
+    out = {k: [] for k in ("frames", "progress", "task", "success", "env", "dist")}
     try:
         env.reset(seed=seed)
         for _ in range(int(venv.max_episode_steps)):
@@ -111,6 +113,8 @@ def collect(task: str, scene: dict, envs: int, kind: str, seed: int):
             out["task"].append(task_progress(venv))
             out["success"].append(np.asarray(info["success"], bool))
             out["env"].append(np.arange(envs))
+            s = venv.state()
+            out["dist"].append(np.linalg.norm(np.asarray(s.ee) - np.asarray(s.site_pos)[:, 0], axis=1))
     finally:
         env.close()
     return {k: np.concatenate(v) for k, v in out.items()}
@@ -150,8 +154,13 @@ def labels_for(rule: str, d: dict, ia: np.ndarray, ib: np.ndarray) -> np.ndarray
         return oracle.label(d["frames"][ia], d["frames"][ib], d["task"][ia], d["task"][ib],
                             d["success"][ia], d["success"][ib])
     oracle = OracleLabeler(equal=0.01 if rule == "margin0.01" else 0.0)
-    return oracle.label(d["frames"][ia], d["frames"][ib], d["progress"][ia], d["progress"][ib],
-                        d["success"][ia], d["success"][ib])
+    y = oracle.label(d["frames"][ia], d["frames"][ib], d["progress"][ia], d["progress"][ib],
+                     d["success"][ia], d["success"][ib])
+    if rule == "dist0.02":
+        unseen = ((d["success"][ia] == d["success"][ib]) & (np.abs(d["task"][ia] - d["task"][ib]) <= 1e-3)
+                  & (np.abs(d["dist"][ia] - d["dist"][ib]) < 0.02))
+        y = np.where(unseen, -1, y)
+    return y
 
 
 def probe(d: dict, train_idx: np.ndarray, held: np.ndarray, rule: str, rounds: int, seed: int, meta: dict,
