@@ -38,9 +38,12 @@ The components plug into three seams of the ``Trainer``:
 Algorithm (env steps count stored transitions over all envs):
   1. ``--seed-steps`` steps of uniform random actions (each env its own), stored with the images
      of the next states.
-  2. First labelling: ``--pairs-per-round`` pairs from the pool are labelled, the reward ensemble
-     is trained on them, *then* the buffer is relabelled and the critic reset (the public code
-     relabelled and reset before training; not repeated here), then ``--first-updates`` updates.
+  2. First labelling: ``--pairs-per-round`` pairs from the pool are labelled but, as in the
+     paper's public code, not trained on yet (``--train-first-round`` trains on them at once); the
+     buffer is relabelled by the (untrained) model, the critic reset, then ``--first-updates``
+     updates. The first round is no stability check (nothing was learned); its labels join the
+     second round's training. With ``--reward privileged`` no one is asked: SAC learns from the
+     env's progress from here on (the upper bound through the same loop).
   3. From then on SAC updates every step; every ``--query-every`` env steps another round (label,
      train, relabel) until ``--max-feedback`` pairs were asked.
   4. Every ``--eval-every`` env steps: ``--eval-episodes`` deterministic episodes on separate eval
