@@ -99,6 +99,34 @@ def test_skip_leaves_streak_and_reference():
     assert mon.observe(x)                                     # the skip neither broke nor added
 
 
+def test_scale_free_stability_ignores_shifts_and_measures_in_half_ranges():
+    x = torch.linspace(-40.0, -30.0, 512, dtype=torch.float64)     # a linear head's rewards: range 10
+    raw = rapid.StabilityMonitor(patience=1)
+    free = rapid.StabilityMonitor(patience=1, scale_free=True)
+    # a shift by 3 changes no preference: stable when scale-free, a change of 3 in raw units
+    assert raw.delta(x + 3.0, x) == pytest.approx(3.0)
+    assert free.delta(x + 3.0, x) == pytest.approx(0.0, abs=1e-12)
+    # a 1% change of scale about the mean: mean |0.01 (x - mean)| = 0.01 * 2.5, over a half-range of 5
+    y = x.mean() + 1.01 * (x - x.mean())
+    assert free.delta(y, x) == pytest.approx(0.01 * 2.5 / 5.0, rel=1e-2)
+    # on rewards that span [-1, 1] the two agree (zero-mean, symmetric anchors)
+    u = torch.linspace(-1.0, 1.0, 512, dtype=torch.float64)
+    assert free.delta(0.97 * u, u) == pytest.approx(raw.delta(0.97 * u, u), rel=1e-9)
+    assert free.delta(u, torch.zeros(512, dtype=torch.float64)) == float("inf")
+    assert not free.observe(x) and free.observe(x + 100.0)         # shifted only: stable, freezes
+    assert not raw.observe(x) and not raw.observe(x + 100.0)
+    assert raw.last["delta"] == pytest.approx(100.0)
+    flat = rapid.StabilityMonitor(patience=1, scale_free=True)
+    flat.observe(torch.zeros(512)), flat.observe(torch.zeros(512))
+    assert flat.last["delta"] is None and flat.last["stable"] is False   # no inf in events.jsonl
+
+
+def test_linear_head_makes_the_stability_check_scale_free():
+    args = rapid.parse_args(["--config", "C5", "--reward-output", "linear"])
+    assert rapid.make_stability(args).scale_free
+    assert not rapid.make_stability(rapid.parse_args(["--config", "C5"])).scale_free
+
+
 def test_scene_flags_reach_the_envs_and_the_config(tmp_path):
     run = tmp_path / "run"
     trainer = _trainer(TINY + ["--total-steps", "200", "--hide-robot", "--no-randomize-objects",

@@ -236,7 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--anchors", type=int, default=512, help="anchor images, spread evenly over the replay buffer (paper 512)")
     g.add_argument("--stability-rho", type=float, default=0.99, help="a check is stable when Pearson rho >= this (paper 0.99)")
     g.add_argument("--stability-delta", type=float, default=0.025,
-                   help="... and the mean absolute change of the anchor rewards <= this (paper 0.025)")
+                   help="... and the mean absolute change of the anchor rewards <= this (paper 0.025; with "
+                        "--reward-output linear: after centring, in half-ranges of the previous rewards)")
     g.add_argument("--stability-patience", type=int, default=2, help="freeze after this many stable checks in a row (paper 2)")
     g.add_argument("--drop-images-after-freeze", action=argparse.BooleanOptionalAction, default=True,
                    help="free the replay buffer's images at the freeze (nothing reads them afterwards)")
@@ -422,6 +423,16 @@ class StabilityMonitor:
         delta_t = mean |r_t - r_{t-1}|
         stable  = rho_t >= rho_min  and  delta_t <= delta_max
 
+    ``delta_max`` is in the units of the paper's tanh-bounded reward (a range of width 2). An
+    unbounded (linear) reward head has no such units, and Bradley-Terry fixes it only up to an
+    additive constant, which drifts from round to round. With ``scale_free`` both anchor vectors
+    are first centred on their means and the difference is measured in half-ranges of r_{t-1}:
+
+        delta_t = mean |(r_t - mean r_t) - (r_{t-1} - mean r_{t-1})| / ((max r_{t-1} - min r_{t-1}) / 2)
+
+    so a reward spanning [-1, 1] on the anchors gets the same delta as the paper's, and a shift
+    of the whole reward counts as no change (it changes no preference and no policy gradient).
+
     ``streak`` counts consecutive stable checks (an unstable one resets it to 0); at
     ``streak == patience`` the monitor says freeze. The first check only records r_1. A constant
     prediction has no correlation (NaN) and is never stable.
@@ -432,10 +443,12 @@ class StabilityMonitor:
     would freeze the run on an untrained reward (nothing moves when nothing is learned).
     """
 
-    def __init__(self, n_anchors: int = 512, rho_min: float = 0.99, delta_max: float = 0.025, patience: int = 2):
+    def __init__(self, n_anchors: int = 512, rho_min: float = 0.99, delta_max: float = 0.025, patience: int = 2,
+                 scale_free: bool = False):
         if n_anchors < 2 or patience < 1:
             raise ValueError(f"stability needs at least 2 anchors and patience >= 1 (got {n_anchors}, {patience})")
         self.n_anchors, self.rho_min, self.delta_max, self.patience = int(n_anchors), rho_min, delta_max, int(patience)
+        self.scale_free = bool(scale_free)
         self.anchor_images: torch.Tensor | None = None
         self.anchor_slots: torch.Tensor | None = None
         self.previous: torch.Tensor | None = None
@@ -460,13 +473,23 @@ class StabilityMonitor:
             self.last = {"check": self.checks, "rho": None, "delta": None, "stable": False, "streak": 0}
         else:
             rho = pearson(current, self.previous)
-            delta = float((current - self.previous).abs().mean())
+            delta = self.delta(current, self.previous)
             stable = rho >= self.rho_min and delta <= self.delta_max   # NaN rho: False
             self.streak = self.streak + 1 if stable else 0
             self.last = {"check": self.checks, "rho": None if math.isnan(rho) else round(rho, 6),
-                         "delta": round(delta, 6), "stable": bool(stable), "streak": self.streak}
+                         "delta": round(delta, 6) if math.isfinite(delta) else None, "stable": bool(stable), "streak": self.streak}
         self.previous = current
         return self.streak >= self.patience
+
+    def delta(self, current: torch.Tensor, previous: torch.Tensor) -> float:
+        """delta_t of the class docstring (raw, or centred and in half-ranges with ``scale_free``);
+        inf when ``scale_free`` and the previous rewards are constant (no scale to measure in)."""
+        if not self.scale_free:
+            return float((current - previous).abs().mean())
+        half_range = float(previous.max() - previous.min()) / 2
+        if not half_range > 0:
+            return math.inf
+        return float(((current - current.mean()) - (previous - previous.mean())).abs().mean()) / half_range
 
     def update(self, ensemble: RewardEnsemble, buffer: ReplayBuffer) -> bool:
         """The Trainer's seam: called after every reward update."""
@@ -496,7 +519,8 @@ class StabilityMonitor:
 def make_stability(args: argparse.Namespace) -> StabilityMonitor | None:
     if not args.stability:
         return None
-    return StabilityMonitor(args.anchors, args.stability_rho, args.stability_delta, args.stability_patience)
+    return StabilityMonitor(args.anchors, args.stability_rho, args.stability_delta, args.stability_patience,
+                            scale_free=getattr(args, "reward_output", "tanh") == "linear")
 
 
 def drop_replay_images(buffer: ReplayBuffer) -> int:
