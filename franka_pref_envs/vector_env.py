@@ -256,6 +256,15 @@ class FrankaVectorEnv(VectorEnv):
         """The batched privileged state the task functions read (for experts and tools)."""
         return self._state()[0]
 
+    def visible_state(self) -> dict:
+        """What the camera shows of the task now, as numbers, for a scripted labeller that stands
+        in for a VLM (train/labelers.py's ``visible`` rule): per env the object's part of the
+        progress (``task_progress``, ``Task.task_progress``) and the gripper's distance to the
+        task's object in metres (``gripper_distance``). Privileged, like ``info["progress"]``;
+        arrays of the backend (numpy here, device tensors on the warp backend)."""
+        s = self.state()
+        return {"task_progress": self.task.task_progress(s), "gripper_distance": self.task.gripper_distance(s)}
+
     # ------------------------------------------------------------------------------ reset
     def _seed(self, seed):
         root = np.random.SeedSequence(seed)

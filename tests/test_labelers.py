@@ -53,6 +53,54 @@ def test_equal_threshold_gives_no_preference():
     assert labels.tolist() == [-1, 1, -1, 0]  # success differs -> never "equal"
 
 
+def _view(task, dist):
+    return {"task_progress": np.asarray(task, float), "gripper_distance": np.asarray(dist, float)}
+
+
+def test_visible_rule_answers_only_pairs_that_look_different():
+    lab = OracleLabeler(rule="visible")
+    pa, pb = [0.20, 0.20, 0.20, 0.20, 0.20, 0.30], [0.21, 0.21, 0.21, 0.21, 0.21, 0.10]
+    sa, sb = [0, 0, 0, 0, 1, 0], [0, 0, 0, 0, 0, 0]
+    # 1: same object, gripper 1 cm apart -> alike; 2: 3 cm apart -> progress decides;
+    # 3: the object moved (task part 0.0 vs 0.01) -> decides; 4: exactly 2 cm apart -> decides
+    # (alike is strictly closer than visible_dist); 5: success differs -> decides; 6: 3 cm -> 0
+    va = _view([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.10, 0.10, 0.10, 0.10, 0.10, 0.10])
+    vb = _view([0.0, 0.0, 0.01, 0.0, 0.0, 0.0], [0.11, 0.13, 0.10, 0.125, 0.10, 0.13])
+    labels = lab.label(_imgs(6), _imgs(6), np.asarray(pa), np.asarray(pb), np.asarray(sa, bool),
+                       np.asarray(sb, bool), va, vb)
+    assert labels.tolist() == [-1, 1, 1, 1, 0, 0]
+    s = lab.stats()
+    assert s["unseen"] == 1 and s["rule"] == "visible" and s["visible_dist"] == 0.02
+    # the progress rule answers all of them from the same inputs
+    assert OracleLabeler().label(_imgs(6), _imgs(6), np.asarray(pa), np.asarray(pb), np.asarray(sa, bool),
+                                 np.asarray(sb, bool), va, vb).tolist() == [1, 1, 1, 1, 0, 0]
+    # robot not drawn: the gripper shows nothing; only the moved object (3) and the success (5) count
+    hidden = OracleLabeler(rule="visible", gripper_visible=False)
+    assert hidden.label(_imgs(6), _imgs(6), np.asarray(pa), np.asarray(pb), np.asarray(sa, bool),
+                        np.asarray(sb, bool), va, vb).tolist() == [-1, -1, 1, -1, 0, -1]
+
+
+def test_visible_rule_needs_the_views_and_valid_settings():
+    with pytest.raises(ValueError, match="visible_state"):
+        _label(OracleLabeler(rule="visible"), [0.1], [0.2])
+    with pytest.raises(ValueError, match="--oracle-rule"):
+        OracleLabeler(rule="pixels")
+    with pytest.raises(ValueError, match="visible-dist"):
+        OracleLabeler(rule="visible", visible_dist=-1)
+
+
+def test_visible_rule_flag_reaches_the_oracle():
+    p = argparse.ArgumentParser()
+    add_labeler_args(p)
+    lab = make_labeler(p.parse_args(["--oracle-rule", "visible", "--oracle-visible-dist", "0.05",
+                                     "--oracle-like", "gemma-3-12b"]), "push the button down", None)
+    assert lab.rule == "visible" and lab.visible_dist == 0.05 and lab.gripper_visible
+    assert lab.mistake == pytest.approx(0.349)           # the flips apply on top of the rule
+    args = p.parse_args(["--oracle-rule", "visible"])
+    args.hide_robot = True
+    assert not make_labeler(args, "push the button down", None).gripper_visible
+
+
 def test_skip_threshold():
     lab = OracleLabeler(skip=0.3)
     labels = _label(lab, pa=[0.1, 0.1, 0.1, 0.1], pb=[0.2, 0.5, 0.2, 0.29], sa=[0, 0, 1, 0], sb=[0, 0, 0, 0])

@@ -78,6 +78,45 @@ def test_learned_rounds_with_labels_are_checked(tmp_path):
     assert checks[2]["rho"] is not None
 
 
+def test_visible_rule_through_the_loop(tmp_path):
+    """The loop stores what the camera shows per frame and the visible oracle answers from it:
+    every labelled pair's record carries both states' view, and the -1 answers are exactly the
+    pairs that look alike (same success, same object state, gripper within 2 cm)."""
+    run = tmp_path / "run"
+    trainer = _trainer(TINY + ["--total-steps", "400", "--oracle-rule", "visible", "--run-dir", str(run)])
+    summary = trainer.train()
+    assert summary["complete"]
+    recs = _jsonl(run / "labels.jsonl")
+    assert len(recs) >= 16
+    for r in recs:
+        alike = (r["success_a"] == r["success_b"] and abs(r["task_progress_a"] - r["task_progress_b"]) <= 1e-3
+                 and abs(r["gripper_distance_a"] - r["gripper_distance_b"]) < 0.02)
+        if alike:
+            assert r["label"] == -1
+        else:
+            assert r["label"] == int(r["progress_b"] > r["progress_a"] or (r["success_b"] and not r["success_a"]))
+    assert 0.0 < r["gripper_distance_a"] < 1.5
+    assert 0 < sum(r["label"] == -1 for r in recs) < len(recs)     # 7 of 24 with this seed
+    assert json.loads((run / "config.json").read_text())["oracle_rule"] == "visible"
+
+
+def test_buffer_view_is_the_envs_visible_state(tmp_path):
+    trainer = _trainer(TINY + ["--total-steps", "10", "--seed-steps", "10", "--run-dir", str(tmp_path / "run")])
+    obs, _ = trainer.env.reset(seed=3)
+    autoreset = np.zeros(2, bool)
+    trainer.step(obs, autoreset, _NoBar())
+    want = trainer.env.unwrapped.visible_state()
+    got = trainer.buffer.view[:2].numpy()
+    np.testing.assert_allclose(got[:, 0], want["task_progress"], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(got[:, 1], want["gripper_distance"], rtol=1e-5)
+    trainer.env.close(), trainer.eval_env.close()
+
+
+class _NoBar:
+    def update(self, n):
+        pass
+
+
 def test_train_first_round_flag(tmp_path):
     run = tmp_path / "run"
     _trainer(TINY + ["--total-steps", "300", "--train-first-round", "--run-dir", str(run)]).train()

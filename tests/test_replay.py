@@ -92,7 +92,7 @@ def test_relabel_values_applied_after_more_transitions(added_since):
 
 def test_memory_check_refuses_impossible_capacity():
     per = bytes_per_entry(39, 8, (128, 128, 3))
-    assert per == 4 * (2 * 39 + 8 + 2) + 4 + 1 + 128 * 128 * 3
+    assert per == 4 * (2 * 39 + 8 + 2) + 4 * 3 + 1 + 128 * 128 * 3   # + progress, the two view fields, success
     with pytest.raises(ReplayMemoryError) as err:
         ReplayBuffer(10**9, 39, 8, (128, 128, 3))
     msg = str(err.value)

@@ -60,6 +60,10 @@ import numpy as np
 log = logging.getLogger("labelers")
 
 DEFAULT_BASE_URL = "https://openrouter.ai/api/v1"
+# the numbers a "visible" oracle reads per state (the env's visible_state())
+VIEW_KEYS = ("task_progress", "gripper_distance")
+# the oracle's rules (see OracleLabeler)
+ORACLE_RULES = ("visible", "progress")
 DEFAULT_MODEL = "google/gemma-3-12b-it"
 
 __all__ = [
@@ -141,17 +145,21 @@ class Labeler:
         with self._lock:
             return list(self._latencies)
 
-    def label(self, images_a, images_b, progress_a=None, progress_b=None, success_a=None, success_b=None) -> np.ndarray:
+    def label(self, images_a, images_b, progress_a=None, progress_b=None, success_a=None, success_b=None,
+              view_a=None, view_b=None) -> np.ndarray:
         """Label B pairs.
 
-        images_*: (B,H,W,3) uint8; progress_*: (B,) float; success_*: (B,) bool (privileged,
-        used by the oracle only). Returns int8 (B,) in {0, 1, -1}, in pair order.
+        images_*: (B,H,W,3) uint8; progress_*: (B,) float; success_*: (B,) bool; view_*: dicts of
+        (B,) arrays ``task_progress`` and ``gripper_distance`` (the env's ``visible_state()``)
+        (privileged, used by the oracle only). Returns int8 (B,) in {0, 1, -1}, in pair order.
         """
-        n = self._batch_size(images_a, images_b, progress_a, progress_b, success_a, success_b)
+        views = [v[k] for v in (view_a, view_b) if v is not None for k in VIEW_KEYS if k in v]
+        n = self._batch_size(images_a, images_b, progress_a, progress_b, success_a, success_b, *views)
         before = self.stats()
         t0 = time.perf_counter()
         try:
-            labels = self._label(n, images_a, images_b, progress_a, progress_b, success_a, success_b)
+            labels = self._label(n, images_a, images_b, progress_a, progress_b, success_a, success_b,
+                                 view_a, view_b)
         except LabelingStopped as stop:
             self._count_labels(stop.labels[stop.done])
             self.last_batch = self._diff(before, time.perf_counter() - t0)
@@ -191,7 +199,8 @@ class Labeler:
         self.close()
 
     # -- for subclasses ---------------------------------------------------------------------
-    def _label(self, n, images_a, images_b, progress_a, progress_b, success_a, success_b) -> np.ndarray:
+    def _label(self, n, images_a, images_b, progress_a, progress_b, success_a, success_b,
+               view_a=None, view_b=None) -> np.ndarray:
         raise NotImplementedError
 
     @staticmethod
@@ -295,8 +304,26 @@ class OracleLabeler(Labeler):
 
     Rule without noise: a successful state beats an unsuccessful one; otherwise the larger
     progress wins; when both have the same success and ``|progress_a - progress_b| <= equal`` the
-    answer is ``-1`` (no preference). The noise models follow the BPref scripted teacher, applied
-    in this order:
+    answer is ``-1`` (no preference).
+
+    ``rule`` says which pairs get an answer at all:
+
+    - ``"progress"``: every pair (but those of ``equal``/``skip``), however small the difference:
+      0.002 of progress decides, which no camera shows (the Push Button reach term changes by
+      that much over centimetres far from the button).
+    - ``"visible"`` (the stand-in for a VLM): the same answer where the two frames differ
+      visibly, ``-1`` where they do not. Two states look alike when they have the same success,
+      the same object state (``task_progress`` within ``visible_task``, 1e-3 by default: the
+      object has not visibly moved between them) and the gripper at the same distance from the
+      object (``gripper_distance`` within ``visible_dist``, 2 cm by default; 128 px frames
+      show ~0.5 cm per pixel at the object). With ``gripper_visible=False`` (the robot is not
+      drawn, ``--hide-robot``) the gripper's distance shows nothing, and only the object's
+      state and success tell frames apart. It needs ``view_a``/``view_b`` (the env's
+      ``visible_state()``). On Push Button's early frames it answers 84-86% of the pairs, and
+      the reward it trains ranks held-out frames at Spearman 0.70-0.72 with the progress
+      (results/learning/README.md).
+
+    The noise models follow the BPref scripted teacher, applied in this order:
 
     1. ``skip``: neither state succeeded and both progress values are below ``skip`` -> ``-1``
        (BPref drops such queries; here they come back as "no preference", which the loop drops).
@@ -319,8 +346,15 @@ class OracleLabeler(Labeler):
 
     def __init__(self, equal: float = 0.0, mistake: float = 0.0, beta: float | None = None, skip: float = 0.0,
                  latency: float = 0.0, concurrency: int = 40, seed: int | None = 0, prompt: str = "one",
-                 oracle_like: str | None = None):
+                 oracle_like: str | None = None, rule: str = "progress", visible_dist: float = 0.02,
+                 visible_task: float = 1e-3, gripper_visible: bool = True):
         super().__init__()
+        if rule not in ORACLE_RULES:
+            raise ValueError(f"--oracle-rule must be one of {', '.join(ORACLE_RULES)}, got {rule!r}")
+        if not (visible_dist >= 0 and visible_task >= 0):
+            raise ValueError(f"--oracle-visible-dist and the task margin must be >= 0, got {visible_dist}, {visible_task}")
+        self.rule, self.visible_dist, self.visible_task = rule, float(visible_dist), float(visible_task)
+        self.gripper_visible = bool(gripper_visible)
         self.prompt = prompt
         self.requests_per_comparison = vlm_requests_per_comparison(prompt)
         if oracle_like is not None and oracle_like not in ORACLE_LIKE:
@@ -339,9 +373,21 @@ class OracleLabeler(Labeler):
         self.equal, self.mistake, self.beta, self.skip = float(equal), float(mistake), beta, float(skip)
         self.latency, self.concurrency = float(latency), int(concurrency)
         self.rng = np.random.default_rng(seed)
-        self.noise_counts = {"skipped": 0, "equal": 0, "flipped": 0}
+        self.noise_counts = {"skipped": 0, "equal": 0, "flipped": 0, "unseen": 0}
 
-    def _label(self, n, images_a, images_b, progress_a, progress_b, success_a, success_b):
+    def look_alike(self, n, success_a, success_b, view_a, view_b) -> np.ndarray:
+        """(n,) bool: the pairs whose frames the ``visible`` rule cannot tell apart."""
+        if view_a is None or view_b is None or any(k not in v for v in (view_a, view_b) for k in VIEW_KEYS):
+            raise ValueError("the oracle's 'visible' rule needs view_a and view_b with task_progress and "
+                             "gripper_distance (the env's visible_state()) for both states")
+        ta, tb, da, db = (np.asarray(v[k], dtype=np.float64).reshape(n)
+                          for k in ("task_progress", "gripper_distance") for v in (view_a, view_b))
+        same = (success_a == success_b) & (np.abs(ta - tb) <= self.visible_task)
+        if self.gripper_visible:
+            same &= np.abs(da - db) < self.visible_dist
+        return same
+
+    def _label(self, n, images_a, images_b, progress_a, progress_b, success_a, success_b, view_a=None, view_b=None):
         if progress_a is None or progress_b is None:
             raise ValueError("the oracle labeller needs progress_a and progress_b (privileged progress)")
         pa = np.asarray(progress_a, dtype=np.float64).reshape(n)
@@ -366,7 +412,9 @@ class OracleLabeler(Labeler):
             flip = np.zeros(n, bool)
         equal = (sa == sb) & (np.abs(pa - pb) <= self.equal)
         skipped = ~sa & ~sb & (np.maximum(pa, pb) < self.skip)
-        no_pref = equal | skipped
+        unseen = (self.look_alike(n, sa, sb, view_a, view_b) if self.rule == "visible"
+                  else np.zeros(n, bool)) & ~equal & ~skipped
+        no_pref = equal | skipped | unseen
         labels[no_pref] = -1
 
         if self.latency > 0 and n > 0:
@@ -379,6 +427,7 @@ class OracleLabeler(Labeler):
             self.noise_counts["skipped"] += int(skipped.sum())
             self.noise_counts["equal"] += int((equal & ~skipped).sum())
             self.noise_counts["flipped"] += int((flip & ~no_pref).sum())
+            self.noise_counts["unseen"] += int(unseen.sum())
         return labels
 
     @property
@@ -392,7 +441,10 @@ class OracleLabeler(Labeler):
         s.update(self.noise_counts)
         s.update({"prompt": self.prompt, "vlm_calls_per_comparison": self.requests_per_comparison,
                   "oracle_like": self.oracle_like, "mistake": self.mistake, "beta": self.beta,
-                  "equal": self.equal, "skip": self.skip})
+                  "equal": self.equal, "skip": self.skip, "rule": self.rule})
+        if self.rule == "visible":
+            s.update({"visible_dist": self.visible_dist, "visible_task": self.visible_task,
+                      "gripper_visible": self.gripper_visible})
         return s
 
 
@@ -406,6 +458,12 @@ def add_labeler_args(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("labeller")
     g.add_argument("--labeler", choices=["oracle", "vlm"], default="oracle",
                    help="who answers the comparisons: the scripted oracle on privileged progress (default) or a VLM")
+    g.add_argument("--oracle-rule", choices=ORACLE_RULES, default="progress",
+                   help="oracle: which pairs it answers: 'visible' (a VLM's stand-in: -1 where the frames look alike: same "
+                        "success and object state, gripper distances within --oracle-visible-dist) or 'progress' (every "
+                        "pair, by the privileged progress, however small the difference)")
+    g.add_argument("--oracle-visible-dist", type=float, default=0.02,
+                   help="oracle, 'visible' rule: gripper-object distances closer than this (m) look alike (default 0.02)")
     g.add_argument("--oracle-equal", type=float, default=0.0,
                    help="oracle: -1 (no preference) when both states have the same success and their progress differs by at most this")
     g.add_argument("--oracle-mistake", type=float, default=0.0, help="oracle: probability of flipping a label (BPref 'mistake')")
@@ -438,6 +496,9 @@ def make_labeler(args, goal_phrase: str, run_dir: pathlib.Path | str | None) -> 
             seed=getattr(args, "seed", 0),
             prompt=prompt,
             oracle_like=like,
+            rule=getattr(args, "oracle_rule", "progress"),
+            visible_dist=getattr(args, "oracle_visible_dist", 0.02),
+            gripper_visible=not getattr(args, "hide_robot", False),
         )
     if kind == "vlm":
         if like is not None:
@@ -786,7 +847,7 @@ class VLMLabeler(Labeler):
         return h.hexdigest()
 
     # -- the batch -----------------------------------------------------------------------------
-    def _label(self, n, images_a, images_b, progress_a, progress_b, success_a, success_b):
+    def _label(self, n, images_a, images_b, progress_a, progress_b, success_a, success_b, view_a=None, view_b=None):
         images_a, images_b = _as_images(images_a, "images_a"), _as_images(images_b, "images_b")
         labels = np.full(n, -1, np.int8)
         done = np.zeros(n, bool)

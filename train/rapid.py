@@ -97,7 +97,7 @@ import torch.nn.functional as F
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common  # noqa: E402
 import labelers  # noqa: E402
-from replay import ReplayBuffer  # noqa: E402
+from replay import VIEW_FIELDS, ReplayBuffer  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
 from sac import (SAC, EpisodeClock, Evaluation, UpdatesPerTransition, add_sac_args, add_scene_args,  # noqa: E402
                  apply_tf32, make_vec_env, random_actions, sac_config_from_args, scene_from_args, take_rows)
@@ -410,6 +410,17 @@ def pearson(x: torch.Tensor, y: torch.Tensor) -> float:
     return float((xc * yc).sum() / den) if den > 0 else float("nan")
 
 
+def pair_view(pairs: dict, side: str, rows) -> dict | None:
+    """The labeller's ``view_a``/``view_b`` for ``rows`` of a round's pairs: the stored
+    ``VIEW_FIELDS`` of side ``a`` or ``b`` as a dict of arrays (None for a round written before
+    they were stored)."""
+    v = pairs.get(f"view_{side}")
+    if v is None:
+        return None
+    v = np.asarray(v)[np.asarray(rows)]
+    return {k: v[:, j] for j, k in enumerate(VIEW_FIELDS)}
+
+
 class StabilityMonitor:
     """Decides when the reward model has stopped changing, so that VLM queries can stop.
 
@@ -691,7 +702,9 @@ class LabelStore:
         for i in which:
             recs.append({"round": r, "pair": int(i), "label": int(labels[i]), "env_steps": env_steps,
                          "progress_a": float(pairs["progress_a"][i]), "progress_b": float(pairs["progress_b"][i]),
-                         "success_a": bool(pairs["success_a"][i]), "success_b": bool(pairs["success_b"][i])})
+                         "success_a": bool(pairs["success_a"][i]), "success_b": bool(pairs["success_b"][i]),
+                         **{f"{k}_{side}": round(float(v[k][0]), 5) for side in "ab"
+                            for v in [pair_view(pairs, side, [i])] if v is not None for k in v}})
             self.answers.setdefault(r, {})[int(i)] = int(labels[i])
         self.run.append_jsonl("labels.jsonl", recs)
 
@@ -951,6 +964,7 @@ class Trainer:
             pairs = {"images_a": self.buffer.images[ia_t].cpu().numpy(), "images_b": self.buffer.images[ib_t].cpu().numpy(),
                      "progress_a": self.buffer.progress[ia_t].cpu().numpy(), "progress_b": self.buffer.progress[ib_t].cpu().numpy(),
                      "success_a": self.buffer.success[ia_t].cpu().numpy(), "success_b": self.buffer.success[ib_t].cpu().numpy(),
+                     "view_a": self.buffer.view[ia_t].cpu().numpy(), "view_b": self.buffer.view[ib_t].cpu().numpy(),
                      "slots": ia.astype(np.int64), "slots_b": ib.astype(np.int64), "env_steps": np.array(self.env_steps)}
             self.labels.save_round(r, pairs)
             source = "labeler"
@@ -971,7 +985,8 @@ class Trainer:
             try:
                 got = self.labeler.label(pairs["images_a"][missing], pairs["images_b"][missing],
                                          pairs["progress_a"][missing], pairs["progress_b"][missing],
-                                         pairs["success_a"][missing], pairs["success_b"][missing])
+                                         pairs["success_a"][missing], pairs["success_b"][missing],
+                                         *(pair_view(pairs, side, missing) for side in "ab"))
                 done = np.ones(len(missing), bool)
             except labelers.LabelingStopped as stop:
                 got, done, reason = stop.labels, stop.done, stop.reason
@@ -1371,8 +1386,11 @@ class Trainer:
         with self.timers("render"):
             images = self.env.unwrapped.render_batch()
         if n_new:
-            o, act, no, te, im, prog, succ = take_rows(keep, obs, action, next_obs, term, images,
-                                                      info["progress"], info["success"])
+            view = self.env.unwrapped.visible_state()    # for the oracle's "visible" rule
+            view = (torch.stack if torch.is_tensor(view[VIEW_FIELDS[0]]) else np.stack)(
+                [view[k] for k in VIEW_FIELDS], 1)
+            o, act, no, te, im, prog, succ, view = take_rows(keep, obs, action, next_obs, term, images,
+                                                            info["progress"], info["success"], view)
             with self.timers("reward_infer"):
                 reward = (torch.as_tensor(prog, dtype=torch.float32, device=self.device) if self.privileged
                           else self.scorer.reward(im, a.relabel_batch))
@@ -1380,7 +1398,7 @@ class Trainer:
             self.agent.join_updates()   # the buffer is written from here on
         if n_new:
             with self.timers("store"):
-                self.buffer.add(o, act, reward, no, te, images=im, progress=prog, success=succ)
+                self.buffer.add(o, act, reward, no, te, images=im, progress=prog, success=succ, view=view)
         self.last_done = (term, trunc)
         self.env_steps += n_new
         bar.update(n_new)

@@ -30,14 +30,19 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 
+# what the camera shows of the task per stored next state, as numbers (the env's visible_state()):
+# the columns of ReplayBuffer.view, read by the oracle's "visible" rule only
+VIEW_FIELDS = ("task_progress", "gripper_distance")
+
+
 class ReplayMemoryError(MemoryError):
     """The requested replay capacity does not fit in the free memory of its device."""
 
 
 def bytes_per_entry(obs_dim: int, act_dim: int, image_shape: tuple | None) -> int:
     """Bytes one stored transition takes (float32 obs/next_obs/action/reward/terminated/progress,
-    the success flag, uint8 image)."""
-    n = 4 * (2 * obs_dim + act_dim + 2) + 4 + 1  # one row of obs, next_obs, action, reward, terminated; progress; success
+    the two ``VIEW_FIELDS``, the success flag, uint8 image)."""
+    n = 4 * (2 * obs_dim + act_dim + 2) + 4 * (1 + len(VIEW_FIELDS)) + 1  # SAC's row; progress, view; success
     if image_shape is not None:
         n += int(np.prod(image_shape))
     return n
@@ -87,6 +92,7 @@ class ReplayBuffer:
         self.reward = self._rows[:, 2 * o + a]
         self._terminated_f = self._rows[:, 2 * o + a + 1]    # 0/1, what sample() returns
         self.progress = torch.zeros((capacity,), **f32)
+        self.view = torch.zeros((capacity, len(VIEW_FIELDS)), **f32)   # columns: VIEW_FIELDS
         self.success = torch.zeros((capacity,), dtype=torch.bool, device=self.device)
         self.images = (torch.empty((capacity, *self.image_shape), dtype=torch.uint8, device=self.device)
                        if self.image_shape is not None else None)
@@ -106,8 +112,9 @@ class ReplayBuffer:
     def _t(self, x, dtype):
         return torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x, dtype=dtype, device=self.device)
 
-    def add(self, obs, action, reward, next_obs, terminated, images=None, progress=None, success=None):
-        """Append a batch of B transitions (arrays with leading dim B, numpy or torch)."""
+    def add(self, obs, action, reward, next_obs, terminated, images=None, progress=None, success=None, view=None):
+        """Append a batch of B transitions (arrays with leading dim B, numpy or torch). ``view``:
+        (B, 2), the ``VIEW_FIELDS`` of each next state (privileged, like ``progress``)."""
         obs = self._t(obs, torch.float32)
         b = obs.shape[0]
         if b == 0:
@@ -116,7 +123,7 @@ class ReplayBuffer:
             cut = slice(b - self.capacity, b)
             pick = lambda x: None if x is None else x[cut]  # noqa: E731
             self.add(obs[cut], pick(action), pick(reward), pick(next_obs), pick(terminated),
-                     pick(images), pick(progress), pick(success))
+                     pick(images), pick(progress), pick(success), pick(view))
             self.total_added += b - self.capacity
             return
         # at most two contiguous slices (the second when the ring wraps): plain copies, no index
@@ -133,6 +140,8 @@ class ReplayBuffer:
             fields.append((self.progress, self._t(progress, torch.float32).reshape(b)))
         if success is not None:
             fields.append((self.success, self._t(success, torch.bool).reshape(b)))
+        if view is not None:
+            fields.append((self.view, self._t(view, torch.float32).reshape(b, len(VIEW_FIELDS))))
         if self.images is not None:
             if images is None:
                 raise ValueError("this buffer stores images: pass images=")
@@ -144,6 +153,8 @@ class ReplayBuffer:
                 self.progress[dst] = 0.0
             if success is None:
                 self.success[dst] = False
+            if view is None:
+                self.view[dst] = 0.0
         self.pos = (self.pos + b) % self.capacity
         self.size = min(self.size + b, self.capacity)
         self._size_t.fill_(self.size)
@@ -241,7 +252,7 @@ class ReplayBuffer:
         """Write the stored entries (oldest first) to an .npz, atomically."""
         idx = self.stored_indices()
         arrays = {name: getattr(self, name)[idx].cpu().numpy()
-                  for name in ("obs", "next_obs", "action", "reward", "progress", "terminated", "success")}
+                  for name in ("obs", "next_obs", "action", "reward", "progress", "view", "terminated", "success")}
         if self.images is not None:
             arrays["images"] = self.images[idx].cpu().numpy()
         arrays["total_added"] = np.array(self.total_added)
@@ -256,7 +267,8 @@ class ReplayBuffer:
             self._size_t.fill_(0)
             self.add(z["obs"][keep], z["action"][keep], z["reward"][keep], z["next_obs"][keep],
                      z["terminated"][keep], images=z["images"][keep] if "images" in z else None,
-                     progress=z["progress"][keep], success=z["success"][keep])
+                     progress=z["progress"][keep], success=z["success"][keep],
+                     view=z["view"][keep] if "view" in z else None)
             self.total_added = int(z["total_added"])
 
 

@@ -12,7 +12,7 @@ the origin and faces +y, x points to the robot's right.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -70,6 +70,9 @@ def hamacher(a, b):
 
 
 # ----------------------------------------------------------------------------- task definition
+FAR_AWAY = 100.0  # m: a gripper this far from the object has no reach term left in any progress
+
+
 @dataclass
 class State:
     """Batched state a task's functions read. ``site_pos``: (N, n_sites, 3) in the order of
@@ -220,6 +223,19 @@ class Task:
     def progress(self, s: State):
         """Privileged score in [0, 1]: reaching and task completion; 1 when solved."""
         raise NotImplementedError
+
+    # -- what a camera shows, in numbers (the oracle's "visible" rule) ------------------------
+    def task_progress(self, s: State):
+        """The object's part of the progress: ``progress`` with the gripper moved out of reach
+        (every task's reach term is a kernel of the gripper's distance, ~0 at ``FAR_AWAY``), i.e.
+        what the object's state alone scores. 0 while nothing has moved in the Open tasks and
+        Push Button; Soccer and Sweep Into score the object's distance to its goal."""
+        return self.progress(replace(s, ee=s.ee * 0.0 + FAR_AWAY))
+
+    def gripper_distance(self, s: State):
+        """(N,) metres from the gripper centre to the task's object (its first site,
+        ``sites[0]``: the handle, the button top, the ball, the cube)."""
+        return xp_norm(s.ee - s.site_pos[:, 0])
 
     # -- scripted expert --------------------------------------------------------------------
     def expert_targets(self, s: State):
