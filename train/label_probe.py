@@ -26,7 +26,8 @@ Rules (the oracle of train/labelers.py, what it compares):
   margin0.01    the same, -1 when both states have the same success and differ by <= 0.01
   object        the task part only (what a robot-free frame shows), -1 when equal within 1e-3
   dist0.02      the progress, but -1 where the eye could not tell: same success, the same task
-                part (within 1e-3) and gripper-object distances within 2 cm of each other
+                part (within 1e-3) and gripper-object distances within 2 cm of each other (the
+                oracle's ``visible`` rule, rapid.py --oracle-rule visible)
 
 Rounds: ``--rounds`` rounds of 40 pairs drawn uniformly from the training frames of the phase
 (``--phase seed``: seed frames only; ``early``: seed and early frames), ``RewardEnsemble.train_round``
@@ -61,7 +62,6 @@ SCENES = {
     "hidden-fixed": dict(hide_robot=True, randomize_objects=False, home_noise=0.1),
 }
 RULES = ("progress", "margin0.01", "object", "dist0.02")
-FAR = 100.0  # m: a gripper this far away has no reach term left in any task's progress
 
 
 def spearman(x, y) -> float:
@@ -82,11 +82,8 @@ def spearman(x, y) -> float:
 
 
 def task_progress(venv) -> np.ndarray:
-    """The task part of the progress: the task's own ``progress`` with the gripper moved far away
-    (every task's reach kernel is ~0 there), i.e. what the object's state alone scores."""
-    s = venv.state()
-    s.ee = np.full_like(np.asarray(s.ee), FAR)
-    return np.asarray(venv.task.progress(s), dtype=np.float64)
+    """The task part of the progress (``Task.task_progress``): what the object's state alone scores."""
+    return np.asarray(venv.visible_state()["task_progress"], dtype=np.float64)
 
 
 def collect(task: str, scene: dict, envs: int, kind: str, seed: int):
@@ -113,8 +110,7 @@ def collect(task: str, scene: dict, envs: int, kind: str, seed: int):
             out["task"].append(task_progress(venv))
             out["success"].append(np.asarray(info["success"], bool))
             out["env"].append(np.arange(envs))
-            s = venv.state()
-            out["dist"].append(np.linalg.norm(np.asarray(s.ee) - np.asarray(s.site_pos)[:, 0], axis=1))
+            out["dist"].append(np.asarray(venv.visible_state()["gripper_distance"], dtype=np.float64))
     finally:
         env.close()
     return {k: np.concatenate(v) for k, v in out.items()}
@@ -134,9 +130,8 @@ def envelope(task: str, scene: dict, envs: int, seed: int) -> dict:
         env.reset(seed=seed)
         for _ in range(2 * int(venv.max_episode_steps)):
             env.step(rng.uniform(-1, 1, (envs, 8)).astype(np.float32))
-            s = venv.state()
-            ee.append(np.array(s.ee))
-            dist.append(np.linalg.norm(np.asarray(s.ee) - np.asarray(s.site_pos)[:, 0], axis=1))
+            ee.append(np.array(venv.state().ee))
+            dist.append(np.asarray(venv.visible_state()["gripper_distance"], dtype=np.float64))
             task_max = max(task_max, float(task_progress(venv).max()))
         obj = np.asarray(venv.state().site_pos)[:, 0].mean(0)
     finally:
@@ -153,14 +148,11 @@ def labels_for(rule: str, d: dict, ia: np.ndarray, ib: np.ndarray) -> np.ndarray
         oracle = OracleLabeler(equal=1e-3)
         return oracle.label(d["frames"][ia], d["frames"][ib], d["task"][ia], d["task"][ib],
                             d["success"][ia], d["success"][ib])
-    oracle = OracleLabeler(equal=0.01 if rule == "margin0.01" else 0.0)
-    y = oracle.label(d["frames"][ia], d["frames"][ib], d["progress"][ia], d["progress"][ib],
-                     d["success"][ia], d["success"][ib])
-    if rule == "dist0.02":
-        unseen = ((d["success"][ia] == d["success"][ib]) & (np.abs(d["task"][ia] - d["task"][ib]) <= 1e-3)
-                  & (np.abs(d["dist"][ia] - d["dist"][ib]) < 0.02))
-        y = np.where(unseen, -1, y)
-    return y
+    oracle = OracleLabeler(equal=0.01 if rule == "margin0.01" else 0.0,
+                           rule="visible" if rule == "dist0.02" else "progress", visible_dist=0.02)
+    view = [{"task_progress": d["task"][i], "gripper_distance": d["dist"][i]} for i in (ia, ib)]
+    return oracle.label(d["frames"][ia], d["frames"][ib], d["progress"][ia], d["progress"][ib],
+                        d["success"][ia], d["success"][ib], *view)
 
 
 def probe(d: dict, train_idx: np.ndarray, held: np.ndarray, rule: str, rounds: int, seed: int, meta: dict,
