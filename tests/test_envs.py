@@ -281,7 +281,7 @@ def test_task_functions_run_on_torch_tensors(task_id):
     t = type(s)(**{k: None if v is None else torch.as_tensor(np.asarray(v), dtype=torch.float32)
                    for k, v in vars(s).items()})
     task = env.unwrapped.task
-    for fn in (task.object_obs, task.progress):
+    for fn in (task.object_obs, task.progress, task.task_progress, task.gripper_distance):
         np.testing.assert_allclose(fn(t).numpy(), np.asarray(fn(s)), atol=1e-5)
     assert fn(t).dtype == torch.float32
     assert task.success(t).numpy().tolist() == np.asarray(task.success(s)).tolist()

@@ -19,6 +19,11 @@ def test_expert_solves_task(task_id):
     assert not info["success"].any()
     solved = np.zeros(EPISODES, bool)
     start_progress = info["progress"].copy()
+    start_view = env.unwrapped.visible_state()
+    s = env.unwrapped.state()
+    np.testing.assert_allclose(start_view["gripper_distance"], np.linalg.norm(s.ee - s.site_pos[:, 0], axis=1))
+    assert start_view["gripper_distance"].min() > 0.1          # the arm starts away from the object
+    assert (start_view["task_progress"] < start_progress).all()  # the reach term is taken out
     for _ in range(LIMIT):
         obs, _, _, trunc, info = env.step(experts.expert_action(env))
         assert not trunc.any()
@@ -29,6 +34,10 @@ def test_expert_solves_task(task_id):
     # progress is privileged shaping: it must end higher than it started and reach 1 on success
     assert info["progress"][info["success"]].min(initial=1.0) > 0.95
     assert info["progress"].mean() > start_progress.mean() + 0.3
+    # the object's part: what the visible oracle reads; near 1 where solved, whatever the gripper does
+    view = env.unwrapped.visible_state()
+    assert view["task_progress"][info["success"]].min(initial=1.0) > 0.9
+    assert view["gripper_distance"][info["success"]].max(initial=0.0) < 0.25   # Soccer: the ball rolled on
     env.close()
 
 

@@ -57,6 +57,10 @@ def test_parity_with_cpu_backend(pair):
         np.testing.assert_allclose(w.unwrapped._qpos.numpy(), cpu_qpos(c), atol=2e-4)
         np.testing.assert_allclose(ow.numpy(), oc, atol=2e-3)
         np.testing.assert_allclose(iw["progress"].numpy(), ic["progress"], atol=1e-3)
+        vw, vc = w.unwrapped.visible_state(), c.unwrapped.visible_state()
+        for k in ("task_progress", "gripper_distance"):
+            assert isinstance(vw[k], torch.Tensor)
+            np.testing.assert_allclose(vw[k].numpy(), vc[k], atol=1e-3)
         assert iw["success"].tolist() == ic["success"].tolist()
         assert torch.all(rw == 0) and not tw.any()
     # frames: the same scene from the same task camera, drawn by the ray tracer and by OpenGL
