@@ -17,8 +17,8 @@ Progress has the same structure in every task (franka_pref_envs/tasks/*.py):
 
 ``reach`` scores how close the gripper is to where it acts, ``done`` how far the task itself has
 got (drawer pulled, button pressed, ball at the goal, ...). Only ``reach`` reads the gripper
-position, so ``done`` is the progress of the same state with the gripper moved 1 km away
-(``progress_parts``); ``reach`` follows from the formula.
+position, so ``done`` is the progress of the same state with the gripper moved out of reach
+(``Task.task_progress``, in ``progress_parts``); ``reach`` follows from the formula.
 
 Rollouts (``--episodes`` of each, full episodes, ``--num-envs`` envs at a time; every kind starts
 from the same seeded resets, so the classes differ by behaviour, not by scene):
@@ -82,7 +82,6 @@ from rapid import IMAGE_SIZE  # noqa: E402  (the frames rapid.py stores and scor
 HOVER_EPS = 0.002      # done may rise this much above its reset value before the hover holds
 REACHED_MIN = 0.5      # "reached": reach at least this (tolerance(d, 0.15) = 0.5 at d = 5 cm)
 NOT_DONE_MAX = 0.02    # "not done": done at most this much above its value at reset
-FAR = 1000.0           # m: the gripper moved this far away has reach ~0 (done is what remains)
 SCENE_DEFAULTS = {"hide_robot": False, "randomize_objects": True, "home_noise": 0.0}
 CLASSES = ("random", "expert, in progress", "reached, not done", "done")
 COLORS = {"random": "tab:gray", "expert, in progress": "tab:blue", "reached, not done": "tab:orange",
@@ -210,12 +209,11 @@ def _r(x, digits: int = 5):
 # rollouts
 # --------------------------------------------------------------------------------------------
 def progress_parts(task, s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(progress, reach, done) of a batched state: ``done`` = the progress with the gripper far
-    away (only reach reads it), ``reach`` from progress = 0.25 reach (1 - done) + done."""
-    import dataclasses
-
+    """(progress, reach, done) of a batched state: ``done`` = the progress with the gripper out
+    of reach (``Task.task_progress``: only reach reads it), ``reach`` from progress =
+    0.25 reach (1 - done) + done."""
     p = np.asarray(task.progress(s), np.float64)
-    done = np.asarray(task.progress(dataclasses.replace(s, ee=s.ee + FAR)), np.float64)
+    done = np.asarray(task.task_progress(s), np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         reach = np.where(done < 1, (p - done) / (0.25 * (1 - done)), 1.0)
     return p, np.clip(reach, 0.0, 1.0), done
