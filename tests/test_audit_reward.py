@@ -23,7 +23,7 @@ TINY = ["--env", "FrankaPushButton-v0", "--num-envs", "2", "--total-steps", "600
         "--query-every", "200", "--pairs-per-round", "8", "--query-pool", "200", "--eval-every", "600",
         "--eval-episodes", "2", "--batch-size", "32", "--first-updates", "5", "--updates-per-step", "0.25",
         "--replay-capacity", "2000", "--reward-epochs", "2", "--device", "cpu", "--no-progress-bar",
-        "--no-tensorboard", "--labeler", "oracle", "--hide-robot"]
+        "--no-tensorboard", "--labeler", "oracle", "--oracle-rule", "progress", "--hide-robot"]
 
 
 @pytest.fixture(scope="module")

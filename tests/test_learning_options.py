@@ -21,7 +21,7 @@ TINY = ["--env", "FrankaPushButton-v0", "--num-envs", "2", "--seed-steps", "200"
         "--pairs-per-round", "8", "--eval-every", "400", "--eval-episodes", "2", "--eval-envs", "2",
         "--batch-size", "32", "--first-updates", "5", "--updates-per-step", "0.25",
         "--replay-capacity", "2000", "--reward-epochs", "2", "--device", "cpu", "--no-progress-bar",
-        "--no-tensorboard", "--labeler", "oracle", "--anchors", "32"]
+        "--no-tensorboard", "--labeler", "oracle", "--oracle-rule", "progress", "--anchors", "32"]
 
 
 def _jsonl(path):
@@ -163,7 +163,7 @@ def test_scale_free_stability_ignores_shifts_and_measures_in_half_ranges():
 def test_linear_head_makes_the_stability_check_scale_free():
     args = rapid.parse_args(["--config", "C5", "--reward-output", "linear"])
     assert rapid.make_stability(args).scale_free
-    assert not rapid.make_stability(rapid.parse_args(["--config", "C5"])).scale_free
+    assert not rapid.make_stability(rapid.parse_args(["--config", "C5", "--reward-output", "tanh"])).scale_free
 
 
 def test_scene_flags_reach_the_envs_and_the_config(tmp_path):

@@ -26,7 +26,7 @@ TINY = ["--env", "FrankaOpenDrawer-v0", "--num-envs", "2", "--seed-steps", "200"
         "--pairs-per-round", "8", "--query-pool", "200", "--eval-every", "300", "--eval-episodes", "2",
         "--batch-size", "32", "--first-updates", "5", "--updates-per-step", "0.25",
         "--replay-capacity", "2000", "--reward-epochs", "2", "--device", "cpu", "--no-progress-bar",
-        "--no-tensorboard", "--labeler", "oracle"]
+        "--no-tensorboard", "--labeler", "oracle", "--oracle-rule", "progress"]
 
 
 def _jsonl(path):

@@ -379,7 +379,8 @@ class OracleLabeler(Labeler):
         """(n,) bool: the pairs whose frames the ``visible`` rule cannot tell apart."""
         if view_a is None or view_b is None or any(k not in v for v in (view_a, view_b) for k in VIEW_KEYS):
             raise ValueError("the oracle's 'visible' rule needs view_a and view_b with task_progress and "
-                             "gripper_distance (the env's visible_state()) for both states")
+                             "gripper_distance (the env's visible_state()) for both states; for pairs stored "
+                             "without them use --oracle-rule progress")
         ta, tb, da, db = (np.asarray(v[k], dtype=np.float64).reshape(n)
                           for k in ("task_progress", "gripper_distance") for v in (view_a, view_b))
         same = (success_a == success_b) & (np.abs(ta - tb) <= self.visible_task)
@@ -458,10 +459,10 @@ def add_labeler_args(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("labeller")
     g.add_argument("--labeler", choices=["oracle", "vlm"], default="oracle",
                    help="who answers the comparisons: the scripted oracle on privileged progress (default) or a VLM")
-    g.add_argument("--oracle-rule", choices=ORACLE_RULES, default="progress",
-                   help="oracle: which pairs it answers: 'visible' (a VLM's stand-in: -1 where the frames look alike: same "
-                        "success and object state, gripper distances within --oracle-visible-dist) or 'progress' (every "
-                        "pair, by the privileged progress, however small the difference)")
+    g.add_argument("--oracle-rule", choices=ORACLE_RULES, default="visible",
+                   help="oracle: which pairs it answers: 'visible' (default; a VLM's stand-in: -1 where the frames look "
+                        "alike: same success and object state, gripper distances within --oracle-visible-dist) or "
+                        "'progress' (every pair, by the privileged progress, however small the difference)")
     g.add_argument("--oracle-visible-dist", type=float, default=0.02,
                    help="oracle, 'visible' rule: gripper-object distances closer than this (m) look alike (default 0.02)")
     g.add_argument("--oracle-equal", type=float, default=0.0,
@@ -496,7 +497,7 @@ def make_labeler(args, goal_phrase: str, run_dir: pathlib.Path | str | None) -> 
             seed=getattr(args, "seed", 0),
             prompt=prompt,
             oracle_like=like,
-            rule=getattr(args, "oracle_rule", "progress"),
+            rule=getattr(args, "oracle_rule", "visible"),
             visible_dist=getattr(args, "oracle_visible_dist", 0.02),
             gripper_visible=not getattr(args, "hide_robot", False),
         )

@@ -226,7 +226,8 @@ def oracle_label(pa, pb, sa, sb) -> np.ndarray:
 
 
 def collect_frames(task: str, num_envs: int, episodes: int, frame_every: int, seed: int):
-    """Roll out the mixed policies and keep every ``frame_every``-th frame with its progress/success."""
+    """Roll out the mixed policies and keep every ``frame_every``-th frame with its progress/success
+    and its view (the env's ``visible_state()``, columns ``labelers.VIEW_KEYS``)."""
     import gymnasium
 
     import franka_pref_envs  # noqa: F401  (registers the ids)
@@ -236,7 +237,7 @@ def collect_frames(task: str, num_envs: int, episodes: int, frame_every: int, se
     env = gymnasium.make_vec(task, num_envs=num_envs, render_mode="rgb_array")
     goal = env.unwrapped.goal_phrase
     steps = int(env.unwrapped.max_episode_steps)
-    frames, progress, success = [], [], []
+    frames, progress, success, views = [], [], [], []
     kinds = [ROLLOUT_KINDS[i % len(ROLLOUT_KINDS)] for i in range(num_envs)]
     noise = np.array([float(k[5:]) if k.startswith("noisy") else 0.0 for k in kinds])[:, None]
     is_random = np.array([k == "random" for k in kinds])
@@ -252,9 +253,11 @@ def collect_frames(task: str, num_envs: int, episodes: int, frame_every: int, se
                     frames.append(np.array(env.unwrapped.render_batch()))
                     progress.append(np.asarray(info["progress"], np.float64).copy())
                     success.append(np.asarray(info["success"], bool).copy())
+                    v = env.unwrapped.visible_state()
+                    views.append(np.stack([np.asarray(v[k], np.float64) for k in labelers.VIEW_KEYS], 1))
     finally:
         env.close()
-    return (np.concatenate(frames), np.concatenate(progress), np.concatenate(success), goal)
+    return (np.concatenate(frames), np.concatenate(progress), np.concatenate(success), goal, np.concatenate(views))
 
 
 def sample_pairs(progress, success, n_pairs: int, rng, clear_margin: float = 0.2, ambiguous_margin: float = 0.03,
@@ -307,10 +310,10 @@ def sample_pairs(progress, success, n_pairs: int, rng, clear_margin: float = 0.2
 def cmd_build(args) -> dict:
     rng = np.random.default_rng(args.seed)
     parts = {k: [] for k in ("images_a", "images_b", "progress_a", "progress_b", "success_a", "success_b",
-                             "oracle_label", "clear", "task", "goal")}
+                             "view_a", "view_b", "oracle_label", "clear", "task", "goal")}
     for t, task in enumerate(args.tasks):
         t0 = time.perf_counter()
-        frames, prog, succ, goal = collect_frames(task, args.num_envs, args.episodes, args.frame_every, args.seed + 17 * t)
+        frames, prog, succ, goal, view = collect_frames(task, args.num_envs, args.episodes, args.frame_every, args.seed + 17 * t)
         idx, clear = sample_pairs(prog, succ, args.pairs_per_task, rng, args.clear_margin, args.ambiguous_margin, frames)
         i, j = idx[:, 0], idx[:, 1]
         parts["images_a"].append(frames[i])
@@ -319,6 +322,8 @@ def cmd_build(args) -> dict:
         parts["progress_b"].append(prog[j])
         parts["success_a"].append(succ[i])
         parts["success_b"].append(succ[j])
+        parts["view_a"].append(view[i])
+        parts["view_b"].append(view[j])
         parts["oracle_label"].append(oracle_label(prog[i], prog[j], succ[i], succ[j]))
         parts["clear"].append(clear)
         parts["task"].append(np.array([task] * len(idx)))
@@ -335,6 +340,14 @@ def cmd_build(args) -> dict:
     np.savez_compressed(out, meta=np.array(json.dumps(meta)), **data)
     print(f"wrote {len(data['clear'])} pairs to {out}")
     return meta
+
+
+def pair_views(data: dict, rows) -> tuple:
+    """``view_a``, ``view_b`` of the labeller (the oracle's visible rule) for ``rows`` of a pairs
+    file; (None, None) for a file built before they were stored."""
+    if "view_a" not in data:
+        return None, None
+    return tuple({k: data[f"view_{side}"][rows][:, c] for c, k in enumerate(labelers.VIEW_KEYS)} for side in "ab")
 
 
 def load_pairs(path) -> dict:
@@ -399,7 +412,7 @@ def cmd_run(args) -> dict:
             for s in range(0, len(idx), args.batch):
                 b = idx[s:s + args.batch]
                 pred[b] = lab.label(data["images_a"][b], data["images_b"][b], data["progress_a"][b], data["progress_b"][b],
-                                    data["success_a"][b], data["success_b"][b])
+                                    data["success_a"][b], data["success_b"][b], *pair_views(data, b))
         except labelers.LabelingStopped as e:
             pred[b] = e.labels
             stopped = e.reason
@@ -448,7 +461,7 @@ def oracle_shares(data: dict, args) -> dict:
     ns = argparse.Namespace(**{**vars(args), "oracle_like": None, "oracle_mistake": 0.0, "labeler": "oracle"})
     lab = labelers.make_labeler(ns, "calibration", None)
     pred = lab.label(data["images_a"], data["images_b"], data["progress_a"], data["progress_b"],
-                     data["success_a"], data["success_b"])
+                     data["success_a"], data["success_b"], *pair_views(data, slice(None)))
     truth = data["oracle_label"]
     nc = int(clear.sum())
     if not nc:
@@ -474,7 +487,7 @@ def realised_accuracy(data: dict, mistake: float, seeds, args) -> list[float]:
             for s in range(0, len(idx), args.batch):
                 b = idx[s:s + args.batch]
                 pred[b] = lab.label(data["images_a"][b], data["images_b"][b], data["progress_a"][b], data["progress_b"][b],
-                                    data["success_a"][b], data["success_b"][b])
+                                    data["success_a"][b], data["success_b"][b], *pair_views(data, b))
         out.append(float(np.mean(pred[clear] == data["oracle_label"][clear])))
     return out
 
@@ -621,7 +634,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--limit", type=int, default=0, help="only the first N pairs (0 = all)")
     r.add_argument("--seed", type=int, default=0)
     labelers.add_labeler_args(r)
-    r.set_defaults(label_cache=None)
+    # the benchmark scores labellers against the privileged oracle's answers, and its published
+    # rows are the progress rule's; --oracle-rule visible needs a pairs file built with the views
+    r.set_defaults(label_cache=None, oracle_rule="progress")
     # short aliases of the labeller flags named in the issue
     r.add_argument("--model", dest="vlm_model", default=argparse.SUPPRESS, help="alias of --vlm-model")
     r.add_argument("--base-url", dest="vlm_base_url", default=argparse.SUPPRESS, help="alias of --vlm-base-url")
@@ -639,7 +654,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", default=None, help="calibration JSON")
     c.add_argument("--seed", type=int, default=0)
     labelers.add_labeler_args(c)
-    c.set_defaults(func=cmd_calibrate)
+    c.set_defaults(func=cmd_calibrate, oracle_rule="progress")
 
     o = sub.add_parser("overhead", help="time the labeller against a local server that answers at once")
     o.add_argument("--comparisons", type=int, default=400)
