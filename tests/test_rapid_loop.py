@@ -110,6 +110,7 @@ def test_kill_and_resume_reuses_stored_labels(tmp_path):
 
     second = _run(["--resume", str(run)])
     assert second.returncode == 0, second.stderr[-3000:]
+    assert "empty replay buffer" not in second.stderr          # the small buffer was kept
     labels = _jsonl(run / "labels.jsonl")
     keys = [(r["round"], r["pair"]) for r in labels]
     assert len(keys) == len(set(keys))                      # no pair was labelled twice
@@ -143,6 +144,19 @@ class StoppingOracle(labelers.OracleLabeler):
             done = np.arange(n) < n // 2
             raise labelers.LabelingStopped("402: out of credits", labels=np.where(done, labels, -1), done=done)
         return labels
+
+
+def test_resume_without_the_buffer_says_so(tmp_path):
+    run = tmp_path / "run"
+    first = _run(TINY + ["--total-steps", "900", "--run-dir", str(run), "--checkpoint-buffer-gb", "0",
+                         "--debug-kill-after-round", "3"])
+    assert first.returncode == -9, first.stderr[-2000:]
+    assert not (run / "replay.npz").exists()
+    second = _run(["--resume", str(run)])
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "empty replay buffer" in second.stderr and "--checkpoint-buffer-gb 0" in second.stderr
+    resume = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "resume"][0]
+    assert resume["buffer_restored"] == 0
 
 
 def test_labeler_stop_then_resume(tmp_path, monkeypatch):

@@ -928,6 +928,11 @@ class Trainer:
             torch.cuda.set_rng_state(state["cuda_rng"], self.device)
         if state["buffer_saved"] and (self.run / "replay.npz").exists():
             self.buffer.load(self.run / "replay.npz")
+        else:
+            print(f"rapid.py: warning: resuming {self.run.path} with an empty replay buffer: the checkpoint "
+                  f"did not keep it (it held more than --checkpoint-buffer-gb {self.args.checkpoint_buffer_gb:g} "
+                  "GB); the policy, the reward model, the labels and the counters are restored, the "
+                  "transitions are collected anew", file=sys.stderr)
         # labeller calls: everything earlier processes asked for, including rounds after the
         # checkpoint (their events are on disk even though the checkpoint predates them)
         events = self.run.read_jsonl("events.jsonl")
