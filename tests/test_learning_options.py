@@ -184,3 +184,54 @@ def test_replay_capacity_default_follows_the_device(tmp_path):
     trainer = _trainer(argv + ["--total-steps", "200", "--run-dir", str(tmp_path / "run")])
     assert trainer.args.replay_capacity == 100_000 and trainer.buffer.capacity == 100_000
     trainer.env.close(), trainer.eval_env.close()
+
+
+def test_centre_on_shifts_the_reward_and_survives_copies_and_checkpoints():
+    from reward_model import RewardEnsemble
+    ens = RewardEnsemble(3, 128, seed=0, output="linear")
+    rng = np.random.default_rng(0)
+    ref = rng.integers(0, 256, (6, 128, 128, 3), dtype=np.uint8)
+    other = rng.integers(0, 256, (4, 128, 128, 3), dtype=np.uint8)
+    raw_ref, raw_other = ens.reward(ref), ens.reward(other)
+    offset = ens.centre_on(ref)
+    assert offset == pytest.approx(float(raw_ref.double().mean()), abs=1e-7)
+    assert float(ens.reward(ref).double().mean()) == pytest.approx(0.0, abs=1e-6)
+    torch.testing.assert_close(ens.reward(other), raw_other - offset)            # the same shift for every frame
+    torch.testing.assert_close(ens.reward(other, centred=False), raw_other)      # the raw path is unchanged
+    assert ens.accuracy(ref[:4], other, np.array([0, 1, 1, 0])) == ens.accuracy(ref[:4], other, np.array([0, 1, 1, 0]))
+    copy = ens.inference_copy()
+    torch.testing.assert_close(copy.reward(other), ens.reward(other))
+    fresh = RewardEnsemble(3, 128, seed=1, output="linear")
+    fresh.load_state_dict(ens.state_dict())
+    assert fresh.offset == offset
+    copy.offset = 0.0
+    copy.copy_weights_from(ens)
+    assert copy.offset == offset
+
+
+@pytest.mark.parametrize("stability", [True, False])
+def test_reward_centre_keeps_the_anchor_frames_at_zero(tmp_path, stability):
+    run = tmp_path / "run"
+    argv = TINY + ["--total-steps", "600", "--reward-output", "linear", "--reward-centre", "anchors",
+                   "--run-dir", str(run)] + (["--stability"] if stability else ["--no-stability"])
+    trainer = _trainer(argv)
+    trainer.train()
+    updates = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "reward_update"]
+    assert "centre_offset" not in updates[0]["reward_train"]                  # the first round is not trained on
+    offsets = [u["reward_train"]["centre_offset"] for u in updates[1:]]
+    assert len(offsets) == 4 and len(set(offsets)) == 4                       # set again after every update
+    assert trainer.ensemble.offset == pytest.approx(offsets[-1], abs=1e-6)
+    images = trainer.centre_images
+    assert images is not None and len(images) == 32
+    if stability:
+        assert images is trainer.stability.anchor_images                     # the same frames as the anchors
+    assert float(trainer.ensemble.reward(images).double().mean()) == pytest.approx(0.0, abs=1e-5)
+    # what SAC learns from is centred too: the whole buffer was relabelled after the last update
+    idx = trainer.buffer.stored_indices()
+    torch.testing.assert_close(trainer.buffer.reward[idx], trainer.ensemble.reward(trainer.buffer.images[idx]),
+                               atol=1e-5, rtol=1e-5)
+    # a resumed run centres on the same frames
+    resumed = _trainer(["--resume", str(run)])
+    resumed.load_checkpoint()
+    torch.testing.assert_close(resumed.centre_images.cpu(), images.cpu())
+    assert resumed.ensemble.offset == trainer.ensemble.offset

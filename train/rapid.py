@@ -176,6 +176,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--reward-output", choices=["tanh", "linear"], default="tanh",
                    help="the reward head's output: tanh (bounded to (-1, 1), the paper's) or linear (unbounded, "
                         "so that the Bradley-Terry fit need not saturate the reward to separate pairs)")
+    g.add_argument("--reward-centre", choices=["none", "anchors"], default="none",
+                   help="beyond the paper: after each trained reward update, shift the reward so that fixed "
+                        "seed-phase frames (the stability anchors, --anchors of them) score 0 on average "
+                        "(changes no preference; keeps an unbounded reward from drifting under SAC's critic)")
     g.add_argument("--train-first-round", action=argparse.BooleanOptionalAction, default=False,
                    help="train the reward model on the first round's labels at once (the paper's code does not: "
                         "its first labels are trained on from the second round on, with the next round's)")
@@ -473,13 +477,7 @@ class StabilityMonitor:
         self.last: dict = {}
 
     def set_anchors(self, buffer: ReplayBuffer) -> None:
-        stored = buffer.stored_indices()
-        n = min(self.n_anchors, len(stored))
-        if n < 2:
-            raise RuntimeError("stability anchors need at least two stored images")
-        pick = torch.linspace(0, len(stored) - 1, n, device=stored.device).round().long()
-        self.anchor_slots = stored[pick].cpu()
-        self.anchor_images = buffer.images[stored[pick]].clone()
+        self.anchor_slots, self.anchor_images = evenly_spaced(buffer, self.n_anchors)
 
     def observe(self, predictions: torch.Tensor) -> bool:
         """Record the anchor rewards of one reward update; True once the model counts as stable."""
@@ -511,7 +509,7 @@ class StabilityMonitor:
         """The Trainer's seam: called after every reward update."""
         if self.anchor_images is None:
             self.set_anchors(buffer)
-        return self.observe(ensemble.reward(self.anchor_images))
+        return self.observe(ensemble.reward(self.anchor_images, centred=False))
 
     def skip(self, buffer: ReplayBuffer, reason: str) -> None:
         """A round that is not a check (see the class docstring): the anchors are taken if this
@@ -530,6 +528,17 @@ class StabilityMonitor:
         self.anchor_images = None if images is None else images.to(device)
         self.anchor_slots, self.previous = state["anchor_slots"], state["previous"]
         self.streak, self.checks, self.last = int(state["streak"]), int(state["checks"]), dict(state["last"])
+
+
+def evenly_spaced(buffer: ReplayBuffer, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n`` stored entries evenly spaced over the replay buffer: their slots (CPU) and a copy of
+    their images (the stability anchors, and the frames ``--reward-centre`` centres on)."""
+    stored = buffer.stored_indices()
+    n = min(int(n), len(stored))
+    if n < 2:
+        raise RuntimeError("anchor frames need at least two stored images")
+    pick = torch.linspace(0, len(stored) - 1, n, device=stored.device).round().long()
+    return stored[pick].cpu(), buffer.images[stored[pick]].clone()
 
 
 def make_stability(args: argparse.Namespace) -> StabilityMonitor | None:
@@ -834,6 +843,8 @@ class Trainer:
         # the three seams of the RAPID components
         self.schedule = make_schedule(args)        # component 1
         self.stability = make_stability(args)      # component 3
+        # --reward-centre anchors: the frames the reward is centred on (the anchors when stability is on)
+        self.centre_images: torch.Tensor | None = None
         self.pool = make_pool(args)                # component 4
 
         # counters (all in the checkpoint)
@@ -888,6 +899,8 @@ class Trainer:
             "sac": self.agent.state_dict(), "reward": self.ensemble.state_dict(),
             "schedule": self.schedule.state_dict(),
             "stability": None if self.stability is None else self.stability.state_dict(),
+            "centre_images": (None if self.centre_images is None or self.stability is not None
+                              else self.centre_images.cpu()),
             "counters": {k: getattr(self, k) for k in ("env_steps", "rounds_done", "pairs_asked", "labeled_once",
                                                         "frozen", "freeze_step", "next_query", "next_eval", "evals",
                                                         "last_eval_step", "pending_transitions", "schedule_logged")},
@@ -915,6 +928,10 @@ class Trainer:
         self.schedule.load_state_dict(state["schedule"])
         if self.stability is not None and state.get("stability") is not None:
             self.stability.load_state_dict(state["stability"], self.device)
+        if self.args.reward_centre == "anchors":
+            saved = state.get("centre_images")
+            self.centre_images = (saved.to(self.device) if saved is not None
+                                  else None if self.stability is None else self.stability.anchor_images)
         for k, v in state["counters"].items():
             setattr(self, k, v)
         if self.frozen and self.args.drop_images_after_freeze:
@@ -1070,6 +1087,7 @@ class Trainer:
             ia, ib, y = self.labels.dataset(range(self.rounds_done))
             train = self.ensemble.train_round(ia, ib, y, epochs=a.reward_epochs, batch_size=a.reward_batch,
                                               early_stop_acc=a.reward_early_stop, rng=self.rng)
+            self.centre_reward(train)
         else:
             train = {"trained": False, "reason": "first round: its labels are trained on from the next round on"}
         train_s = time.time() - t
@@ -1080,6 +1098,23 @@ class Trainer:
         self.timers.totals["reward_train"] += train_s
         self.timers.totals["relabel"] += relabel_s
         self.reward_updated(r, train, relabelled, train_s, relabel_s)
+
+    def centre_reward(self, train: dict) -> None:
+        """``--reward-centre anchors``, after a reward update and before its relabelling: shift the
+        reward so that the centre frames (the stability anchors, else frames picked the same way
+        at the first update) score 0 on average. Bradley-Terry fixes the reward only up to a
+        constant, which drifts from round to round; under SAC a drift of the constant moves every
+        Q target by drift / (1 - discount). The offset goes into ``train`` (the round's event)."""
+        if self.args.reward_centre != "anchors":
+            return
+        if self.centre_images is None:
+            if self.stability is not None:
+                if self.stability.anchor_images is None:
+                    self.stability.set_anchors(self.buffer)
+                self.centre_images = self.stability.anchor_images
+            else:
+                self.centre_images = evenly_spaced(self.buffer, self.args.anchors)[1]
+        train["centre_offset"] = round(self.ensemble.centre_on(self.centre_images, self.args.relabel_batch), 6)
 
     def reward_updated(self, r: int, train: dict, relabelled: int, train_s: float, relabel_s: float,
                        **extra) -> None:
@@ -1135,6 +1170,7 @@ class Trainer:
                 return
             job.update(phase="relabel", train_s=time.time() - job["t0"], trained_at_steps=self.env_steps,
                        t1=time.time(), total_then=self.buffer.total_added, event=None)
+            self.centre_reward(job["train"].stats)
             t = time.time()
             stream = self._reward_stream
             if stream is not None:

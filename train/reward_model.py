@@ -292,6 +292,9 @@ class RewardEnsemble:
         self._loss_sum = torch.zeros((), device=self.device)
         self._correct = torch.zeros((), dtype=torch.long, device=self.device)
         self.rounds_trained = 0
+        # subtracted from the ensemble-mean reward that ``reward`` returns (``centre_on``): a
+        # Bradley-Terry reward is fixed only up to a constant, so this changes no preference
+        self.offset = 0.0
 
     def _adam_step(self) -> None:
         self.opt.step()
@@ -316,9 +319,17 @@ class RewardEnsemble:
             return torch.zeros((self.n_members, 0), device=self.device)
         return torch.cat(out, dim=1)
 
-    def reward(self, images, batch_size: int = 256) -> torch.Tensor:
-        """Ensemble-mean reward (B,) for uint8 images (B, H, W, 3)."""
-        return self.member_rewards(images, batch_size).mean(0)
+    def reward(self, images, batch_size: int = 256, centred: bool = True) -> torch.Tensor:
+        """Ensemble-mean reward (B,) for uint8 images (B, H, W, 3), less ``offset`` (unless not
+        ``centred``)."""
+        r = self.member_rewards(images, batch_size).mean(0)
+        return r - self.offset if centred and self.offset else r
+
+    def centre_on(self, images, batch_size: int = 256) -> float:
+        """Set ``offset`` to the mean raw reward of ``images`` (fixed reference frames), so that
+        they score 0 on average from now on; returns the offset."""
+        self.offset = float(self.reward(images, batch_size, centred=False).double().mean()) if len(images) else 0.0
+        return self.offset
 
     @torch.no_grad()
     def features(self, images, batch_size: int = 256) -> torch.Tensor:
@@ -405,7 +416,7 @@ class RewardEnsemble:
         """A scoring-only ensemble with a copy of the current weights (``reward``, ``member_rewards``
         and ``features`` work; it cannot train). ``copy_weights_from`` refreshes it."""
         c = object.__new__(RewardEnsemble)
-        for k in ("device", "bf16_inference", "bf16_training", "n_members", "image_size", "channels_last"):
+        for k in ("device", "bf16_inference", "bf16_training", "n_members", "image_size", "channels_last", "offset"):
             setattr(c, k, getattr(self, k))
         c.net = copy.deepcopy(self.net).eval()
         for p_ in c.net.parameters():
@@ -416,6 +427,7 @@ class RewardEnsemble:
     def copy_weights_from(self, other: "RewardEnsemble") -> None:
         for mine, theirs in zip(self.net.parameters(), other.net.parameters()):
             mine.copy_(theirs)
+        self.offset = other.offset
 
     @torch.no_grad()
     def accuracy(self, images_a, images_b, labels) -> float:
@@ -431,7 +443,7 @@ class RewardEnsemble:
     # -- checkpointing
     def state_dict(self) -> dict:
         return {"net": self.net.state_dict(), "opt": self.opt.state_dict(),
-                "rounds_trained": self.rounds_trained, "output": self.net.output}
+                "rounds_trained": self.rounds_trained, "output": self.net.output, "offset": self.offset}
 
     def load_state_dict(self, state: dict) -> None:
         if "members" in state:
@@ -443,6 +455,7 @@ class RewardEnsemble:
         self.net.load_state_dict(state["net"])
         common.load_optimizer_state(self.opt, state["opt"])
         self.rounds_trained = int(state["rounds_trained"])
+        self.offset = float(state.get("offset", 0.0))
         if self._graphs is not None:
             self._graphs.drop()    # the optimiser's state tensors were replaced
 
