@@ -235,3 +235,31 @@ def test_reward_centre_keeps_the_anchor_frames_at_zero(tmp_path, stability):
     resumed.load_checkpoint()
     torch.testing.assert_close(resumed.centre_images.cpu(), images.cpu())
     assert resumed.ensemble.offset == trainer.ensemble.offset
+
+
+def test_stability_on_growing_frames_compares_what_both_checks_scored():
+    mon = rapid.StabilityMonitor(patience=1)
+    base = torch.linspace(-1, 1, 10, dtype=torch.float64)
+    assert not mon.observe(base) and mon.last["frames"] == 10
+    # four new frames, the old ten unchanged: stable however the new ones score
+    assert mon.observe(torch.cat([base, torch.tensor([5.0, -5.0, 3.0, 9.0], dtype=torch.float64)]))
+    assert mon.last["frames"] == 10 and mon.last["delta"] == pytest.approx(0.0)
+    # the next check compares all fourteen: frames 10-13 changed a lot, so it is not stable
+    grown = torch.cat([base, torch.tensor([-5.0, 5.0, -3.0, -9.0], dtype=torch.float64)])
+    assert not mon.observe(grown) and mon.last["frames"] == 14 and mon.last["delta"] > 0.025
+    with pytest.raises(ValueError, match="shrank"):
+        mon.observe(base)
+
+
+def test_stability_frames_with_labels_through_the_loop(tmp_path):
+    run = tmp_path / "run"
+    trainer = _trainer(TINY + ["--total-steps", "600", "--stability", "--stability-frames", "anchors+labels",
+                               "--run-dir", str(run)])
+    trainer.train()
+    checks = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "stability" and e.get("check")]
+    # round 1 is the first check (round 0 is not trained on): 32 anchors + 2 x 16 labelled images;
+    # each later check compares the previous check's frames, 8 pairs (16 images) more each round
+    assert [c["frames"] for c in checks[:3]] == [32 + 32, 32 + 32, 32 + 48]
+    assert len(trainer.labelled_frames()) == 2 * 8 * trainer.rounds_done
+    ia, ib, _ = trainer.labels.dataset(range(trainer.rounds_done))
+    torch.testing.assert_close(trainer.labelled_frames()[1::2], ib)     # a, b of each pair side by side

@@ -243,6 +243,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="... and the mean absolute change of the anchor rewards <= this (paper 0.025; with "
                         "--reward-output linear: after centring, in half-ranges of the previous rewards)")
     g.add_argument("--stability-patience", type=int, default=2, help="freeze after this many stable checks in a row (paper 2)")
+    g.add_argument("--stability-frames", choices=["anchors", "anchors+labels"], default="anchors",
+                   help="what the stability check scores: the seed-phase anchors (the paper's) or, beyond the paper, "
+                        "the anchors and every image labelled so far, so that a reward still changing where the "
+                        "labels go (e.g. an object the seed phase never moved) is not taken for stable")
     g.add_argument("--drop-images-after-freeze", action=argparse.BooleanOptionalAction, default=True,
                    help="free the replay buffer's images at the freeze (nothing reads them afterwards)")
 
@@ -480,18 +484,26 @@ class StabilityMonitor:
         self.anchor_slots, self.anchor_images = evenly_spaced(buffer, self.n_anchors)
 
     def observe(self, predictions: torch.Tensor) -> bool:
-        """Record the anchor rewards of one reward update; True once the model counts as stable."""
+        """Record the anchor rewards of one reward update; True once the model counts as stable.
+        The frames may grow from check to check (``--stability-frames anchors+labels``: new
+        labelled images appended): a check compares the frames both updates scored, the
+        previous check's, which come first."""
         current = torch.as_tensor(predictions).detach().double().flatten().cpu()
         self.checks += 1
         if self.previous is None:
-            self.last = {"check": self.checks, "rho": None, "delta": None, "stable": False, "streak": 0}
+            self.last = {"check": self.checks, "rho": None, "delta": None, "stable": False, "streak": 0,
+                         "frames": len(current)}
         else:
-            rho = pearson(current, self.previous)
-            delta = self.delta(current, self.previous)
+            if len(current) < len(self.previous):
+                raise ValueError(f"stability frames shrank from {len(self.previous)} to {len(current)}")
+            shared = current[:len(self.previous)]
+            rho = pearson(shared, self.previous)
+            delta = self.delta(shared, self.previous)
             stable = rho >= self.rho_min and delta <= self.delta_max   # NaN rho: False
             self.streak = self.streak + 1 if stable else 0
             self.last = {"check": self.checks, "rho": None if math.isnan(rho) else round(rho, 6),
-                         "delta": round(delta, 6) if math.isfinite(delta) else None, "stable": bool(stable), "streak": self.streak}
+                         "delta": round(delta, 6) if math.isfinite(delta) else None, "stable": bool(stable), "streak": self.streak,
+                         "frames": len(self.previous)}
         self.previous = current
         return self.streak >= self.patience
 
@@ -505,11 +517,13 @@ class StabilityMonitor:
             return math.inf
         return float(((current - current.mean()) - (previous - previous.mean())).abs().mean()) / half_range
 
-    def update(self, ensemble: RewardEnsemble, buffer: ReplayBuffer) -> bool:
-        """The Trainer's seam: called after every reward update."""
+    def update(self, ensemble: RewardEnsemble, buffer: ReplayBuffer, extra: torch.Tensor | None = None) -> bool:
+        """The Trainer's seam: called after every reward update. ``extra``: more frames scored
+        after the anchors (a prefix of them must be the previous check's extra frames)."""
         if self.anchor_images is None:
             self.set_anchors(buffer)
-        return self.observe(ensemble.reward(self.anchor_images, centred=False))
+        frames = self.anchor_images if extra is None or not len(extra) else torch.cat([self.anchor_images, extra.to(self.anchor_images.device)])
+        return self.observe(ensemble.reward(frames, centred=False))
 
     def skip(self, buffer: ReplayBuffer, reason: str) -> None:
         """A round that is not a check (see the class docstring): the anchors are taken if this
@@ -1099,6 +1113,14 @@ class Trainer:
         self.timers.totals["relabel"] += relabel_s
         self.reward_updated(r, train, relabelled, train_s, relabel_s)
 
+    def labelled_frames(self) -> torch.Tensor | None:
+        """``--stability-frames anchors+labels``: every image labelled so far, the two of each pair
+        side by side in label order (so each round's frames extend the previous ones)."""
+        if self.args.stability_frames != "anchors+labels":
+            return None
+        ia, ib, _ = self.labels.dataset(range(self.rounds_done))
+        return torch.stack([ia, ib], 1).flatten(0, 1)
+
     def centre_reward(self, train: dict) -> None:
         """``--reward-centre anchors``, after a reward update and before its relabelling: shift the
         reward so that the centre frames (the stability anchors, else frames picked the same way
@@ -1133,7 +1155,7 @@ class Trainer:
                 self.run.append_jsonl("events.jsonl", {"event": "stability", "round": r, "env_steps": self.env_steps,
                                                        **self.stability.last})
                 return
-            freeze = self.stability.update(self.ensemble, self.buffer)
+            freeze = self.stability.update(self.ensemble, self.buffer, self.labelled_frames())
             self.run.append_jsonl("events.jsonl", {"event": "stability", "round": r, "env_steps": self.env_steps,
                                                    **self.stability.last})
             if freeze:
