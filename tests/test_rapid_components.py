@@ -270,9 +270,13 @@ def test_preset_resolves_to_the_papers_row(name):
     assert a.config == name and a.preset_overrides == []
     assert (a.num_envs, a.prompt, a.update_cap, a.updates_per_step, a.stability, a.sampling) == EXPECTED[name]
     # every row in the scene and with the head that learned (results/learning/README.md)
-    assert (a.randomize_objects, a.home_noise, a.hide_robot, a.reward_output) == (False, 0.1, False, "linear")
+    assert (a.randomize_objects, a.home_noise, a.hide_robot, a.reward_output, a.reward_centre) == \
+        (False, 0.1, False, "linear", "anchors")
     if a.stability:
-        assert (a.anchors, a.stability_rho, a.stability_delta, a.stability_patience) == (512, 0.99, 0.025, 2)
+        assert (a.anchors, a.stability_rho, a.stability_delta, a.stability_patience, a.stability_frames) == \
+            (512, 0.99, 0.025, 2, "anchors+labels")
+    else:
+        assert a.stability_frames == "anchors"   # no check to widen
     if a.sampling == "representative":
         assert (a.candidates, a.pool_size, a.sample_features, a.feature_res) == (5000, 50, "pixels", 16)
 

@@ -318,13 +318,17 @@ def _explicit_flags(parser: argparse.ArgumentParser, argv) -> set:
 # C5 representative sampling. C3-two is C3 with the two-stage prompt (what parallelism alone buys).
 # Every row runs in the scene and with the reward head that made learning work here
 # (results/learning/README.md): the paper's scene without hiding the robot (one object pose,
-# 0.1 rad of joint noise at reset) and an unbounded reward head (the paper's tanh saturated and
-# the policy exploited it).
-_SCENE = dict(randomize_objects=False, home_noise=0.1, reward_output="linear")
+# 0.1 rad of joint noise at reset), an unbounded reward head (the paper's tanh saturated and
+# the policy exploited it), centred on the anchors after every update (the unbounded head's
+# constant drifts, and SAC's Q targets follow it), and, where stability is on, a check that
+# also scores the labelled frames (the anchors alone froze Open Drawer before any opening was
+# labelled; section 6 there).
+_SCENE = dict(randomize_objects=False, home_noise=0.1, reward_output="linear", reward_centre="anchors")
 _BASELINE = dict(num_envs=1, prompt="two", updates_per_step=1.0, update_cap=0, stability=False,
                  sampling="fifo", **_SCENE)
 _PARALLEL = dict(num_envs=50, updates_per_step=0.5, update_cap=50)
-_STABLE = dict(stability=True, anchors=512, stability_rho=0.99, stability_delta=0.025, stability_patience=2)
+_STABLE = dict(stability=True, anchors=512, stability_rho=0.99, stability_delta=0.025, stability_patience=2,
+               stability_frames="anchors+labels")
 _REPRESENTATIVE = dict(sampling="representative", candidates=5000, pool_size=50, sample_features="pixels",
                        feature_res=16)
 PRESETS: dict[str, dict] = {
