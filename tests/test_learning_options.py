@@ -263,3 +263,65 @@ def test_stability_frames_with_labels_through_the_loop(tmp_path):
     assert len(trainer.labelled_frames()) == 2 * 8 * trainer.rounds_done
     ia, ib, _ = trainer.labels.dataset(range(trainer.rounds_done))
     torch.testing.assert_close(trainer.labelled_frames()[1::2], ib)     # a, b of each pair side by side
+
+
+class _TableReward:
+    """A reward 'model' that scores a frame by its first pixel from a lookup table (the raw
+    path the stability check uses), so a test sets what an update did to each frame."""
+
+    def __init__(self, table):
+        self.table = torch.as_tensor(table, dtype=torch.float64)
+
+    def reward(self, images, batch_size=256, centred=True):
+        return self.table[torch.as_tensor(images)[:, 0, 0, 0].long()]
+
+
+def test_stability_round_frames_must_not_move_either():
+    mon = rapid.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
+    frames = torch.zeros(20, 2, 2, 3, dtype=torch.uint8)
+    frames[:, 0, 0, 0] = torch.arange(20, dtype=torch.uint8)       # frame i scores table[i]
+    mon.anchor_images, extra = frames[:2], frames[2:]
+    table = torch.linspace(-1, 1, 20, dtype=torch.float64)
+    assert mon.prime(_TableReward(table), extra[:8]) is None and mon.previous is None   # nothing to compare yet
+    assert not mon.observe(_TableReward(table).reward(frames[:10]))                      # first check: 10 frames
+    # the round adds frames 10-19; its update leaves frames 0-9 alone and moves the new ones a lot
+    mon.prime(_TableReward(table), extra)
+    assert mon.primed_from == 10 and len(mon.previous) == 20
+    moved = table.clone()
+    moved[16:] += 3.0
+    assert not mon.observe(_TableReward(moved).reward(frames))
+    assert mon.last["delta_round"] > 0.025 and mon.last["round_frames"] == 10 and mon.last["frames"] == 20
+    assert mon.primed_from is None
+    # without the prime (anchors+labels) the same update compares only the ten old frames: stable
+    plain = rapid.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
+    plain.observe(table[:10])
+    assert plain.observe(moved) and "delta_round" not in plain.last
+    # a round that leaves its own frames where the old model put them is stable under the prime too
+    mon2 = rapid.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
+    mon2.anchor_images = frames[:2]
+    mon2.observe(table[:10])
+    mon2.prime(_TableReward(table), extra)
+    assert mon2.observe(table) and mon2.last["delta_round"] == pytest.approx(0.0)
+    # the prime survives a checkpoint
+    mon3 = rapid.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
+    mon3.anchor_images = frames[:2]
+    mon3.observe(table[:10])
+    mon3.prime(_TableReward(table), extra)
+    restored = rapid.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
+    restored.load_state_dict(mon3.state_dict())
+    assert restored.primed_from == 10 and not restored.observe(moved)
+
+
+def test_stability_round_frames_through_the_loop(tmp_path):
+    run = tmp_path / "run"
+    trainer = _trainer(TINY + ["--total-steps", "600", "--stability", "--stability-frames", "anchors+labels+round",
+                               "--run-dir", str(run)])
+    trainer.train()
+    checks = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "stability" and e.get("check")]
+    # the first check records its frames only; every later one compares all frames, the round's
+    # new 16 images (8 pairs) scored before the update included, and reports their own delta
+    assert "delta_round" not in checks[0] and checks[0]["frames"] == 32 + 32
+    assert [c["frames"] for c in checks[1:3]] == [32 + 48, 32 + 64]
+    assert all(c["round_frames"] == 16 and c["delta_round"] is not None for c in checks[1:])
+    assert all(c["stable"] == (c["rho"] >= 0.99 and c["delta"] <= 0.025 and c["delta_round"] <= 0.025)
+               for c in checks[1:])

@@ -243,10 +243,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="... and the mean absolute change of the anchor rewards <= this (paper 0.025; with "
                         "--reward-output linear: after centring, in half-ranges of the previous rewards)")
     g.add_argument("--stability-patience", type=int, default=2, help="freeze after this many stable checks in a row (paper 2)")
-    g.add_argument("--stability-frames", choices=["anchors", "anchors+labels"], default="anchors",
+    g.add_argument("--stability-frames", choices=list(STABILITY_FRAMES), default="anchors",
                    help="what the stability check scores: the seed-phase anchors (the paper's) or, beyond the paper, "
                         "the anchors and every image labelled so far, so that a reward still changing where the "
-                        "labels go (e.g. an object the seed phase never moved) is not taken for stable")
+                        "labels go (e.g. an object the seed phase never moved) is not taken for stable; "
+                        "anchors+labels+round also compares the round's new frames with their reward before the "
+                        "update (the round's own delta must pass too)")
     g.add_argument("--drop-images-after-freeze", action=argparse.BooleanOptionalAction, default=True,
                    help="free the replay buffer's images at the freeze (nothing reads them afterwards)")
 
@@ -480,6 +482,7 @@ class StabilityMonitor:
         self.anchor_images: torch.Tensor | None = None
         self.anchor_slots: torch.Tensor | None = None
         self.previous: torch.Tensor | None = None
+        self.primed_from: int | None = None     # prime(): where the round's new frames start in previous
         self.streak = 0
         self.checks = 0
         self.last: dict = {}
@@ -491,7 +494,10 @@ class StabilityMonitor:
         """Record the anchor rewards of one reward update; True once the model counts as stable.
         The frames may grow from check to check (``--stability-frames anchors+labels``: new
         labelled images appended): a check compares the frames both updates scored, the
-        previous check's, which come first."""
+        previous check's, which come first. After :meth:`prime` (``anchors+labels+round``) the
+        previous rewards also cover the frames new since the last check, scored by the model
+        before this update; those new frames' own delta (``delta_round``, measured as ``delta``
+        is, against the whole previous vector's mean and range) must pass ``delta_max`` too."""
         current = torch.as_tensor(predictions).detach().double().flatten().cpu()
         self.checks += 1
         if self.previous is None:
@@ -504,48 +510,75 @@ class StabilityMonitor:
             rho = pearson(shared, self.previous)
             delta = self.delta(shared, self.previous)
             stable = rho >= self.rho_min and delta <= self.delta_max   # NaN rho: False
-            self.streak = self.streak + 1 if stable else 0
             self.last = {"check": self.checks, "rho": None if math.isnan(rho) else round(rho, 6),
-                         "delta": round(delta, 6) if math.isfinite(delta) else None, "stable": bool(stable), "streak": self.streak,
-                         "frames": len(self.previous)}
+                         "delta": round(delta, 6) if math.isfinite(delta) else None}
+            if self.primed_from is not None:
+                new = slice(self.primed_from, len(self.previous))
+                d_round = self.delta(shared, self.previous, part=new) if new.stop > new.start else 0.0
+                stable = stable and d_round <= self.delta_max
+                self.last.update(delta_round=round(d_round, 6) if math.isfinite(d_round) else None,
+                                 round_frames=new.stop - new.start)
+            self.streak = self.streak + 1 if stable else 0
+            self.last.update(stable=bool(stable), streak=self.streak, frames=len(self.previous))
         self.previous = current
+        self.primed_from = None
         return self.streak >= self.patience
 
-    def delta(self, current: torch.Tensor, previous: torch.Tensor) -> float:
+    def prime(self, ensemble: RewardEnsemble, extra: torch.Tensor | None) -> None:
+        """``--stability-frames anchors+labels+round``, right before a reward update: score the
+        anchors and ``extra`` (every labelled frame, the round's new ones last) with the model as
+        it is, i.e. the previous check's model, so that the check after the update also sees how
+        the round's labels moved the reward on their own frames. Only once a check has been made
+        (the first check has nothing to compare with)."""
+        if self.previous is None or self.anchor_images is None:
+            return
+        frames = self.frames(extra)
+        if len(frames) > len(self.previous):
+            before = torch.as_tensor(ensemble.reward(frames, centred=False)).detach().double().flatten().cpu()
+            self.primed_from = len(self.previous)
+            self.previous = torch.cat([self.previous, before[len(self.previous):]])
+
+    def frames(self, extra: torch.Tensor | None) -> torch.Tensor:
+        return self.anchor_images if extra is None or not len(extra) else \
+            torch.cat([self.anchor_images, extra.to(self.anchor_images.device)])
+
+    def delta(self, current: torch.Tensor, previous: torch.Tensor, part: slice = slice(None)) -> float:
         """delta_t of the class docstring (raw, or centred and in half-ranges with ``scale_free``);
-        inf when ``scale_free`` and the previous rewards are constant (no scale to measure in)."""
+        inf when ``scale_free`` and the previous rewards are constant (no scale to measure in).
+        ``part``: the mean over those frames only (centring and range still from all of them)."""
         if not self.scale_free:
-            return float((current - previous).abs().mean())
+            return float((current - previous)[part].abs().mean())
         half_range = float(previous.max() - previous.min()) / 2
         if not half_range > 0:
             return math.inf
-        return float(((current - current.mean()) - (previous - previous.mean())).abs().mean()) / half_range
+        return float(((current - current.mean()) - (previous - previous.mean()))[part].abs().mean()) / half_range
 
     def update(self, ensemble: RewardEnsemble, buffer: ReplayBuffer, extra: torch.Tensor | None = None) -> bool:
         """The Trainer's seam: called after every reward update. ``extra``: more frames scored
         after the anchors (a prefix of them must be the previous check's extra frames)."""
         if self.anchor_images is None:
             self.set_anchors(buffer)
-        frames = self.anchor_images if extra is None or not len(extra) else torch.cat([self.anchor_images, extra.to(self.anchor_images.device)])
-        return self.observe(ensemble.reward(frames, centred=False))
+        return self.observe(ensemble.reward(self.frames(extra), centred=False))
 
     def skip(self, buffer: ReplayBuffer, reason: str) -> None:
         """A round that is not a check (see the class docstring): the anchors are taken if this
         is the first round, nothing else changes."""
         if self.anchor_images is None:
             self.set_anchors(buffer)
+        self.primed_from = None   # the primed frames were scored by the unchanged model: they stay as reference
         self.last = {"check": None, "skipped": reason, "stable": False, "streak": self.streak}
 
     def state_dict(self) -> dict:
         return {"anchor_images": None if self.anchor_images is None else self.anchor_images.cpu(),
-                "anchor_slots": self.anchor_slots, "previous": self.previous, "streak": self.streak,
-                "checks": self.checks, "last": self.last}
+                "anchor_slots": self.anchor_slots, "previous": self.previous, "primed_from": self.primed_from,
+                "streak": self.streak, "checks": self.checks, "last": self.last}
 
     def load_state_dict(self, state: dict, device: torch.device | str = "cpu") -> None:
         images = state["anchor_images"]
         self.anchor_images = None if images is None else images.to(device)
         self.anchor_slots, self.previous = state["anchor_slots"], state["previous"]
         self.streak, self.checks, self.last = int(state["streak"]), int(state["checks"]), dict(state["last"])
+        self.primed_from = state.get("primed_from")
 
 
 def evenly_spaced(buffer: ReplayBuffer, n: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -557,6 +590,9 @@ def evenly_spaced(buffer: ReplayBuffer, n: int) -> tuple[torch.Tensor, torch.Ten
         raise RuntimeError("anchor frames need at least two stored images")
     pick = torch.linspace(0, len(stored) - 1, n, device=stored.device).round().long()
     return stored[pick].cpu(), buffer.images[stored[pick]].clone()
+
+
+STABILITY_FRAMES = ("anchors", "anchors+labels", "anchors+labels+round")
 
 
 def make_stability(args: argparse.Namespace) -> StabilityMonitor | None:
@@ -1096,12 +1132,14 @@ class Trainer:
         self.rounds_done = r + 1
         self.pairs_asked += n
         if a.overlap_reward and self.labeled_once:
+            self.prime_stability()
             self.start_reward_update(r)
             return
         # train on every label so far, then relabel the whole buffer (the first round's labels,
         # as in the paper's code, wait for the second round unless --train-first-round)
         t = time.time()
         if self.labeled_once or a.train_first_round:
+            self.prime_stability()
             ia, ib, y = self.labels.dataset(range(self.rounds_done))
             train = self.ensemble.train_round(ia, ib, y, epochs=a.reward_epochs, batch_size=a.reward_batch,
                                               early_stop_acc=a.reward_early_stop, rng=self.rng)
@@ -1120,10 +1158,16 @@ class Trainer:
     def labelled_frames(self) -> torch.Tensor | None:
         """``--stability-frames anchors+labels``: every image labelled so far, the two of each pair
         side by side in label order (so each round's frames extend the previous ones)."""
-        if self.args.stability_frames != "anchors+labels":
+        if self.args.stability_frames == "anchors":
             return None
         ia, ib, _ = self.labels.dataset(range(self.rounds_done))
         return torch.stack([ia, ib], 1).flatten(0, 1)
+
+    def prime_stability(self) -> None:
+        """``--stability-frames anchors+labels+round``: before a reward update, the frames new since
+        the last check are scored by the model as it is (:meth:`StabilityMonitor.prime`)."""
+        if self.args.stability_frames == "anchors+labels+round" and self.stability is not None and not self.frozen:
+            self.stability.prime(self.ensemble, self.labelled_frames())
 
     def centre_reward(self, train: dict) -> None:
         """``--reward-centre anchors``, after a reward update and before its relabelling: shift the
