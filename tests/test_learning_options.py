@@ -325,3 +325,31 @@ def test_stability_round_frames_through_the_loop(tmp_path):
     assert all(c["round_frames"] == 16 and c["delta_round"] is not None for c in checks[1:])
     assert all(c["stable"] == (c["rho"] >= 0.99 and c["delta"] <= 0.025 and c["delta_round"] <= 0.025)
                for c in checks[1:])
+
+
+def test_stability_replay_of_a_run(tmp_path):
+    """analysis/stability_replay.py on a real (tiny) run: every mode checks the same models."""
+    sys.path.insert(0, str(TRAIN.parent / "analysis"))
+    import stability_replay
+    run = tmp_path / "run"
+    _trainer(TINY + ["--total-steps", "700", "--stability", "--stability-rho", "-1", "--stability-delta", "100",
+                     "--stability-patience", "2", "--run-dir", str(run)]).train()
+    report = stability_replay.replay(run, out=tmp_path / "replay.json", quiet=True)
+    assert json.loads((tmp_path / "replay.json").read_text())["frozen"] == report["frozen"]
+    rows = report["rounds"]
+    assert [r["round"] for r in rows][0] == 1                                # round 0 is not trained on
+    checked = [r for r in rows if "skipped" not in r]
+    # thresholds that pass every check: the first check only records, the next two are stable,
+    # so each mode freezes at its third check (patience 2), and the frozen modes stop checking
+    for m in stability_replay.MODES:
+        assert report["frozen"][m] == {"round": checked[2]["round"], "env_steps": checked[2]["env_steps"]}
+        assert checked[0][m]["rho"] is None and checked[2][m]["streak"] == 2
+        assert all(m not in r for r in checked[3:])
+    assert checked[1]["anchors+labels+round"]["delta_round"] is not None
+    assert checked[1]["anchors"]["delta_round"] is None
+    assert report["run"]["freeze_step"] is not None                         # the run froze too
+    # errors a user meets: a run without the check, a missing directory
+    plain = tmp_path / "plain"
+    _trainer(TINY + ["--total-steps", "300", "--no-stability", "--run-dir", str(plain)]).train()
+    assert stability_replay.main([str(plain)]) == 2
+    assert stability_replay.main([str(tmp_path / "nothing")]) == 2
