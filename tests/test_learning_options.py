@@ -251,12 +251,17 @@ def test_stability_on_growing_frames_compares_what_both_checks_scored():
         mon.observe(base)
 
 
-def test_stability_frames_with_labels_through_the_loop(tmp_path):
+def _loop_checks(tmp_path, frames_mode):
+    """A tiny C5-like run with the stability check on ``frames_mode``: the trainer and its checks."""
     run = tmp_path / "run"
-    trainer = _trainer(TINY + ["--total-steps", "600", "--stability", "--stability-frames", "anchors+labels",
+    trainer = _trainer(TINY + ["--total-steps", "600", "--stability", "--stability-frames", frames_mode,
                                "--run-dir", str(run)])
     trainer.train()
-    checks = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "stability" and e.get("check")]
+    return trainer, [e for e in _jsonl(run / "events.jsonl") if e["event"] == "stability" and e.get("check")]
+
+
+def test_stability_frames_with_labels_through_the_loop(tmp_path):
+    trainer, checks = _loop_checks(tmp_path, "anchors+labels")
     # round 1 is the first check (round 0 is not trained on): 32 anchors + 2 x 16 labelled images;
     # each later check compares the previous check's frames, 8 pairs (16 images) more each round
     assert [c["frames"] for c in checks[:3]] == [32 + 32, 32 + 32, 32 + 48]
@@ -313,11 +318,7 @@ def test_stability_round_frames_must_not_move_either():
 
 
 def test_stability_round_frames_through_the_loop(tmp_path):
-    run = tmp_path / "run"
-    trainer = _trainer(TINY + ["--total-steps", "600", "--stability", "--stability-frames", "anchors+labels+round",
-                               "--run-dir", str(run)])
-    trainer.train()
-    checks = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "stability" and e.get("check")]
+    _, checks = _loop_checks(tmp_path, "anchors+labels+round")
     # the first check records its frames only; every later one compares all frames, the round's
     # new 16 images (8 pairs) scored before the update included, and reports their own delta
     assert "delta_round" not in checks[0] and checks[0]["frames"] == 32 + 32
