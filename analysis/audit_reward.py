@@ -46,8 +46,18 @@ units of the reward's std over every scripted frame, and the share of (done, hov
 ordered correctly), ``spearman`` (Spearman's rho of reward and progress: scripted frames, the
 policy's frames, the labelled pairs' images), ``policy`` (its episodes' success and progress),
 ``labels`` (how informative the labelled pairs were, overall and per round), ``buffer_pearson``
-(rapid.py's per-round Pearson r of the buffer's rewards with the progress, events.jsonl) and
-``figure``.
+(rapid.py's per-round Pearson r of the buffer's rewards with the progress, events.jsonl),
+``exploit`` and the two figures.
+
+``exploit`` asks whether the policy has found a maximum of the reward away from success: the share
+of its frames scoring above the median expert "done" frame, the reward and progress of its top
+decile, the labelled images' highest reward (and the progress of the images scored highest), the
+share of policy frames above that, and per member (each less its own mean over the labelled
+images) the policy's mean minus the done frames' mean, with how many members rank the policy above
+done. A policy well above done at low progress, with every member agreeing, is an exploit that an
+ensemble-disagreement penalty would not see. audit.png plots reward against progress;
+audit_frames.png shows the frames: the policy's and the expert's first episode, and the labelled
+images with the highest reward and with the highest progress, each titled with both.
 
 Runs with ``reward: privileged`` trained on the progress itself and have no reward model: the
 script says so and exits with status 0, writing nothing (there is nothing learned to audit).
@@ -315,6 +325,14 @@ def score(ensemble, images: np.ndarray, batch: int = 256) -> np.ndarray:
     return ensemble.reward(images, batch).float().cpu().numpy().astype(np.float64)
 
 
+def member_scores(ensemble, images: np.ndarray, batch: int = 256) -> np.ndarray:
+    """(members, frames) rewards, each less the ensemble's offset, so that their mean is
+    ``score``."""
+    with torch.no_grad():
+        m = ensemble.member_rewards(images, batch).float().cpu().numpy().astype(np.float64)
+    return m - float(ensemble.offset or 0.0)
+
+
 # --------------------------------------------------------------------------------------------
 # labels and events
 # --------------------------------------------------------------------------------------------
@@ -344,10 +362,11 @@ def labels_section(run_dir: pathlib.Path) -> dict:
             "per_round": [{"round": k, **label_stats([r for r in records if int(r["round"]) == k])} for k in rounds]}
 
 
-def labelled_images(run_dir: pathlib.Path, ensemble) -> dict:
-    """Spearman's rho of reward and progress on every image of labels/round_*.npz, and the share
-    of valid answers whose preferred image the reward scores higher."""
-    rewards, progress, label_hit = [], [], []
+def labelled_images(run_dir: pathlib.Path, ensemble) -> tuple[dict, dict]:
+    """Spearman's rho of reward and progress on every image of labels/round_*.npz and the share
+    of valid answers whose preferred image the reward scores higher; with the images themselves
+    (``images``, ``progress``, ``members``: per-member rewards) for the exploit section."""
+    members, progress, images, label_hit = [], [], [], []
     answers = {}
     for r in rundata.read_jsonl(run_dir / "labels.jsonl")[0]:
         answers[(int(r["round"]), int(r["pair"]))] = int(r["label"])
@@ -355,18 +374,22 @@ def labelled_images(run_dir: pathlib.Path, ensemble) -> dict:
     for f in files:
         k = int(f.stem.split("_")[1])
         with np.load(f) as z:
-            ra, rb = score(ensemble, z["images_a"]), score(ensemble, z["images_b"])
-            rewards += [ra, rb]
+            ma, mb = member_scores(ensemble, z["images_a"]), member_scores(ensemble, z["images_b"])
+            members += [ma, mb]
+            images += [z["images_a"], z["images_b"]]
             progress += [z["progress_a"].astype(np.float64), z["progress_b"].astype(np.float64)]
+        ra, rb = ma.mean(0), mb.mean(0)
         for i in range(len(ra)):
             y = answers.get((k, i), -1)
             if y >= 0 and ra[i] != rb[i]:
                 label_hit.append((ra[i] > rb[i]) == (y == 0))
-    if not rewards:
-        return {"rho": None, "images": 0, "rounds": 0}
-    r, p = np.concatenate(rewards), np.concatenate(progress)
-    return {"rho": _r(spearman(r, p), 4), "images": int(len(r)), "rounds": len(files),
-            "reward_agrees_with_label": _r(np.mean(label_hit), 4) if label_hit else None}
+    if not members:
+        return {"rho": None, "images": 0, "rounds": 0}, {}
+    m, p = np.concatenate(members, 1), np.concatenate(progress)
+    r = m.mean(0)
+    stats = {"rho": _r(spearman(r, p), 4), "images": int(len(r)), "rounds": len(files),
+             "reward_agrees_with_label": _r(np.mean(label_hit), 4) if label_hit else None}
+    return stats, {"images": np.concatenate(images), "progress": p, "members": m, "reward": r}
 
 
 def buffer_pearson(run_dir: pathlib.Path) -> list[dict]:
@@ -414,6 +437,65 @@ def figure(path: pathlib.Path, frames: dict, policy: dict, curve: list[dict], ti
     plt.close(fig)
 
 
+STRIP = 8     # frames per row of audit_frames.png
+
+
+def strip_of(images: np.ndarray, f: dict) -> dict:
+    """STRIP evenly spaced frames of the first episode of a rollout (images in step order)."""
+    idx = np.flatnonzero(f["episode"] == f["episode"][0])
+    idx = idx[np.linspace(0, len(idx) - 1, STRIP).astype(int)]
+    return {"images": images[idx], "reward": f["reward"][idx], "progress": f["progress"][idx]}
+
+
+def top_of(lab: dict, key: str) -> dict:
+    """The STRIP labelled images ranked highest by ``key`` (reward or progress; ties: reward)."""
+    order = np.lexsort((-lab["reward"], -lab[key]))[:STRIP]
+    return {k: lab[k][order] for k in ("images", "reward", "progress")}
+
+
+def exploit_section(frames: dict, pol: dict, lab: dict) -> dict:
+    """Does the policy sit on a maximum of the reward away from success? The policy's frames
+    against the expert's done frames and against the labelled images' range, in the ensemble
+    mean and per member (each member less its own mean over the labelled images, so that the
+    members' free constants do not read as disagreement)."""
+    done_sel = frames["cls"] == "done"
+    done, policy = frames["reward"][done_sel], pol["reward"]
+    out = {"done_mean": _r(done.mean()) if done.size else None, "policy_mean": _r(policy.mean())}
+    if done.size:
+        out["policy_above_done_median"] = _r(np.mean(policy > np.median(done)), 4)
+    top = policy >= np.quantile(policy, 0.9)
+    out["policy_top_decile"] = {"reward_mean": _r(policy[top].mean()), "progress_mean": _r(pol["progress"][top].mean(), 4),
+                                "success_share": _r(pol["success"][top].mean(), 4)}
+    if lab:
+        out["labelled_reward_max"] = _r(lab["reward"].max())
+        out["labelled_top_progress"] = _r(top_of(lab, "reward")["progress"].mean(), 4)
+        out["policy_above_labelled_max"] = _r(np.mean(policy > lab["reward"].max()), 4)
+        if done.size:
+            c = lab["members"].mean(1, keepdims=True)
+            gap = (pol["members"] - c).mean(1) - (frames["members"][:, done_sel] - c).mean(1)
+            out["members_policy_minus_done"] = [_r(g) for g in gap]
+            out["members_policy_above_done"] = int(np.sum(gap > 0))
+    return out
+
+
+def frames_figure(path: pathlib.Path, rows: list[tuple[str, dict]], title: str) -> None:
+    """audit_frames.png: one row of STRIP frames per (name, strip), each titled with its reward
+    and progress."""
+    fig, axes = plt.subplots(len(rows), STRIP, figsize=(1.6 * STRIP, 1.85 * len(rows)), squeeze=False)
+    for ax_row, (name, st) in zip(axes, rows):
+        for j, ax in enumerate(ax_row):
+            ax.axis("off")
+            if j < len(st["images"]):
+                ax.imshow(st["images"][j])
+                ax.set_title(f"r {st['reward'][j]:.2f}  p {st['progress'][j]:.2f}", fontsize=7)
+        ax_row[0].text(-0.08, 0.5, name, transform=ax_row[0].transAxes, rotation=90, ha="right", va="center",
+                       fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def print_table(report: dict) -> None:
     run = report["run"]
     print(f"reward audit: {run['env']} {run['config']} seed {run['seed']}, env step {run['env_steps']}, "
@@ -429,6 +511,12 @@ def print_table(report: dict) -> None:
           f"P(done > reached) = {m['p_done_above_reached']}")
     print(f"Spearman rho (reward, progress): scripted frames {s['scripted_frames']}, policy {s['policy']}, "
           f"labelled pairs {s['labelled_pairs']['rho']} ({s['labelled_pairs']['images']} images)")
+    e = report["exploit"]
+    if e.get("policy_above_done_median") is not None:
+        print(f"exploit: {e['policy_above_done_median']} of the policy's frames score above the done median "
+              f"{e['done_mean']}; its top decile: reward {e['policy_top_decile']['reward_mean']} at progress "
+              f"{e['policy_top_decile']['progress_mean']}; members ranking policy above done: "
+              f"{e.get('members_policy_above_done', '-')}")
     o = report["labels"]["overall"]
     if o.get("pairs"):
         print(f"labels: {o['pairs']} pairs, -1 {o['no_preference']}, |dprogress| < 0.005 {o['progress_gap_lt_0.005']}, "
@@ -498,16 +586,24 @@ def audit(run_dir, episodes: int = 4, num_envs: int = 4, seed: int = 0, out=None
     steps = int(env.unwrapped.max_episode_steps)
     env_scene = env.unwrapped.metadata.get("scene")     # what the env says it was made with (newer envs)
 
-    parts = []     # every kind starts from the same seeded resets: the classes differ by behaviour only
-    for kind in ("expert", "hover", "random"):
-        f = rollout(env, kind, episodes, seed)
-        f["cls"] = classify(f, kind)
-        f["reward"] = score(ensemble, f.pop("images"))
-        parts.append(f)
+    parts, strips = [], {}   # every kind starts from the same seeded resets: the classes differ by behaviour only
+    for kind in ("expert", "hover", "random", "policy"):
+        f = rollout(env, kind, episodes, seed, agent=agent if kind == "policy" else None)
+        images = f.pop("images")
+        f["members"] = member_scores(ensemble, images)
+        f["reward"] = f["members"].mean(0)
+        if kind in ("policy", "expert"):
+            strips[kind] = strip_of(images, f)
+        if kind == "policy":
+            pol = f
+        else:
+            f["cls"] = classify(f, kind)
+            parts.append(f)
+        del images
     frames = {k: np.concatenate([p[k] for p in parts]) for k in ("progress", "reach", "done", "cls", "reward")}
-    pol = rollout(env, "policy", episodes, seed, agent=agent)
-    pol["reward"] = score(ensemble, pol.pop("images"))
+    frames["members"] = np.concatenate([p["members"] for p in parts], axis=1)
     env.close()
+    labelled, lab = labelled_images(run_dir, ensemble)
 
     report = {
         "run": run_info(run_dir, config, state, scene),
@@ -519,14 +615,20 @@ def audit(run_dir, episodes: int = 4, num_envs: int = 4, seed: int = 0, out=None
         "margin": margin(frames),
         "spearman": {"scripted_frames": _r(spearman(frames["reward"], frames["progress"]), 4),
                      "policy": _r(spearman(pol["reward"], pol["progress"]), 4),
-                     "labelled_pairs": labelled_images(run_dir, ensemble)},
+                     "labelled_pairs": labelled},
         "policy": policy_summary(pol),
+        "exploit": exploit_section(frames, pol, lab),
         "labels": labels_section(run_dir),
         "buffer_pearson": buffer_pearson(run_dir),
         "figure": "audit.png",
+        "frames_figure": "audit_frames.png",
     }
     title = f"{config['env']} {config.get('config')} s{config.get('seed')} at {report['run']['env_steps']} env steps"
     figure(out / "audit.png", frames, pol, report["buffer_pearson"], title)
+    rows = [("policy, episode 1", strips["policy"]), ("expert, episode 1", strips["expert"])]
+    if lab:
+        rows += [("labelled: top reward", top_of(lab, "reward")), ("labelled: top progress", top_of(lab, "progress"))]
+    frames_figure(out / "audit_frames.png", rows, title)
     report["audit"]["wall_s"] = round(time.time() - t0, 2)
     common.RunDir(out).write_json("audit.json", report)
     if not quiet:

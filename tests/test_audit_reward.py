@@ -84,6 +84,18 @@ def test_audit_of_a_tiny_run(run_dir, tmp_path, capsys):
     curve = report["buffer_pearson"]
     assert [c["round"] for c in curve] == [0, 1, 2] and [c["env_steps"] for c in curve] == [200, 400, 600]
     assert (out / "audit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "audit_frames.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    e = report["exploit"]
+    assert e["done_mean"] == pytest.approx(classes["done"]["reward_mean"], abs=1e-4)
+    assert e["policy_mean"] == pytest.approx(report["policy"]["reward_mean"], abs=1e-4)
+    assert 0 <= e["policy_above_done_median"] <= 1 and 0 <= e["policy_above_labelled_max"] <= 1
+    assert e["policy_top_decile"]["reward_mean"] >= e["policy_mean"] - 1e-5
+    assert 0 <= e["policy_top_decile"]["progress_mean"] <= 1
+    assert len(e["members_policy_minus_done"]) == 3 and 0 <= e["members_policy_above_done"] <= 3
+    # the members' gaps average to the ensemble's (the per-member centring cancels in a difference)
+    assert np.mean(e["members_policy_minus_done"]) == pytest.approx(e["policy_mean"] - e["done_mean"], abs=1e-3)
+    assert e["labelled_reward_max"] >= e["policy_mean"] or e["policy_above_labelled_max"] > 0
 
 
 def test_progress_parts_recompose_the_progress():
