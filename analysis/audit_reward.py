@@ -8,7 +8,7 @@ The run directory is one that train/rapid.py wrote (config.json, checkpoint.pt, 
 labels.jsonl, labels/round_NNNN.npz). The reward ensemble is rebuilt as rapid.py's Trainer builds
 it and loaded from checkpoint.pt; the frames are rendered at 128x128 by the CPU backend
 (``render_batch()`` after every step, the next-state images rapid.py stores) in the run's scene
-(``hide_robot``, ``randomize_objects``, ``home_noise`` from config.json) and scored with
+(``hide_robot``, ``randomize_objects``, ``home_noise``, ``gripper_marker`` from config.json) and scored with
 ``ensemble.reward(images)``.
 
 Progress has the same structure in every task (franka_pref_envs/tasks/*.py):
@@ -92,7 +92,7 @@ from rapid import IMAGE_SIZE  # noqa: E402  (the frames rapid.py stores and scor
 HOVER_EPS = 0.002      # done may rise this much above its reset value before the hover holds
 REACHED_MIN = 0.5      # "reached": reach at least this (tolerance(d, 0.15) = 0.5 at d = 5 cm)
 NOT_DONE_MAX = 0.02    # "not done": done at most this much above its value at reset
-SCENE_DEFAULTS = {"hide_robot": False, "randomize_objects": True, "home_noise": 0.0}
+from sac import SCENE_DEFAULTS  # noqa: E402  (the scene flags and their defaults)
 CLASSES = ("random", "expert, in progress", "reached, not done", "done")
 COLORS = {"random": "tab:gray", "expert, in progress": "tab:blue", "reached, not done": "tab:orange",
           "done": "tab:green", "policy": "tab:purple"}

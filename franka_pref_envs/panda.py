@@ -98,6 +98,10 @@ def _hull_mesh_xml(name: str, path: str) -> str:
     return f'<mesh name="{name}" vertex="{" ".join(f"{v:.6f}" for v in verts.ravel())}"/>'
 
 
+# the gripper's centre between the fingertips (the "eef" body's site); invisible
+GRIP_SITE_XML = '<site name="grip_site" pos="0 0 0" size="0.005" rgba="1 0 0 0" group="3"/>'
+
+
 def _fmt(v) -> str:
     return " ".join(f"{x:.6g}" for x in v)
 
@@ -144,7 +148,7 @@ def _copy_body(src: ET.Element, indent: int = 0) -> str:
         elif tag == "body":
             out.append(_copy_body(child, indent + 1))
         elif tag == "site" and child.get("name") == "grip_site":
-            out.append('<site name="grip_site" pos="0 0 0" size="0.005" rgba="1 0 0 0" group="3"/>')
+            out.append(GRIP_SITE_XML)
     out.append("</body>")
     return "\n".join(out)
 

@@ -23,6 +23,10 @@ spawned from the reset seed). Scene options (kwargs, the same on both backends, 
   are moved to a geom group that no renderer draws (``HIDDEN_GROUP``) right after the model is
   compiled; geom groups play no part in collisions or dynamics, so the physics, observations,
   success and progress are those of the visible robot.
+* ``gripper_marker=True``: the camera also draws a small green ball (1.2 cm radius) at the
+  gripper's centre, a visual-only geom (no contact, no mass: the physics are unchanged). With
+  ``hide_robot=True`` it is all the frames show of the robot: where the gripper is, with nothing
+  of the arm to occlude the objects or to stand in for the task's state.
 """
 
 from __future__ import annotations
@@ -98,6 +102,7 @@ class FrankaVectorEnv(VectorEnv):
         hide_robot: bool = False,
         randomize_objects: bool = True,
         home_noise: float = 0.0,
+        gripper_marker: bool = False,
         **unknown,
     ):
         if unknown:
@@ -105,9 +110,10 @@ class FrankaVectorEnv(VectorEnv):
                 f"unknown keyword argument(s) for Franka envs: {', '.join(sorted(unknown))}; "
                 "accepted: num_envs, render_mode, width, height, max_episode_steps, "
                 "autoreset_mode, backend, num_threads, frame_skip, render_samples, "
-                "hide_robot, randomize_objects, home_noise"
+                "hide_robot, randomize_objects, home_noise, gripper_marker"
             )
-        for name, v in (("hide_robot", hide_robot), ("randomize_objects", randomize_objects)):
+        for name, v in (("hide_robot", hide_robot), ("randomize_objects", randomize_objects),
+                        ("gripper_marker", gripper_marker)):
             if not isinstance(v, (bool, np.bool_)):
                 raise TypeError(f"{name} must be True or False, got {v!r}")
         if isinstance(home_noise, (bool, np.bool_)) or not isinstance(home_noise, (int, float, np.integer, np.floating)):
@@ -149,21 +155,25 @@ class FrankaVectorEnv(VectorEnv):
         self.hide_robot = bool(hide_robot)
         self.randomize_objects = bool(randomize_objects)
         self.home_noise = float(home_noise)
+        self.gripper_marker = bool(gripper_marker)
         self.metadata["scene"] = {"hide_robot": self.hide_robot, "randomize_objects": self.randomize_objects,
-                                  "home_noise": self.home_noise}
+                                  "home_noise": self.home_noise, "gripper_marker": self.gripper_marker}
         self.goal_phrase = self.task.goal_phrase
         self.control_dt = TIMESTEP * self.frame_skip
 
         if render_samples not in (0, 1, 2, 4, 8):
             raise ValueError(f"render_samples (multisampling) must be 0, 1, 2, 4 or 8, got {render_samples!r}")
         self.model = mujoco.MjModel.from_xml_string(
-            scene_xml(self.task, TIMESTEP, (self.width, self.height), offsamples=render_samples)
+            scene_xml(self.task, TIMESTEP, (self.width, self.height), offsamples=render_samples,
+                      gripper_marker=self.gripper_marker)
         )
         # the robot's drawn geoms; hide_robot moves them to a group no camera draws, on the host
         # model, before the warp backend copies it (put_model) and before any renderer exists
         self._robot_geoms = geoms_of(self.model, [ROBOT_ROOT_BODY])
         if self.hide_robot:
             self.model.geom_group[self._robot_geoms] = HIDDEN_GROUP
+        if self.gripper_marker:     # part of the robot's subtree, but drawn whatever hide_robot says
+            self.model.geom_group[self.model.geom("grip_marker").id] = 0
         self._index_model()
 
         obs_dim = 7 + 7 + 1 + 3 + self._obj_dim + 8

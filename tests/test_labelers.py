@@ -99,6 +99,8 @@ def test_visible_rule_flag_reaches_the_oracle():
     args = p.parse_args(["--oracle-rule", "visible"])
     args.hide_robot = True
     assert not make_labeler(args, "push the button down", None).gripper_visible
+    args.gripper_marker = True          # the robot hidden, its gripper's position drawn
+    assert make_labeler(args, "push the button down", None).gripper_visible
 
 
 def test_skip_threshold():

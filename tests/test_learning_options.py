@@ -169,11 +169,14 @@ def test_linear_head_makes_the_stability_check_scale_free():
 def test_scene_flags_reach_the_envs_and_the_config(tmp_path):
     run = tmp_path / "run"
     trainer = _trainer(TINY + ["--total-steps", "200", "--hide-robot", "--no-randomize-objects",
-                               "--home-noise", "0.1", "--run-dir", str(run)])
+                               "--home-noise", "0.1", "--gripper-marker", "--oracle-rule", "visible",
+                               "--run-dir", str(run)])
     config = json.loads((run / "config.json").read_text())
-    assert config["scene"] == {"hide_robot": True, "randomize_objects": False, "home_noise": 0.1}
+    assert config["scene"] == {"hide_robot": True, "randomize_objects": False, "home_noise": 0.1,
+                               "gripper_marker": True}
     for env in (trainer.env, trainer.eval_env):
         assert env.unwrapped.metadata["scene"] == config["scene"]
+    assert trainer.labeler.gripper_visible          # the marker shows the gripper to the visible rule
     trainer.env.close(), trainer.eval_env.close()
 
 

@@ -1,4 +1,5 @@
-"""Scene options of the envs (``hide_robot``, ``randomize_objects``, ``home_noise``), on the real
+"""Scene options of the envs (``hide_robot``, ``randomize_objects``, ``home_noise``,
+``gripper_marker``), on the real
 MuJoCo simulation: the CPU backend for every task, the warp backend on warp's CPU device."""
 
 import gymnasium as gym
@@ -151,6 +152,64 @@ def test_hide_robot_physics_identical():
                 e.close()
 
 
+# --------------------------------------------------------------------------------- gripper_marker
+def green(f):
+    """Pixels of the marker's green (0.1, 0.85, 0.2), lit or shaded: green well above red and blue."""
+    f = f.astype(int)
+    return (f[..., 1] > 80) & (f[..., 1] > f[..., 0] + 50) & (f[..., 1] > f[..., 2] + 50)
+
+
+def test_gripper_marker_shows_where_the_gripper_is():
+    """hide_robot + gripper_marker: the frames hold a green blob where grip_site projects, it moves
+    with the arm, nothing else of the robot is drawn; without the marker there is no green."""
+    tid = "FrankaOpenDrawer-v0"
+    env = make(tid, 2, render_mode="rgb_array", hide_robot=True, gripper_marker=True, randomize_objects=False)
+    bare = make(tid, 2, render_mode="rgb_array", hide_robot=True, randomize_objects=False)
+    try:
+        u = env.unwrapped
+        assert u.metadata["scene"]["gripper_marker"] is True
+        m = u.model
+        g = m.geom("grip_marker")
+        assert m.geom_group[g.id] == 0 and m.geom_contype[g.id] == 0 and m.geom_conaffinity[g.id] == 0
+        assert (m.geom_group[robot_geoms(m)] == HIDDEN_GROUP).sum() == len(robot_geoms(m)) - 1
+        env.reset(seed=0), bare.reset(seed=0)
+        f, fb = frames(env), frames(bare)
+        assert green(fb).sum() == 0
+        cam = u.task.camera
+        for k in range(2):
+            mask = green(f[k])
+            assert mask.sum() >= 4, mask.sum()
+            ys, xs = np.nonzero(mask)
+            site = u._datas[k].site_xpos[u._grip_site]
+            col, row, _ = cam.project(site, u.width, u.height)
+            assert abs(xs.mean() + 0.5 - col) < 3 and abs(ys.mean() + 0.5 - row) < 3, (xs.mean(), ys.mean(), col, row)
+            # away from the marker the two cameras draw the same scene
+            np.testing.assert_array_equal(f[k][~dilate(dilate(mask))], fb[k][~dilate(dilate(mask))])
+        before = green(f[0])
+        pose_arm(env, OTHER_POSE)
+        assert (green(frames(env)[0]) != before).sum() > 4      # the marker follows the arm
+    finally:
+        env.close(), bare.close()
+
+
+def test_gripper_marker_physics_identical():
+    """The marker has no contact and no mass: the same seed and actions give bit-identical states."""
+    a = np.random.default_rng(2).uniform(-1, 1, (12, N, 8)).astype(np.float32)
+    envs = [make("FrankaPushButton-v0", home_noise=0.1, gripper_marker=g) for g in (False, True)]
+    try:
+        outs = [e.reset(seed=4) for e in envs]
+        np.testing.assert_array_equal(outs[0][0], outs[1][0])
+        for t in range(len(a)):
+            (o0, *_), (o1, *_) = [e.step(a[t]) for e in envs]
+            np.testing.assert_array_equal(o0, o1)
+        np.testing.assert_array_equal(qpos(envs[0]), qpos(envs[1]))
+        assert envs[1].unwrapped.model.nbody == envs[0].unwrapped.model.nbody
+        np.testing.assert_array_equal(envs[1].unwrapped.model.body_mass, envs[0].unwrapped.model.body_mass)
+    finally:
+        for e in envs:
+            e.close()
+
+
 # ------------------------------------------------------------------------------ randomize_objects
 def test_randomize_objects_false_fixes_the_placement(task_id):
     """Every env and every reset (any seed) starts from one state: arm at home, objects at the
@@ -283,16 +342,16 @@ def test_home_noise_is_clipped_to_the_joint_range():
 def test_metadata_and_single_env():
     env = make("FrankaPushButton-v0", 2, hide_robot=True, randomize_objects=False, home_noise=0.1)
     assert env.unwrapped.metadata["scene"] == {"hide_robot": True, "randomize_objects": False,
-                                               "home_noise": 0.1}
+                                               "home_noise": 0.1, "gripper_marker": False}
     env.close()
     env = make("FrankaPushButton-v0", 2)
     assert env.unwrapped.metadata["scene"] == {"hide_robot": False, "randomize_objects": True,
-                                               "home_noise": 0.0}
+                                               "home_noise": 0.0, "gripper_marker": False}
     env.close()
     single = gym.make("FrankaSoccer-v0", hide_robot=True, randomize_objects=False, home_noise=0.05)
     try:
         assert single.unwrapped.metadata["scene"] == {"hide_robot": True, "randomize_objects": False,
-                                                      "home_noise": 0.05}
+                                                      "home_noise": 0.05, "gripper_marker": False}
         o1, _ = single.reset(seed=0)
         o2, _ = single.reset(seed=1)
         np.testing.assert_array_equal(o1[18:], o2[18:])  # objects fixed
@@ -306,6 +365,7 @@ def test_metadata_and_single_env():
     ({"hide_robot": 1}, TypeError),
     ({"hide_robot": "yes"}, TypeError),
     ({"randomize_objects": None}, TypeError),
+    ({"gripper_marker": "on"}, TypeError),
     ({"home_noise": "0.1"}, TypeError),
     ({"home_noise": True}, TypeError),
     ({"home_noise": -0.1}, ValueError),
@@ -318,7 +378,7 @@ def test_bad_scene_kwargs(kw, err):
 
 
 def test_unknown_kwarg_lists_the_scene_options():
-    with pytest.raises(TypeError, match="hide_robot, randomize_objects, home_noise"):
+    with pytest.raises(TypeError, match="hide_robot, randomize_objects, home_noise, gripper_marker"):
         make("FrankaPushButton-v0", 1, hide_arm=True)
 
 
@@ -379,3 +439,26 @@ def test_warp_backend_scene_options():
         assert ((wv.unwrapped.render_batch().numpy() != g0).any(-1).sum(axis=(1, 2)) > 100).all()
     finally:
         w.close(), c.close(), wv.close()
+
+
+@pytest.mark.slow
+def test_warp_backend_draws_the_gripper_marker():
+    """warp on its CPU device, hide_robot + gripper_marker: the marker's pixels sit where the CPU
+    camera draws them, and the frames agree elsewhere too."""
+    pytest.importorskip("mujoco_warp")
+    pytest.importorskip("torch")
+    kw = dict(render_mode="rgb_array", hide_robot=True, randomize_objects=False, home_noise=0.1, gripper_marker=True)
+    w = gym.make_vec("FrankaOpenDrawer-v0", num_envs=2, backend="warp", device="cpu", **kw)
+    c = gym.make_vec("FrankaOpenDrawer-v0", num_envs=2, **kw)
+    try:
+        assert w.unwrapped.metadata["scene"] == c.unwrapped.metadata["scene"]
+        w.reset(seed=7), c.reset(seed=7)
+        fw, fc = w.unwrapped.render_batch().numpy(), frames(c)
+        assert np.abs(fw.astype(int) - fc.astype(int)).mean() < 3.0
+        for k in range(2):
+            mw, mc = green(fw[k]), green(fc[k])
+            assert mw.sum() >= 4 and mc.sum() >= 4
+            for axis in (0, 1):
+                assert abs(np.nonzero(mw)[axis].mean() - np.nonzero(mc)[axis].mean()) < 1.5
+    finally:
+        w.close(), c.close()

@@ -317,7 +317,7 @@ class OracleLabeler(Labeler):
       object has not visibly moved between them) and the gripper at the same distance from the
       object (``gripper_distance`` within ``visible_dist``, 2 cm by default; 128 px frames
       show ~0.5 cm per pixel at the object). With ``gripper_visible=False`` (the robot is not
-      drawn, ``--hide-robot``) the gripper's distance shows nothing, and only the object's
+      drawn, ``--hide-robot`` without ``--gripper-marker``) the gripper's distance shows nothing, and only the object's
       state and success tell frames apart. It needs ``view_a``/``view_b`` (the env's
       ``visible_state()``). On Push Button's early frames it answers 84-86% of the pairs, and
       the reward it trains ranks held-out frames at Spearman 0.70-0.72 with the progress
@@ -499,7 +499,7 @@ def make_labeler(args, goal_phrase: str, run_dir: pathlib.Path | str | None) -> 
             oracle_like=like,
             rule=getattr(args, "oracle_rule", "visible"),
             visible_dist=getattr(args, "oracle_visible_dist", 0.02),
-            gripper_visible=not getattr(args, "hide_robot", False),
+            gripper_visible=not getattr(args, "hide_robot", False) or getattr(args, "gripper_marker", False),
         )
     if kind == "vlm":
         if like is not None:

@@ -846,7 +846,7 @@ class Trainer:
             config = dict(vars(args), device_resolved=str(self.device), backend_resolved=self.backend,
                           reward_source="privileged progress" if self.privileged else f"learned from {args.labeler} preferences",
                           scene={"hide_robot": bool(args.hide_robot), "randomize_objects": bool(args.randomize_objects),
-                                 "home_noise": float(args.home_noise)},
+                                 "home_noise": float(args.home_noise), "gripper_marker": bool(args.gripper_marker)},
                           script="train/rapid.py",
                           pool=args.sampling, **common.code_version())
             key = os.environ.get(getattr(args, "api_key_env", "") or "", "")

@@ -637,7 +637,7 @@ def make_vec_env(env_id: str, num_envs: int, render: bool = False, image_size: i
     ``backend="warp"`` builds the MuJoCo Warp env on ``device`` (its arrays are torch tensors
     there; ``stream_priority`` -1 gives its CUDA stream high priority); ``mujoco`` the CPU one
     (numpy). ``scene``: the env's scene options (``hide_robot``, ``randomize_objects``,
-    ``home_noise``; see :func:`scene_from_args`), passed on as keyword arguments."""
+    ``home_noise``, ``gripper_marker``; see :func:`scene_from_args`), passed on as keyword arguments."""
     import gymnasium
     try:
         import franka_pref_envs  # noqa: F401  (registers the ids)
@@ -653,7 +653,7 @@ def make_vec_env(env_id: str, num_envs: int, render: bool = False, image_size: i
     return gymnasium.make_vec(env_id, num_envs=num_envs, **kwargs)
 
 
-SCENE_DEFAULTS = {"hide_robot": False, "randomize_objects": True, "home_noise": 0.0}
+SCENE_DEFAULTS = {"hide_robot": False, "randomize_objects": True, "home_noise": 0.0, "gripper_marker": False}
 
 
 def add_scene_args(parser: argparse.ArgumentParser) -> None:
@@ -667,6 +667,9 @@ def add_scene_args(parser: argparse.ArgumentParser) -> None:
                    help="random object placement per episode (--no-randomize-objects: one fixed pose, as the paper)")
     g.add_argument("--home-noise", type=float, default=SCENE_DEFAULTS["home_noise"],
                    help="rad: uniform offset of each arm joint at reset (the paper: 0.1)")
+    g.add_argument("--gripper-marker", action=argparse.BooleanOptionalAction, default=SCENE_DEFAULTS["gripper_marker"],
+                   help="draw a small green ball at the gripper's centre (visual only); with --hide-robot the "
+                        "frames show where the gripper is and nothing of the arm")
 
 
 def scene_from_args(args) -> dict:

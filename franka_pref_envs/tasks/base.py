@@ -251,12 +251,26 @@ class Task:
         raise NotImplementedError
 
 
-def scene_xml(task: Task, timestep: float, offscreen: tuple[int, int], offsamples: int = 0) -> str:
+# gripper_marker: a small green ball drawn at the gripper's centre (grip_site), visual only: no
+# collisions (contype/conaffinity 0) and no mass (its body's inertia comes from its other geoms)
+MARKER_RADIUS = 0.012   # m: about 5 px across in a 128 px frame at the objects
+MARKER_XML = (f'<geom name="grip_marker" type="sphere" size="{MARKER_RADIUS}" pos="0 0 0" rgba="0.1 0.85 0.2 1" '
+              'contype="0" conaffinity="0" mass="0" group="0"/>')
+
+
+def scene_xml(task: Task, timestep: float, offscreen: tuple[int, int], offsamples: int = 0,
+              gripper_marker: bool = False) -> str:
     """Full MJCF of one env: table, lights, the Panda and the task's objects.
 
     Rendering settings are chosen for speed on software OpenGL: no shadows, coarse tessellation
-    of round primitives, and ``offsamples`` multisampling (anti-aliasing) of the offscreen buffer."""
+    of round primitives, and ``offsamples`` multisampling (anti-aliasing) of the offscreen buffer.
+    ``gripper_marker`` adds ``MARKER_XML`` at the gripper's centre (what a robot-free camera shows
+    of the gripper)."""
     robot_assets, robot_body, robot_ctrl = panda.panda_parts()
+    if gripper_marker:
+        if robot_body.count(panda.GRIP_SITE_XML) != 1:
+            raise RuntimeError("the Panda body XML has no single grip_site to put the gripper marker at")
+        robot_body = robot_body.replace(panda.GRIP_SITE_XML, panda.GRIP_SITE_XML + MARKER_XML)
     return f"""<mujoco model="franka_{task.name}">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{timestep}" integrator="implicitfast" cone="elliptic" impratio="2">
