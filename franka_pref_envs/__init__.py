@@ -9,7 +9,9 @@
 Scene options, kwargs of ``make_vec`` and ``make`` on both backends (``FrankaVectorEnv`` has the
 full list; ``env.metadata["scene"]`` records them): ``hide_robot=True`` (the camera does not draw
 the robot; physics unchanged), ``randomize_objects=False`` (the objects at the task's nominal pose
-at every reset), ``home_noise=0.1`` (radians of uniform noise on each arm joint's start angle).
+at every reset), ``home_noise=0.1`` (radians of uniform noise on each arm joint's start angle),
+``gripper_marker=True`` (a small green ball at the gripper's centre), ``hide_arm=True`` (of the
+robot the camera draws the hand and fingers only).
 
 Rewards are always 0: the reward is what you learn (from images and preferences).
 ``info["success"]`` and ``info["progress"]`` are privileged, for evaluation and scripted oracles.

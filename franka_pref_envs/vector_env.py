@@ -27,6 +27,10 @@ spawned from the reset seed). Scene options (kwargs, the same on both backends, 
   gripper's centre, a visual-only geom (no contact, no mass: the physics are unchanged). With
   ``hide_robot=True`` it is all the frames show of the robot: where the gripper is, with nothing
   of the arm to occlude the objects or to stand in for the task's state.
+* ``hide_arm=True``: the camera draws the hand and fingers only; the arm's links go to
+  ``HIDDEN_GROUP`` as with ``hide_robot``. The frames show where the gripper is and, from its size
+  and what it covers, how far away, but not the pose of the arm behind it. Physics unchanged;
+  it cannot be combined with ``hide_robot``.
 """
 
 from __future__ import annotations
@@ -53,6 +57,7 @@ _BAD_WARNINGS = (
 )
 _MODES = {m.value: m for m in AutoresetMode}
 ROBOT_ROOT_BODY = "panda_base"  # the Panda's root body (panda.panda_parts): arm, hand, fingers
+HAND_BODY = "right_hand"  # the hand's body (panda.panda_parts): the hand and fingers hang below it
 HIDDEN_GROUP = 5  # a geom group that neither camera draws (both draw groups 0-2 only)
 
 
@@ -74,7 +79,9 @@ class FrankaVectorEnv(VectorEnv):
     (False; True: the camera does not draw the robot, physics unchanged), ``randomize_objects``
     (True; False: the objects at the task's nominal pose at every reset), ``home_noise`` (0.0;
     radians: the arm starts at the home pose plus per-joint uniform noise in [-home_noise,
-    home_noise], drawn from the env's seeded generator, clipped to the joint range).
+    home_noise], drawn from the env's seeded generator, clipped to the joint range),
+    ``gripper_marker`` (False; True: a small green ball drawn at the gripper's centre),
+    ``hide_arm`` (False; True: of the robot the camera draws the hand and fingers only).
     """
 
     metadata = {
@@ -103,6 +110,7 @@ class FrankaVectorEnv(VectorEnv):
         randomize_objects: bool = True,
         home_noise: float = 0.0,
         gripper_marker: bool = False,
+        hide_arm: bool = False,
         **unknown,
     ):
         if unknown:
@@ -110,12 +118,15 @@ class FrankaVectorEnv(VectorEnv):
                 f"unknown keyword argument(s) for Franka envs: {', '.join(sorted(unknown))}; "
                 "accepted: num_envs, render_mode, width, height, max_episode_steps, "
                 "autoreset_mode, backend, num_threads, frame_skip, render_samples, "
-                "hide_robot, randomize_objects, home_noise, gripper_marker"
+                "hide_robot, randomize_objects, home_noise, gripper_marker, hide_arm"
             )
         for name, v in (("hide_robot", hide_robot), ("randomize_objects", randomize_objects),
-                        ("gripper_marker", gripper_marker)):
+                        ("gripper_marker", gripper_marker), ("hide_arm", hide_arm)):
             if not isinstance(v, (bool, np.bool_)):
                 raise TypeError(f"{name} must be True or False, got {v!r}")
+        if hide_robot and hide_arm:
+            raise ValueError("hide_arm (draw the hand only) and hide_robot (draw none of the robot) "
+                             "exclude each other: pass one of them")
         if isinstance(home_noise, (bool, np.bool_)) or not isinstance(home_noise, (int, float, np.integer, np.floating)):
             raise TypeError(f"home_noise must be a number (radians), got {home_noise!r}")
         if not np.isfinite(home_noise) or home_noise < 0:
@@ -156,8 +167,10 @@ class FrankaVectorEnv(VectorEnv):
         self.randomize_objects = bool(randomize_objects)
         self.home_noise = float(home_noise)
         self.gripper_marker = bool(gripper_marker)
+        self.hide_arm = bool(hide_arm)
         self.metadata["scene"] = {"hide_robot": self.hide_robot, "randomize_objects": self.randomize_objects,
-                                  "home_noise": self.home_noise, "gripper_marker": self.gripper_marker}
+                                  "home_noise": self.home_noise, "gripper_marker": self.gripper_marker,
+                                  "hide_arm": self.hide_arm}
         self.goal_phrase = self.task.goal_phrase
         self.control_dt = TIMESTEP * self.frame_skip
 
@@ -172,6 +185,9 @@ class FrankaVectorEnv(VectorEnv):
         self._robot_geoms = geoms_of(self.model, [ROBOT_ROOT_BODY])
         if self.hide_robot:
             self.model.geom_group[self._robot_geoms] = HIDDEN_GROUP
+        if self.hide_arm:           # the arm's links only: the hand's subtree stays drawn
+            arm = np.setdiff1d(self._robot_geoms, geoms_of(self.model, [HAND_BODY]))
+            self.model.geom_group[arm] = HIDDEN_GROUP
         if self.gripper_marker:     # part of the robot's subtree, but drawn whatever hide_robot says
             self.model.geom_group[self.model.geom("grip_marker").id] = 0
         self._index_model()

@@ -150,7 +150,9 @@ def test_scene_of_reads_both_layouts():
     assert audit_reward.scene_of({}) == audit_reward.SCENE_DEFAULTS
     assert audit_reward.scene_of({"hide_robot": True, "home_noise": 0.1})["hide_robot"] is True
     nested = audit_reward.scene_of({"scene": {"randomize_objects": False}})
-    assert nested == {"hide_robot": False, "randomize_objects": False, "home_noise": 0.0, "gripper_marker": False}
+    assert nested == {"hide_robot": False, "randomize_objects": False, "home_noise": 0.0, "gripper_marker": False,
+                      "hide_arm": False}
+    assert audit_reward.scene_of({"scene": {"hide_arm": True}})["hide_arm"] is True
     # runs from before the marker existed read as drawn without it; newer ones keep it
     assert audit_reward.scene_of({"scene": {"hide_robot": True, "gripper_marker": True}})["gripper_marker"] is True
 

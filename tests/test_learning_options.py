@@ -173,10 +173,21 @@ def test_scene_flags_reach_the_envs_and_the_config(tmp_path):
                                "--run-dir", str(run)])
     config = json.loads((run / "config.json").read_text())
     assert config["scene"] == {"hide_robot": True, "randomize_objects": False, "home_noise": 0.1,
-                               "gripper_marker": True}
+                               "gripper_marker": True, "hide_arm": False}
     for env in (trainer.env, trainer.eval_env):
         assert env.unwrapped.metadata["scene"] == config["scene"]
     assert trainer.labeler.gripper_visible          # the marker shows the gripper to the visible rule
+    trainer.env.close(), trainer.eval_env.close()
+
+
+def test_hide_arm_flag_reaches_the_envs_and_the_config(tmp_path):
+    run = tmp_path / "run"
+    trainer = _trainer(TINY + ["--total-steps", "200", "--hide-arm", "--run-dir", str(run)])
+    config = json.loads((run / "config.json").read_text())
+    assert config["scene"]["hide_arm"] is True and config["scene"]["hide_robot"] is False
+    for env in (trainer.env, trainer.eval_env):
+        assert env.unwrapped.metadata["scene"] == config["scene"]
+    assert trainer.labeler.gripper_visible          # the hand is drawn: the visible rule sees the gripper
     trainer.env.close(), trainer.eval_env.close()
 
 

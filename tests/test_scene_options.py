@@ -1,5 +1,5 @@
 """Scene options of the envs (``hide_robot``, ``randomize_objects``, ``home_noise``,
-``gripper_marker``), on the real
+``gripper_marker``, ``hide_arm``), on the real
 MuJoCo simulation: the CPU backend for every task, the warp backend on warp's CPU device."""
 
 import gymnasium as gym
@@ -10,7 +10,7 @@ import pytest
 import franka_pref_envs  # noqa: F401
 from franka_pref_envs import bench, panda
 from franka_pref_envs.tasks import TASK_IDS, get_task
-from franka_pref_envs.vector_env import HIDDEN_GROUP, ROBOT_ROOT_BODY
+from franka_pref_envs.vector_env import HAND_BODY, HIDDEN_GROUP, ROBOT_ROOT_BODY
 
 N = 3
 OTHER_POSE = np.array([0.5, 0.3, -0.4, -1.6, 0.6, 1.6, 0.0])  # an arm pose far from home
@@ -210,6 +210,79 @@ def test_gripper_marker_physics_identical():
             e.close()
 
 
+# --------------------------------------------------------------------------------------- hide_arm
+def hand_geoms(m):
+    hand = m.body(HAND_BODY).id
+    ids = []
+    for g in range(m.ngeom):
+        b = m.geom_bodyid[g]
+        while b not in (0, hand):
+            b = m.body_parentid[b]
+        if b == hand:
+            ids.append(g)
+    return np.array(ids)
+
+
+@pytest.mark.parametrize("tid", ["FrankaOpenDrawer-v0", "FrankaPushButton-v0"])
+def test_hide_arm_draws_the_hand_only(tid):
+    """hide_arm: the arm's links are in HIDDEN_GROUP, the hand's geoms keep their groups; the
+    camera shows hand pixels and no arm pixel; the frame differs from the full robot's only on
+    robot pixels; moving the arm moves the hand in the frame."""
+    env = make(tid, 2, render_mode="rgb_array", hide_arm=True, randomize_objects=False)
+    vis = make(tid, 2, render_mode="rgb_array", randomize_objects=False)
+    try:
+        assert env.unwrapped.metadata["scene"]["hide_arm"] is True
+        m, mv = env.unwrapped.model, vis.unwrapped.model
+        robot, hand = robot_geoms(mv), hand_geoms(mv)
+        arm = np.setdiff1d(robot, hand)
+        assert len(hand) > 2 and len(arm) > 5
+        assert (m.geom_group[arm] == HIDDEN_GROUP).all()
+        np.testing.assert_array_equal(m.geom_group[hand], mv.geom_group[hand])
+        assert (mv.geom_group[hand] <= 2).any()
+        others = np.setdiff1d(np.arange(mv.ngeom), arm)
+        np.testing.assert_array_equal(m.geom_group[others], mv.geom_group[others])
+        env.reset(seed=1), vis.reset(seed=1)
+        pose_arm(env, OTHER_POSE), pose_arm(vis, OTHER_POSE)   # the hand in view, over the table
+        f, fv = frames(env), frames(vis)
+        seg_v = bench.SegmentationCamera(mv, 128, 128)
+        seg = bench.SegmentationCamera(m, 128, 128)
+        try:
+            for i in range(2):
+                ids, ids_v = seg(env.unwrapped._datas[i]), seg_v(vis.unwrapped._datas[i])
+                assert np.isin(ids, hand).sum() > 30
+                assert not np.isin(ids, arm).any()
+                assert np.isin(ids_v, arm).sum() > 40           # the full robot shows its arm
+                differ = (f[i] != fv[i]).any(-1)
+                assert differ.sum() > 40
+                assert not (differ & ~dilate(np.isin(ids_v, robot))).any()
+        finally:
+            seg.close(), seg_v.close()
+        pose_arm(env, panda.HOME_QPOS)
+        assert ((frames(env) != f).any(-1).sum(axis=(1, 2)) > 30).all()
+    finally:
+        env.close(), vis.close()
+
+
+def test_hide_arm_physics_identical():
+    a = np.random.default_rng(3).uniform(-1, 1, (12, N, 8)).astype(np.float32)
+    envs = [make("FrankaOpenDrawer-v0", render_mode="rgb_array", hide_arm=h) for h in (False, True)]
+    try:
+        outs = [e.reset(seed=6) for e in envs]
+        np.testing.assert_array_equal(outs[0][0], outs[1][0])
+        for t in range(len(a)):
+            outs = [e.step(a[t]) for e in envs]
+            if t % 4 == 0:
+                for e in envs:
+                    e.unwrapped.render_batch()
+            (o0, _, _, _, i0), (o1, _, _, _, i1) = outs
+            np.testing.assert_array_equal(o0, o1)
+            np.testing.assert_array_equal(i0["progress"], i1["progress"])
+        np.testing.assert_array_equal(qpos(envs[0]), qpos(envs[1]))
+    finally:
+        for e in envs:
+            e.close()
+
+
 # ------------------------------------------------------------------------------ randomize_objects
 def test_randomize_objects_false_fixes_the_placement(task_id):
     """Every env and every reset (any seed) starts from one state: arm at home, objects at the
@@ -342,16 +415,17 @@ def test_home_noise_is_clipped_to_the_joint_range():
 def test_metadata_and_single_env():
     env = make("FrankaPushButton-v0", 2, hide_robot=True, randomize_objects=False, home_noise=0.1)
     assert env.unwrapped.metadata["scene"] == {"hide_robot": True, "randomize_objects": False,
-                                               "home_noise": 0.1, "gripper_marker": False}
+                                               "home_noise": 0.1, "gripper_marker": False, "hide_arm": False}
     env.close()
     env = make("FrankaPushButton-v0", 2)
     assert env.unwrapped.metadata["scene"] == {"hide_robot": False, "randomize_objects": True,
-                                               "home_noise": 0.0, "gripper_marker": False}
+                                               "home_noise": 0.0, "gripper_marker": False, "hide_arm": False}
     env.close()
     single = gym.make("FrankaSoccer-v0", hide_robot=True, randomize_objects=False, home_noise=0.05)
     try:
         assert single.unwrapped.metadata["scene"] == {"hide_robot": True, "randomize_objects": False,
-                                                      "home_noise": 0.05, "gripper_marker": False}
+                                                      "home_noise": 0.05, "gripper_marker": False,
+                                                      "hide_arm": False}
         o1, _ = single.reset(seed=0)
         o2, _ = single.reset(seed=1)
         np.testing.assert_array_equal(o1[18:], o2[18:])  # objects fixed
@@ -366,6 +440,8 @@ def test_metadata_and_single_env():
     ({"hide_robot": "yes"}, TypeError),
     ({"randomize_objects": None}, TypeError),
     ({"gripper_marker": "on"}, TypeError),
+    ({"hide_arm": 1}, TypeError),
+    ({"hide_arm": True, "hide_robot": True}, ValueError),
     ({"home_noise": "0.1"}, TypeError),
     ({"home_noise": True}, TypeError),
     ({"home_noise": -0.1}, ValueError),
@@ -378,8 +454,8 @@ def test_bad_scene_kwargs(kw, err):
 
 
 def test_unknown_kwarg_lists_the_scene_options():
-    with pytest.raises(TypeError, match="hide_robot, randomize_objects, home_noise, gripper_marker"):
-        make("FrankaPushButton-v0", 1, hide_arm=True)
+    with pytest.raises(TypeError, match="hide_robot, randomize_objects, home_noise, gripper_marker, hide_arm"):
+        make("FrankaPushButton-v0", 1, hide_gripper=True)
 
 
 def test_numpy_scalars_accepted():
@@ -462,3 +538,23 @@ def test_warp_backend_draws_the_gripper_marker():
                 assert abs(np.nonzero(mw)[axis].mean() - np.nonzero(mc)[axis].mean()) < 1.5
     finally:
         w.close(), c.close()
+
+
+@pytest.mark.slow
+def test_warp_backend_draws_the_hand_only():
+    """warp on its CPU device, hide_arm: the frames match the CPU camera's, and they differ from
+    the full robot's warp frames (the arm is not drawn)."""
+    pytest.importorskip("mujoco_warp")
+    pytest.importorskip("torch")
+    kw = dict(render_mode="rgb_array", randomize_objects=False, home_noise=0.1)
+    w = gym.make_vec("FrankaOpenDrawer-v0", num_envs=2, backend="warp", device="cpu", hide_arm=True, **kw)
+    wv = gym.make_vec("FrankaOpenDrawer-v0", num_envs=2, backend="warp", device="cpu", **kw)
+    c = gym.make_vec("FrankaOpenDrawer-v0", num_envs=2, hide_arm=True, **kw)
+    try:
+        assert w.unwrapped.metadata["scene"] == c.unwrapped.metadata["scene"]
+        w.reset(seed=7), wv.reset(seed=7), c.reset(seed=7)
+        fw, fv, fc = w.unwrapped.render_batch().numpy(), wv.unwrapped.render_batch().numpy(), frames(c)
+        assert np.abs(fw.astype(int) - fc.astype(int)).mean() < 3.0
+        assert (fw != fv).any(-1).sum() > 100          # the arm, where it is in view, is not drawn
+    finally:
+        w.close(), wv.close(), c.close()

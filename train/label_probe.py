@@ -20,7 +20,8 @@ Frames (per scene, ``--envs`` envs, one episode each kind):
 Scenes: ``drawn-random`` (robot drawn, objects randomised: today's default), ``drawn-fixed``
 (robot drawn, one object pose, 0.1 rad joint noise at reset), ``hidden-fixed`` (the paper's: robot
 not drawn, one object pose, 0.1 rad), ``marker-fixed`` (as hidden-fixed, with the green ball at the
-gripper's centre, ``gripper_marker``: the frames show where the gripper is, nothing of the arm).
+gripper's centre, ``gripper_marker``: the frames show where the gripper is, nothing of the arm),
+``hand-fixed`` (as drawn-fixed with only the hand and fingers drawn, ``hide_arm``).
 
 Rules (the oracle of train/labelers.py, what it compares):
   progress      the privileged progress (reach + task), every pair answered (today's oracle)
@@ -62,6 +63,7 @@ SCENES = {
     "drawn-fixed": dict(hide_robot=False, randomize_objects=False, home_noise=0.1),
     "hidden-fixed": dict(hide_robot=True, randomize_objects=False, home_noise=0.1),
     "marker-fixed": dict(hide_robot=True, randomize_objects=False, home_noise=0.1, gripper_marker=True),
+    "hand-fixed": dict(hide_robot=False, randomize_objects=False, home_noise=0.1, hide_arm=True),
 }
 RULES = ("progress", "margin0.01", "object", "dist0.02")
 

@@ -100,7 +100,8 @@ import labelers  # noqa: E402
 from replay import VIEW_FIELDS, ReplayBuffer  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
 from sac import (SAC, EpisodeClock, Evaluation, UpdatesPerTransition, add_sac_args, add_scene_args,  # noqa: E402
-                 apply_tf32, make_vec_env, random_actions, sac_config_from_args, scene_from_args, take_rows)
+                 apply_tf32, make_vec_env, random_actions, sac_config_from_args, scene_from_args, scene_record,
+                 take_rows)
 
 IMAGE_SIZE = 128
 SCHEDULE_EVENTS = 5   # the first scheduled SAC iterations each get a line in events.jsonl
@@ -845,8 +846,7 @@ class Trainer:
                 raise SystemExit(f"{self.run.path} already holds a run: use --resume {self.run.path}")
             config = dict(vars(args), device_resolved=str(self.device), backend_resolved=self.backend,
                           reward_source="privileged progress" if self.privileged else f"learned from {args.labeler} preferences",
-                          scene={"hide_robot": bool(args.hide_robot), "randomize_objects": bool(args.randomize_objects),
-                                 "home_noise": float(args.home_noise), "gripper_marker": bool(args.gripper_marker)},
+                          scene=scene_record(args),
                           script="train/rapid.py",
                           pool=args.sampling, **common.code_version())
             key = os.environ.get(getattr(args, "api_key_env", "") or "", "")

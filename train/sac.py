@@ -637,7 +637,8 @@ def make_vec_env(env_id: str, num_envs: int, render: bool = False, image_size: i
     ``backend="warp"`` builds the MuJoCo Warp env on ``device`` (its arrays are torch tensors
     there; ``stream_priority`` -1 gives its CUDA stream high priority); ``mujoco`` the CPU one
     (numpy). ``scene``: the env's scene options (``hide_robot``, ``randomize_objects``,
-    ``home_noise``, ``gripper_marker``; see :func:`scene_from_args`), passed on as keyword arguments."""
+    ``home_noise``, ``gripper_marker``, ``hide_arm``; see :func:`scene_from_args`), passed on as
+    keyword arguments."""
     import gymnasium
     try:
         import franka_pref_envs  # noqa: F401  (registers the ids)
@@ -653,7 +654,8 @@ def make_vec_env(env_id: str, num_envs: int, render: bool = False, image_size: i
     return gymnasium.make_vec(env_id, num_envs=num_envs, **kwargs)
 
 
-SCENE_DEFAULTS = {"hide_robot": False, "randomize_objects": True, "home_noise": 0.0, "gripper_marker": False}
+SCENE_DEFAULTS = {"hide_robot": False, "randomize_objects": True, "home_noise": 0.0, "gripper_marker": False,
+                  "hide_arm": False}
 
 
 def add_scene_args(parser: argparse.ArgumentParser) -> None:
@@ -670,13 +672,20 @@ def add_scene_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--gripper-marker", action=argparse.BooleanOptionalAction, default=SCENE_DEFAULTS["gripper_marker"],
                    help="draw a small green ball at the gripper's centre (visual only); with --hide-robot the "
                         "frames show where the gripper is and nothing of the arm")
+    g.add_argument("--hide-arm", action=argparse.BooleanOptionalAction, default=SCENE_DEFAULTS["hide_arm"],
+                   help="of the robot draw the hand and fingers only (physics unchanged): where the gripper is "
+                        "and how near, without the arm's pose; excludes --hide-robot")
+
+
+def scene_record(args) -> dict:
+    """Every scene flag's value (config.json's ``scene``), typed as in SCENE_DEFAULTS."""
+    return {k: type(v)(getattr(args, k, v)) for k, v in SCENE_DEFAULTS.items()}
 
 
 def scene_from_args(args) -> dict:
     """The env keyword arguments of the scene flags (only those that differ from the envs'
     defaults, so older envs without them keep working for default scenes)."""
-    scene = {k: getattr(args, k, v) for k, v in SCENE_DEFAULTS.items()}
-    return {k: v for k, v in scene.items() if v != SCENE_DEFAULTS[k]}
+    return {k: v for k, v in scene_record(args).items() if v != SCENE_DEFAULTS[k]}
 
 
 # --------------------------------------------------------------------------------------------
