@@ -59,3 +59,24 @@ def test_envelope_of_random_actions(tmp_path):
     assert row["frames"] == 2 * 2 * 125 and len(row["ee_mean"]) == 3 and all(s > 0 for s in row["ee_std"])
     assert 0 < row["dist_min"] <= row["dist_q01"] <= row["dist_median"]
     assert row["randomize_objects"] is False
+    assert row["mapping"] == "ours" and row["envs_moved"] == 0 and row["task_gain_max"] < 1e-3   # the drawer stays shut
+
+
+def test_envelope_with_the_papers_mapping(tmp_path):
+    out = tmp_path / "env.jsonl"
+    for mapping in ("ours", "paper"):
+        label_probe.main(["--envelope", "--task", "FrankaPushButton-v0", "--scenes", "drawn-fixed", "--envs", "2",
+                          "--mapping", mapping, "--out", str(out)])
+    ours, paper = [json.loads(line) for line in out.read_text().splitlines()]
+    assert paper["mapping"] == "paper" and paper["frames"] == ours["frames"]
+    # the paper's random targets average to the middle of the joint ranges, not to our home pose
+    assert np.abs(np.array(paper["ee_mean"]) - np.array(ours["ee_mean"])).max() > 0.02
+
+
+def test_papers_joint_mapping_numbers():
+    lo, hi = np.array([-2.0] * 7), np.array([1.0] * 7)
+    prev = np.zeros((3, 7))
+    a = np.array([[-1.0] * 8, [1.0] * 8, [0.0] * 8])
+    np.testing.assert_allclose(label_probe.paper_joint_targets(prev, a, lo, hi)[:, 0], [-1.0, 0.5, -0.25])
+    prev = np.full((1, 7), 1.0)
+    np.testing.assert_allclose(label_probe.paper_joint_targets(prev, a[1:2], lo, hi), np.ones((1, 7)))

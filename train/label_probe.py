@@ -39,8 +39,10 @@ first round is trained on with the second (as rapid.py's default, after the pape
     python train/label_probe.py --task FrankaPushButton-v0 --out results/learning/label_probe/button.jsonl
 
 ``--envelope`` measures instead where uniform random actions take the gripper (the seed phase's
-reach): its mean and spread and its distance to the task's object, over ``--envs`` envs and two
-episodes, in the scene ``--scenes`` names first (the object's site: ``Task.sites[0]``).
+reach): its mean and spread, its distance to the task's object, and whether it moves the object
+(the task part's gain over the episode's start), over ``--envs`` envs and two episodes, in the
+scene ``--scenes`` names first (the object's site: ``Task.sites[0]``). ``--mapping paper`` maps
+the actions as the paper's code does (onto the joint ranges, smoothed 50/50).
 """
 
 from __future__ import annotations
@@ -120,31 +122,64 @@ def collect(task: str, scene: dict, envs: int, kind: str, seed: int):
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
-def envelope(task: str, scene: dict, envs: int, seed: int) -> dict:
-    """Where the seed phase's uniform random actions take the gripper, against the object."""
+MAPPINGS = ("ours", "paper")
+
+
+def paper_joint_targets(prev: np.ndarray, actions: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The paper's arm mapping: action -1..1 onto the joint's range [lo, hi], averaged 50/50
+    with the previous target ``prev`` (N, 7)."""
+    return 0.5 * prev + 0.5 * (lo + (actions[:, :7] + 1.0) / 2.0 * (hi - lo))
+
+
+def envelope(task: str, scene: dict, envs: int, seed: int, mapping: str = "ours") -> dict:
+    """Where the seed phase's uniform random actions take the gripper, against the object, and
+    whether they move it: the largest gain of the task part of the progress over its value at
+    the episode's start (Soccer's and Sweep Into's task part is above 0 from the start).
+
+    ``mapping="paper"`` drives the arm as the paper's code maps its actions (the facts in
+    ../shared/REFERENCES.md): each action in [-1, 1] is a joint target spread over the joint's
+    whole range, averaged 50/50 with the previous target (the episode's start pose at first). The
+    probe applies it by replacing this env instance's ``joint_targets``; the envs' own mapping is
+    the home pose plus action x ``panda.ACTION_SCALE``."""
     import gymnasium
 
     import franka_pref_envs  # noqa: F401
 
+    if mapping not in MAPPINGS:
+        raise ValueError(f"mapping must be one of {MAPPINGS}, got {mapping!r}")
     env = gymnasium.make_vec(task, num_envs=envs, **scene)
     venv = env.unwrapped
+    lo, hi = venv._q_lo.copy(), venv._q_hi.copy()
+    target = {"prev": None}
+    if mapping == "paper":
+        def paper_targets(actions, target=target):
+            target["prev"] = paper_joint_targets(target["prev"], actions, lo, hi)
+            return target["prev"].copy()
+        venv.joint_targets = paper_targets
     rng = np.random.default_rng(seed)
-    ee, dist, task_max = [], [], 0.0
+    steps = int(venv.max_episode_steps)
+    ee, dist, task_max, gain = [], [], 0.0, np.zeros(envs)
     try:
-        env.reset(seed=seed)
-        for _ in range(2 * int(venv.max_episode_steps)):
-            env.step(rng.uniform(-1, 1, (envs, 8)).astype(np.float32))
-            ee.append(np.array(venv.state().ee))
-            dist.append(np.asarray(venv.visible_state()["gripper_distance"], dtype=np.float64))
-            task_max = max(task_max, float(task_progress(venv).max()))
+        obs, _ = env.reset(seed=seed)
+        for _ in range(2):
+            target["prev"] = np.asarray(obs[:, :7], dtype=np.float64)   # the episode's start pose
+            tp0 = task_progress(venv)
+            for _ in range(steps):
+                obs, *_ = env.step(rng.uniform(-1, 1, (envs, 8)).astype(np.float32))
+                ee.append(np.array(venv.state().ee))
+                dist.append(np.asarray(venv.visible_state()["gripper_distance"], dtype=np.float64))
+                tp = task_progress(venv)
+                task_max, gain = max(task_max, float(tp.max())), np.maximum(gain, tp - tp0)
+            obs, *_ = env.step(np.zeros((envs, 8), np.float32))         # the autoreset step
         obj = np.asarray(venv.state().site_pos)[:, 0].mean(0)
     finally:
         env.close()
     ee, dist = np.concatenate(ee), np.concatenate(dist)
-    return {"task": task, **scene, "frames": int(len(dist)), "object_site": obj.round(4).tolist(),
+    return {"task": task, **scene, "mapping": mapping, "frames": int(len(dist)), "object_site": obj.round(4).tolist(),
             "ee_mean": ee.mean(0).round(4).tolist(), "ee_std": ee.std(0).round(4).tolist(),
             "dist_min": round(float(dist.min()), 4), "dist_q01": round(float(np.quantile(dist, 0.01)), 4),
-            "dist_median": round(float(np.median(dist)), 4), "task_progress_max": round(task_max, 6)}
+            "dist_median": round(float(np.median(dist)), 4), "task_progress_max": round(task_max, 6),
+            "task_gain_max": round(float(gain.max()), 6), "envs_moved": int((gain > 1e-3).sum())}
 
 
 def labels_for(rule: str, d: dict, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
@@ -200,10 +235,12 @@ def main(argv=None):
     p.add_argument("--outputs", default="tanh", help="reward heads to compare: tanh, linear or both (tanh,linear)")
     p.add_argument("--envelope", action="store_true",
                    help="measure where random actions take the gripper (no labels, no training)")
+    p.add_argument("--mapping", choices=MAPPINGS, default="ours",
+                   help="--envelope: the envs' action mapping, or the paper's (joint range, 50/50 smoothing)")
     p.add_argument("--out", required=True, help="JSON lines, one per round of every variant")
     a = p.parse_args(argv)
     if a.envelope:
-        row = envelope(a.task, SCENES[a.scenes.split(",")[0]], a.envs, a.seed)
+        row = envelope(a.task, SCENES[a.scenes.split(",")[0]], a.envs, a.seed, a.mapping)
         print(json.dumps(row))
         with open(a.out, "a") as f:
             f.write(json.dumps(row) + "\n")
