@@ -128,28 +128,30 @@ def test_hide_robot_keeps_the_object_colour():
         env.close()
 
 
-def test_hide_robot_physics_identical():
-    """Same seed and actions -> bit-identical observations, success, progress and states."""
+@pytest.mark.parametrize("tid, option", [("FrankaSoccer-v0", "hide_robot"), ("FrankaOpenDrawer-v0", "hide_robot"),
+                                         ("FrankaOpenDrawer-v0", "hide_arm")])
+def test_what_the_camera_draws_leaves_the_physics_alone(tid, option):
+    """hide_robot / hide_arm: the same seed and actions give bit-identical observations, success,
+    progress and states, with frames rendered in between."""
     a = np.random.default_rng(1).uniform(-1, 1, (12, N, 8)).astype(np.float32)
-    for tid in ("FrankaSoccer-v0", "FrankaOpenDrawer-v0"):
-        envs = [make(tid, render_mode="rgb_array", hide_robot=h) for h in (False, True)]
-        try:
-            outs = [e.reset(seed=9) for e in envs]
-            np.testing.assert_array_equal(outs[0][0], outs[1][0])
-            for t in range(len(a)):
-                outs = [e.step(a[t]) for e in envs]
-                if t % 4 == 0:
-                    for e in envs:
-                        e.unwrapped.render_batch()  # rendering does not touch the physics
-                (o0, _, _, tr0, i0), (o1, _, _, tr1, i1) = outs
-                np.testing.assert_array_equal(o0, o1)
-                np.testing.assert_array_equal(i0["success"], i1["success"])
-                np.testing.assert_array_equal(i0["progress"], i1["progress"])
-            np.testing.assert_array_equal(qpos(envs[0]), qpos(envs[1]))
-            assert np.abs(qpos(envs[0]) - qpos(envs[0])[:1]).max() > 1e-3  # the envs did move apart
-        finally:
-            for e in envs:
-                e.close()
+    envs = [make(tid, render_mode="rgb_array", **{option: h}) for h in (False, True)]
+    try:
+        outs = [e.reset(seed=9) for e in envs]
+        np.testing.assert_array_equal(outs[0][0], outs[1][0])
+        for t in range(len(a)):
+            outs = [e.step(a[t]) for e in envs]
+            if t % 4 == 0:
+                for e in envs:
+                    e.unwrapped.render_batch()  # rendering does not touch the physics
+            (o0, _, _, _, i0), (o1, _, _, _, i1) = outs
+            np.testing.assert_array_equal(o0, o1)
+            np.testing.assert_array_equal(i0["success"], i1["success"])
+            np.testing.assert_array_equal(i0["progress"], i1["progress"])
+        np.testing.assert_array_equal(qpos(envs[0]), qpos(envs[1]))
+        assert np.abs(qpos(envs[0]) - qpos(envs[0])[:1]).max() > 1e-3  # the envs did move apart
+    finally:
+        for e in envs:
+            e.close()
 
 
 # --------------------------------------------------------------------------------- gripper_marker
@@ -261,26 +263,6 @@ def test_hide_arm_draws_the_hand_only(tid):
         assert ((frames(env) != f).any(-1).sum(axis=(1, 2)) > 30).all()
     finally:
         env.close(), vis.close()
-
-
-def test_hide_arm_physics_identical():
-    a = np.random.default_rng(3).uniform(-1, 1, (12, N, 8)).astype(np.float32)
-    envs = [make("FrankaOpenDrawer-v0", render_mode="rgb_array", hide_arm=h) for h in (False, True)]
-    try:
-        outs = [e.reset(seed=6) for e in envs]
-        np.testing.assert_array_equal(outs[0][0], outs[1][0])
-        for t in range(len(a)):
-            outs = [e.step(a[t]) for e in envs]
-            if t % 4 == 0:
-                for e in envs:
-                    e.unwrapped.render_batch()
-            (o0, _, _, _, i0), (o1, _, _, _, i1) = outs
-            np.testing.assert_array_equal(o0, o1)
-            np.testing.assert_array_equal(i0["progress"], i1["progress"])
-        np.testing.assert_array_equal(qpos(envs[0]), qpos(envs[1]))
-    finally:
-        for e in envs:
-            e.close()
 
 
 # ------------------------------------------------------------------------------ randomize_objects
