@@ -155,7 +155,9 @@ def build_ensemble(config: dict, state: dict, device):
                          grouped={"grouped": True, "per-member": False}.get(convs), gemm=convs == "gemm",
                          first_layer_channels=int(config.get("reward_first_layer_channels", 3) or 3),
                          output=state["reward"].get("output", config.get("reward_output", "tanh")))
-    ens.load_state_dict(state["reward"])
+    load_weights(ens.net, state["reward"]["net"])
+    ens.rounds_trained = int(state["reward"].get("rounds_trained", 0))
+    ens.offset = float(state["reward"].get("offset", 0.0))
     return ens
 
 
@@ -172,8 +174,25 @@ def build_policy(config: dict, state: dict, env, device):
             setattr(args, k, config[k])
     agent = sac.SAC(env.single_observation_space.shape[0], env.single_action_space.shape[0],
                     sac.sac_config_from_args(args), device, cuda_graphs=False)
-    agent.load_state_dict(state["sac"])
+    load_weights(agent.actor, state["sac"]["actor"])
     return agent
+
+
+def weights_only(state: dict) -> dict:
+    """What the audit reads of a checkpoint: the policy's and the reward ensemble's weights and
+    the counters, without optimiser states, critics and stability anchors (a few MB instead of
+    tens: small enough to bring back from a remote machine and audit here)."""
+    sac, reward = state["sac"], state["reward"]
+    return {"sac": {"actor": sac["actor"], "num_updates": sac.get("num_updates"), "config": sac.get("config")},
+            "reward": {k: reward[k] for k in ("net", "output", "offset", "rounds_trained") if k in reward},
+            **{k: state[k] for k in ("counters", "wall_s", "labeler_calls") if k in state}}
+
+
+def load_weights(module, weights: dict) -> None:
+    """Network weights only: the audit scores and acts, it never trains, so a checkpoint stripped
+    of its optimiser states, critics and stability anchors (e.g. to bring it back from a remote
+    machine) audits the same as the full one."""
+    module.load_state_dict(weights)
 
 
 # --------------------------------------------------------------------------------------------

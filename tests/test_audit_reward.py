@@ -186,3 +186,39 @@ def test_the_ensemble_is_rebuilt_with_the_runs_output():
     torch.testing.assert_close(ens.reward(images), trained.reward(images))
     with pytest.raises(ValueError, match="output"):
         RewardEnsemble(3, 128, device="cpu").load_state_dict(state["reward"])
+
+
+def test_a_weights_only_checkpoint_scores_and_acts_as_the_full_one(run_dir):
+    # the stripped form (no optimisers, critics or anchors) rebuilds the same reward and policy
+    import gymnasium as gym
+
+    import franka_pref_envs  # noqa: F401
+
+    config = json.loads((run_dir / "config.json").read_text())
+    full = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)
+    slim = audit_reward.weights_only(full)
+    assert set(slim["sac"]) == {"actor", "num_updates", "config"} and "opt" not in slim["reward"]
+    assert "stability" not in slim and slim["counters"] == full["counters"]
+    slim = _roundtrip(slim)
+    images = np.random.default_rng(1).integers(0, 255, (6, 128, 128, 3), dtype=np.uint8)
+    a, b = audit_reward.build_ensemble(config, full, "cpu"), audit_reward.build_ensemble(config, slim, "cpu")
+    torch.testing.assert_close(a.reward(images), b.reward(images))
+    assert b.offset == full["reward"].get("offset", 0.0) and b.rounds_trained == full["reward"]["rounds_trained"]
+    env = gym.make_vec("FrankaPushButton-v0", num_envs=2)
+    try:
+        obs, _ = env.reset(seed=0)
+        pa = audit_reward.build_policy(config, full, env, "cpu")
+        pb = audit_reward.build_policy(config, slim, env, "cpu")
+        np.testing.assert_array_equal(pa.act(obs, deterministic=True), pb.act(obs, deterministic=True))
+        assert full["sac"]["num_updates"] > 0
+    finally:
+        env.close()
+
+
+def _roundtrip(state: dict) -> dict:
+    import io
+
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    buf.seek(0)
+    return torch.load(buf, map_location="cpu", weights_only=False)
