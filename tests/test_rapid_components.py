@@ -251,6 +251,54 @@ def test_representative_pool_covers_every_cluster():
     assert {s % 4 for s in enc.candidates.tolist()} == {0, 1, 2, 3} and enc.info["features"] == "encoder"
 
 
+@pytest.mark.parametrize("kind", ["fifo", "representative"])
+def test_top_pairs_ask_about_the_rewards_maximum(kind):
+    buf = _cluster_buffer()
+    buf.reward[:200] = -torch.arange(200, dtype=torch.float32)
+    buf.reward[[20, 101, 102, 103, 104, 105, 106, 107, 108, 109, 110]] = 5.0   # slot 20: too old to count
+    if kind == "fifo":
+        pool, plain = rapid.FifoPool(50, top_pairs=10), rapid.FifoPool(50)
+    else:
+        pool = rapid.RepresentativePool(candidates=120, pool_size=4, features="pixels", res=8, batch=50, top_pairs=10)
+        plain = rapid.RepresentativePool(candidates=120, pool_size=4, features="pixels", res=8, batch=50)
+    pool.build(buf)
+    plain.build(buf)
+    considered = set(range(150, 200)) if kind == "fifo" else set(range(80, 200))
+    top = set(pool.top.tolist())
+    if kind == "fifo":   # the 50 most recent: slots 150.. score -150 and less
+        assert top == set(range(150, 160)) and pool.info["top_reward_max"] == -150.0
+    else:
+        assert top == set(range(101, 111)) and pool.info["top_reward_min"] == pool.info["top_reward_max"] == 5.0
+    assert top <= considered and pool.info["top_pairs"] == 10
+    assert pool.candidates.tolist() == plain.candidates.tolist()          # the pool itself is unchanged
+    a, b = pool.sample_pairs(40, np.random.default_rng(0))
+    assert len(a) == 40 and np.all(a != b)
+    first = [(int(x), int(y)) for x, y in zip(a[:10], b[:10])]
+    assert {x if x in top else y for x, y in first} == top               # each top image once
+    assert all((x in top and y in set(pool.candidates.tolist())) or (y in top and x in set(pool.candidates.tolist()))
+               for x, y in first)
+    assert 0 < sum(x in top for x, _ in first) < 10                      # the top image on both sides
+    assert set(a[10:]) | set(b[10:]) <= set(pool.candidates.tolist())     # the rest: uniform pool pairs
+    # 0 top pairs: exactly the paper's draws
+    pa, pb = plain.sample_pairs(40, np.random.default_rng(0))
+    assert "top_pairs" not in plain.info and len(plain.top) == 0
+    # a round smaller than top_pairs is all top pairs
+    a, b = pool.sample_pairs(4, np.random.default_rng(1))
+    assert all((x in top) or (y in top) for x, y in zip(a, b))
+    with pytest.raises(ValueError, match="top-pairs"):
+        rapid.FifoPool(50, top_pairs=-1)
+
+
+def test_top_pairs_flag_reaches_the_pool():
+    args = rapid.build_parser().parse_args(["--config", "C5", "--top-pairs", "12"])
+    rapid.apply_preset(args, {"top_pairs"})
+    pool = rapid.make_pool(args)
+    assert isinstance(pool, rapid.RepresentativePool) and pool.top_pairs == 12
+    args = rapid.build_parser().parse_args(["--config", "C3"])
+    rapid.apply_preset(args, set())
+    assert rapid.make_pool(args).top_pairs == 0
+
+
 # --------------------------------------------------------------------------------------------
 # presets
 # --------------------------------------------------------------------------------------------

@@ -262,6 +262,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--sample-features", choices=["pixels", "encoder"], default="pixels",
                    help="representative: grayscale pixels or the reward ensemble's conv features")
     g.add_argument("--feature-res", type=int, default=16, help="representative, pixels: side of the grayscale thumbnail (paper 16)")
+    g.add_argument("--top-pairs", type=int, default=0,
+                   help="beyond the paper: the N considered images the current reward scores highest, each "
+                        "against a pool image, as the first N pairs of every round: the labels test the reward's "
+                        "maximum, where the policy goes (0 = the paper's uniform pairs)")
 
     g = p.add_argument_group("evaluation")
     g.add_argument("--eval-every", type=int, default=10_000, help="env steps between evaluations (paper 10k)")
@@ -660,17 +664,38 @@ def farthest_point_sample(features: torch.Tensor, k: int) -> torch.Tensor:
 # --------------------------------------------------------------------------------------------
 class FifoPool:
     """RL-VLM-F's query pool: the ``size`` most recently stored images; pairs are two distinct
-    entries drawn uniformly from it."""
+    entries drawn uniformly from it.
+
+    ``top_pairs`` (beyond the paper, both pools; default 0): the ``top_pairs`` considered images
+    that the current reward scores highest (by the buffer's stored rewards) are each put against
+    a pool image drawn uniformly, on a random side: the first pairs of every round. A policy climbs to the
+    reward's maximum; these pairs ask the labeller about exactly those frames, so that a maximum
+    beside success (results/learning section 7) meets a label while it can still be corrected."""
 
     name = "fifo"
 
-    def __init__(self, size: int):
-        self.size = size
+    def __init__(self, size: int, top_pairs: int = 0):
+        if top_pairs < 0:
+            raise ValueError(f"--top-pairs must be >= 0, got {top_pairs}")
+        self.size, self.top_pairs = size, int(top_pairs)
         self.candidates = torch.zeros(0, dtype=torch.long)
+        self.top = torch.zeros(0, dtype=torch.long)
 
     def build(self, buffer: ReplayBuffer, ensemble: RewardEnsemble | None = None) -> None:
         self.candidates = buffer.recent_indices(self.size).cpu()
         self.info = {"sampling": self.name, "pool": len(self.candidates)}
+        self.find_top(buffer, self.candidates)
+
+    def find_top(self, buffer: ReplayBuffer, slots: torch.Tensor) -> None:
+        """The ``top_pairs`` of ``slots`` with the highest stored rewards."""
+        if not self.top_pairs:
+            return
+        rewards = buffer.reward[slots.to(buffer.device)].float().cpu()
+        k = min(self.top_pairs, len(slots))
+        order = torch.topk(rewards, k).indices
+        self.top = slots.cpu()[order]
+        self.info.update({"top_pairs": self.top_pairs, "top_reward_min": round(float(rewards[order].min()), 4),
+                          "top_reward_max": round(float(rewards[order].max()), 4)})
 
     def sample_pairs(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         m = len(self.candidates)
@@ -678,7 +703,18 @@ class FifoPool:
             raise RuntimeError("the query pool needs at least two images")
         a = rng.integers(0, m, size=n)
         b = (a + rng.integers(1, m, size=n)) % m  # never the same entry as a
-        return self.candidates[a].numpy(), self.candidates[b].numpy()
+        a, b = self.candidates[a].numpy(), self.candidates[b].numpy()
+        t = min(self.top_pairs, n) if len(self.top) else 0
+        if t:
+            top = self.top[:t].numpy()
+            other = self.candidates[rng.integers(0, m, size=t)].numpy()
+            same = other == top     # a top image may be in the pool too: take the next pool image
+            if same.any():
+                nxt = {int(c): int(self.candidates[(i + 1) % m]) for i, c in enumerate(self.candidates.tolist())}
+                other[same] = [nxt[int(x)] for x in other[same]]
+            flip = rng.random(t) < 0.5   # the top image on either side, as a VLM may favour one
+            a[:t], b[:t] = np.where(flip, other, top), np.where(flip, top, other)
+        return a, b
 
 
 class RepresentativePool(FifoPool):
@@ -691,10 +727,10 @@ class RepresentativePool(FifoPool):
     name = "representative"
 
     def __init__(self, candidates: int = 5000, pool_size: int = 50, features: str = "pixels", res: int = 16,
-                 batch: int = 512):
+                 batch: int = 512, top_pairs: int = 0):
         if features not in ("pixels", "encoder"):
             raise ValueError(f"unknown --sample-features {features!r} (pixels or encoder)")
-        super().__init__(pool_size)
+        super().__init__(pool_size, top_pairs)
         self.n_candidates, self.features, self.res, self.batch = int(candidates), features, int(res), int(batch)
 
     def candidate_features(self, buffer: ReplayBuffer, slots: torch.Tensor, ensemble: RewardEnsemble | None):
@@ -719,12 +755,14 @@ class RepresentativePool(FifoPool):
                      "pool": len(self.candidates), "features": self.features,
                      "feature_dim": int(feats.shape[1]), "build_s": round(time.time() - t, 3),
                      "slots": self.candidates.tolist()}
+        self.find_top(buffer, slots)
 
 
 def make_pool(args: argparse.Namespace):
     if args.sampling == "representative":
-        return RepresentativePool(args.candidates, args.pool_size, args.sample_features, args.feature_res)
-    return FifoPool(args.query_pool)
+        return RepresentativePool(args.candidates, args.pool_size, args.sample_features, args.feature_res,
+                                  top_pairs=args.top_pairs)
+    return FifoPool(args.query_pool, top_pairs=args.top_pairs)
 
 
 # --------------------------------------------------------------------------------------------
