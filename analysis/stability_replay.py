@@ -5,8 +5,11 @@ mode at once.
     python analysis/stability_replay.py RUN_DIR                 # -> RUN_DIR/stability_replay.json
     python analysis/stability_replay.py RUN_DIR --out /tmp/replay.json --seed 1
 
-The run directory is one that train/rapid.py wrote with the stability check on (config.json,
-checkpoint.pt with the stability state's anchor images, labels.jsonl, labels/round_NNNN.npz).
+The run directory is one that train/rapid.py wrote (config.json, labels.jsonl,
+labels/round_NNNN.npz, checkpoint.pt) with the stability check on (its anchors are replayed) or,
+without it, with ``--reward-centre anchors``: its centring frames are picked the same way
+(evenly spaced over the buffer, at the first trained update instead of the first labelling), so
+"when would this unfrozen run have frozen" can be asked too (``run.anchors`` says which).
 A fresh reward ensemble, built as the run's (head, learning rate, epochs, minibatch, early stop
 from config.json), is trained as rapid.py trains it: nothing on round 0 (unless the run had
 ``--train-first-round``), then after every round on every answered pair so far. After each
@@ -54,21 +57,29 @@ class ReplayError(RuntimeError):
     pass
 
 
-def load(run_dir: pathlib.Path) -> tuple[dict, torch.Tensor]:
-    """config.json and the anchor images of the run's stability state (ReplayError if missing)."""
+def load(run_dir: pathlib.Path) -> tuple[dict, torch.Tensor, str]:
+    """config.json, the anchor images to replay the check on, and where they came from
+    (ReplayError if there are none): the run's stability anchors, or, for a run without
+    ``--stability`` that centred its reward (``--reward-centre anchors``), its centring frames,
+    which were picked the same way (evenly spaced over the buffer) at its first trained update."""
     config = rundata.read_json(run_dir / "config.json")
     if config is None:
         raise ReplayError(f"{run_dir} has no (readable) config.json: not a run directory of train/rapid.py")
-    if not config.get("stability"):
-        raise ReplayError(f"{run_dir} ran without --stability: it has no anchors to replay the check on")
+    centred = config.get("reward_centre") == "anchors"
+    if not config.get("stability") and not centred:
+        raise ReplayError(f"{run_dir} ran without --stability and without --reward-centre anchors: "
+                          "it has no anchors to replay the check on")
     ckpt = run_dir / "checkpoint.pt"
     if not ckpt.exists():
-        raise ReplayError(f"{run_dir} has no checkpoint.pt (the anchors live in its stability state)")
+        raise ReplayError(f"{run_dir} has no checkpoint.pt (the anchors live in its stability or centring state)")
     state = torch.load(ckpt, map_location="cpu", weights_only=False)
-    anchors = (state.get("stability") or {}).get("anchor_images")
+    if config.get("stability"):
+        anchors, source = (state.get("stability") or {}).get("anchor_images"), "stability anchors"
+    else:
+        anchors, source = state.get("centre_images"), "centring frames (the run had no stability check)"
     if anchors is None:
-        raise ReplayError(f"{ckpt} holds no stability anchors (the run stopped before its first check)")
-    return config, anchors
+        raise ReplayError(f"{ckpt} holds no {source.split(' (')[0]} (the run stopped before its first reward update)")
+    return config, anchors, source
 
 
 def round_stats(run_dir: pathlib.Path) -> dict[int, dict]:
@@ -87,7 +98,7 @@ def replay(run_dir, seed: int = 0, modes=MODES, out=None, quiet: bool = False) -
     from reward_model import RewardEnsemble
 
     run_dir = pathlib.Path(run_dir)
-    config, anchors = load(run_dir)
+    config, anchors, anchor_source = load(run_dir)
     unknown = [m for m in modes if m not in MODES]
     if unknown:
         raise ReplayError(f"unknown stability modes {unknown}; choose from {list(MODES)}")
@@ -145,7 +156,8 @@ def replay(run_dir, seed: int = 0, modes=MODES, out=None, quiet: bool = False) -
     events = rundata.read_jsonl(run_dir / "events.jsonl")[0]
     run_freeze = next((e.get("env_steps") for e in events if e.get("event") == "freeze"), None)
     report = {"run": {"dir": str(run_dir), "env": config.get("env"), "config": config.get("config"),
-                      "stability_frames": config.get("stability_frames", "anchors"), "freeze_step": run_freeze},
+                      "stability_frames": config.get("stability_frames", "anchors"), "freeze_step": run_freeze,
+                      "anchors": anchor_source},
               "seed": seed, "modes": list(modes), "rounds": rows, "frozen": frozen}
     out = pathlib.Path(out) if out is not None else run_dir / "stability_replay.json"
     out.parent.mkdir(parents=True, exist_ok=True)

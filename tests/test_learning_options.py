@@ -363,7 +363,18 @@ def test_stability_replay_of_a_run(tmp_path):
     assert checked[1]["anchors+labels+round"]["delta_round"] is not None
     assert checked[1]["anchors"]["delta_round"] is None
     assert report["run"]["freeze_step"] is not None                         # the run froze too
-    # errors a user meets: a run without the check, a missing directory
+    assert report["run"]["anchors"] == "stability anchors"
+    # a run without the check that centred its reward replays on its centring frames
+    centred = tmp_path / "centred"
+    _trainer(TINY + ["--total-steps", "700", "--no-stability", "--reward-centre", "anchors",
+                     "--run-dir", str(centred)]).train()
+    state = torch.load(centred / "checkpoint.pt", map_location="cpu", weights_only=False)
+    rep2 = stability_replay.replay(centred, out=tmp_path / "replay2.json", quiet=True)
+    assert rep2["run"]["anchors"].startswith("centring frames") and rep2["run"]["freeze_step"] is None
+    labelled = sorted({rec["round"] for rec in _jsonl(centred / "labels.jsonl")})
+    assert [r["round"] for r in rep2["rounds"]] == labelled[1:] and len(labelled) > len(rows)   # never froze
+    assert len(state["centre_images"]) == len(stability_replay.load(centred)[1])
+    # errors a user meets: a run with neither anchors nor centring frames, a missing directory
     plain = tmp_path / "plain"
     _trainer(TINY + ["--total-steps", "300", "--no-stability", "--run-dir", str(plain)]).train()
     assert stability_replay.main([str(plain)]) == 2
