@@ -379,3 +379,77 @@ def test_stability_replay_of_a_run(tmp_path):
     _trainer(TINY + ["--total-steps", "300", "--no-stability", "--run-dir", str(plain)]).train()
     assert stability_replay.main([str(plain)]) == 2
     assert stability_replay.main([str(tmp_path / "nothing")]) == 2
+
+
+def _pairs(images_a, images_b, top_count, success_a=None, success_b=None):
+    n = len(images_a)
+    return {"images_a": np.stack(images_a), "images_b": np.stack(images_b),
+            "progress_a": np.linspace(0, 1, n, dtype=np.float32), "progress_b": np.zeros(n, np.float32),
+            "success_a": np.array(success_a or [False] * n), "success_b": np.array(success_b or [False] * n),
+            "view_a": np.zeros((n, 2), np.float32), "view_b": np.ones((n, 2), np.float32),
+            "slots": np.arange(n), "slots_b": np.arange(n) + 100, "top_count": np.array(top_count)}
+
+
+def test_champion_archive_keeps_the_undefeated_winners_of_top_pairs():
+    img = [np.full((4, 4, 3), v, np.uint8) for v in range(12)]
+    arch = rapid.ChampionArchive(2, capacity=3)
+    # pairs 0-1 are top pairs: their winners (img 0 on a, img 3 on b) enter; pair 2 (a uniform pair) adds nothing
+    info = arch.update(_pairs([img[0], img[2], img[4]], [img[1], img[3], img[5]], 2, success_a=[True, False, False]),
+                       [0, 1, 0])
+    assert info == {"added": 2, "removed": 0, "size": 2, "successes": 1}
+    assert set(arch.entries) == {arch.key(img[0]), arch.key(img[3])}
+    e0 = arch.entries[arch.key(img[0])]
+    assert e0["success"] and e0["progress"] == 0.0 and np.array_equal(e0["view"], [0, 0])
+    # an entry that loses any pair leaves, and a defeated image never comes back; ties change nothing
+    info = arch.update(_pairs([img[3], img[1], img[6]], [img[7], img[8], img[9]], 3), [1, 0, -1])
+    assert arch.key(img[3]) not in arch.entries and info["removed"] == 1
+    assert arch.key(img[1]) not in arch.entries           # it lost in the first round
+    assert arch.key(img[7]) in arch.entries and arch.key(img[9]) not in arch.entries
+    arch.update(_pairs([img[10], img[11]], [img[3], img[2]], 2), [0, 0])
+    assert len(arch.entries) == 3 and arch.key(img[0]) not in arch.entries   # full: the oldest went
+    assert list(arch.entries) == [arch.key(img[7]), arch.key(img[10]), arch.key(img[11])]
+
+    # challenge: the first top pairs get the lowest-scored entries on their pool side, lowest first
+    pairs = _pairs([img[4], img[5], img[6]], [img[8], img[9], img[2]], 3)
+    scores = {7: 5.0, 10: -1.0, 11: 2.0}
+    c = arch.challenge(pairs, (3, np.array([True, False, True])), lambda ims: [scores[int(i[0, 0, 0])] for i in ims])
+    assert c == 2                                        # N = 2 champion pairs of the 3 top pairs
+    assert int(pairs["images_a"][0][0, 0, 0]) == 10 and pairs["slots"][0] == -1       # top on b: entry on a
+    assert int(pairs["images_b"][1][0, 0, 0]) == 11 and pairs["slots_b"][1] == -1     # top on a: entry on b
+    assert int(pairs["images_a"][2][0, 0, 0]) == 6                                      # the third: unchanged
+    assert pairs["progress_b"][1] == arch.entries[arch.key(img[11])]["progress"]
+    assert arch.challenge(_pairs([img[4]], [img[5]], 0), (0, np.zeros(0, bool)), lambda ims: [0.0] * len(ims)) == 0
+    with pytest.raises(ValueError, match="champion-pairs"):
+        rapid.ChampionArchive(-1)
+
+
+def test_champion_pairs_through_the_loop_and_resume(tmp_path):
+    run = tmp_path / "run"
+    argv = TINY + ["--total-steps", "700", "--top-pairs", "4", "--champion-pairs", "2", "--run-dir", str(run)]
+    with pytest.raises(SystemExit, match="top-pairs >= 3"):
+        _trainer(TINY + ["--top-pairs", "2", "--champion-pairs", "3", "--run-dir", str(tmp_path / "bad")])
+    trainer = _trainer(argv)
+    trainer.train()
+    assert json.loads((run / "config.json").read_text())["champion_pairs"] == 2
+    events = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "champions"]
+    assert len(events) == trainer.rounds_done >= 4 and events[0]["pairs"] == 0 and events[0]["size"] > 0
+    assert any(e["pairs"] == 2 for e in events[1:])
+    labels = _jsonl(run / "labels.jsonl")
+    asked = 0
+    for r, e in enumerate(events):
+        pairs = trainer.labels.load_round(r)
+        assert int(pairs["top_count"]) == 4 and int(pairs["champion_pairs"]) == e["pairs"]
+        rows = [i for i in range(e["pairs"])]
+        slots = np.where(pairs["slots"][rows] == -1, pairs["slots"][rows], pairs["slots_b"][rows])
+        assert np.all(slots == -1) if rows else True     # each champion pair has one side from the archive
+        for i in rows:                                   # the oracle read the archived frame's own progress
+            rec = next(x for x in labels if x["round"] == r and x["pair"] == i)
+            assert (rec["progress_a"], rec["progress_b"]) == (float(pairs["progress_a"][i]), float(pairs["progress_b"][i]))
+        asked += e["pairs"]
+    assert asked > 0
+    # the archive is a function of the stored rounds: a resumed trainer rebuilds the same one
+    resumed = _trainer(["--resume", str(run)])
+    resumed.load_checkpoint()
+    rebuilt = rapid.ChampionArchive(2)
+    rebuilt.rebuild(trainer.labels, trainer.rounds_done)
+    assert list(resumed.champions.entries) == list(rebuilt.entries) == list(trainer.champions.entries)

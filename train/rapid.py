@@ -81,6 +81,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gzip
+import hashlib
 import json
 import math
 import os
@@ -266,6 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: the N considered images the current reward scores highest, each "
                         "against a pool image, as the first N pairs of every round: the labels test the reward's "
                         "maximum, where the policy goes (0 = the paper's uniform pairs)")
+    g.add_argument("--champion-pairs", type=int, default=0,
+                   help="beyond the paper (needs --top-pairs >= N): the first N top pairs face labelled images that "
+                        "no label has ranked below another (kept after they leave the buffer, the lowest-scored "
+                        "first) instead of pool images, so a success seen once keeps meeting the reward's maximum")
 
     g = p.add_argument_group("evaluation")
     g.add_argument("--eval-every", type=int, default=10_000, help="env steps between evaluations (paper 10k)")
@@ -680,6 +685,7 @@ class FifoPool:
         self.size, self.top_pairs = size, int(top_pairs)
         self.candidates = torch.zeros(0, dtype=torch.long)
         self.top = torch.zeros(0, dtype=torch.long)
+        self.last_top = (0, np.zeros(0, bool))
 
     def build(self, buffer: ReplayBuffer, ensemble: RewardEnsemble | None = None) -> None:
         self.candidates = buffer.recent_indices(self.size).cpu()
@@ -714,6 +720,7 @@ class FifoPool:
                 other[same] = [nxt[int(x)] for x in other[same]]
             flip = rng.random(t) < 0.5   # the top image on either side, as a VLM may favour one
             a[:t], b[:t] = np.where(flip, other, top), np.where(flip, top, other)
+        self.last_top = (t, flip if t else np.zeros(0, bool))   # for ChampionArchive: pairs [0, t), top on b
         return a, b
 
 
@@ -756,6 +763,92 @@ class RepresentativePool(FifoPool):
                      "feature_dim": int(feats.shape[1]), "build_s": round(time.time() - t, 3),
                      "slots": self.candidates.tolist()}
         self.find_top(buffer, slots)
+
+
+class ChampionArchive:
+    """Beyond the paper (``--champion-pairs N``): the labelled images that no label has ranked
+    below another one yet, kept (with what the oracle reads of them) after they leave the replay
+    buffer, so that the reward's maximum keeps being asked about against the best frames the
+    labeller has seen.
+
+    * in: the winner of a top pair (a top image that beat its pool image, or a pool image that
+      beat a top image), unless it lost a pair before;
+    * out: losing any later pair, or being the oldest entry of a full archive (``capacity``);
+    * asked: in each round the first N top pairs (the N images the reward scores highest, the
+      highest first) face the N entries the current reward scores *lowest*, in place of their
+      pool images: where the labels and the reward disagree most. An entry that wins stays and
+      is asked again; one that loses leaves.
+
+    A policy that reached a success once and then drifted to a maximum beside it (results/learning
+    section 10, Push Button seed 1: hovering over the cap scored above pressing it) then meets
+    "that success beats your maximum" in every round until the reward ranks the success above.
+    Images are keyed by their bytes (the same frame twice is one entry). The archive is a
+    function of the stored rounds (labels/ and their answers): ``rebuild`` restores it on resume."""
+
+    FIELDS = ("images", "progress", "success", "view")
+
+    def __init__(self, pairs: int, capacity: int = 64):
+        if pairs < 0 or capacity < 1:
+            raise ValueError(f"--champion-pairs must be >= 0 (got {pairs}), capacity >= 1 (got {capacity})")
+        self.pairs, self.capacity = int(pairs), int(capacity)
+        self.entries: dict[bytes, dict] = {}      # insertion order: the oldest first
+        self.defeated: set[bytes] = set()
+
+    @staticmethod
+    def key(image) -> bytes:
+        return hashlib.blake2b(np.ascontiguousarray(image).tobytes(), digest_size=16).digest()
+
+    def challenge(self, pairs: dict, top: tuple[int, np.ndarray], score) -> int:
+        """Put entries on the pool side of the first top pairs of ``pairs`` (in place), lowest
+        ``score`` (a function of uint8 images returning rewards) first; returns how many."""
+        t, top_is_b = top
+        c = min(self.pairs, t, len(self.entries))
+        if not c:
+            return 0
+        entries = list(self.entries.values())
+        scores = np.asarray(score(np.stack([e["images"] for e in entries])), dtype=np.float64)
+        for i, j in enumerate(np.argsort(scores, kind="stable")[:c]):
+            side = "a" if top_is_b[i] else "b"              # the pool image's side
+            for f in self.FIELDS:
+                if f"{f}_{side}" in pairs:
+                    pairs[f"{f}_{side}"][i] = entries[j][f]
+            pairs["slots" if side == "a" else "slots_b"][i] = -1   # not a replay slot
+        return c
+
+    def update(self, pairs: dict, labels) -> dict:
+        """Apply one finished round's answers (0: a preferred, 1: b, -1: none)."""
+        t = int(pairs.get("top_count", 0))
+        added = removed = 0
+        for i, y in enumerate(np.asarray(labels).tolist()):
+            if y not in (0, 1):
+                continue
+            win, lose = ("a", "b") if y == 0 else ("b", "a")
+            lost, won = self.key(pairs[f"images_{lose}"][i]), self.key(pairs[f"images_{win}"][i])
+            self.defeated.add(lost)
+            removed += self.entries.pop(lost, None) is not None
+            if i < t and won not in self.defeated and won not in self.entries:
+                self.entries[won] = {f: np.array(pairs[f"{f}_{win}"][i]) for f in self.FIELDS if f"{f}_{win}" in pairs}
+                added += 1
+        while len(self.entries) > self.capacity:
+            self.entries.pop(next(iter(self.entries)))
+        return {"added": added, "removed": removed, "size": len(self.entries),
+                "successes": int(sum(bool(e.get("success", False)) for e in self.entries.values()))}
+
+    def rebuild(self, labels: "LabelStore", rounds: int) -> None:
+        self.entries, self.defeated = {}, set()
+        for r in range(rounds):
+            answers = labels.answers.get(r, {})
+            pairs = labels.load_round(r)
+            self.update(pairs, [answers.get(i, -1) for i in range(len(pairs["images_a"]))])
+
+
+def make_champions(args: argparse.Namespace) -> ChampionArchive | None:
+    n = getattr(args, "champion_pairs", 0) or 0
+    if not n:
+        return None
+    if n > args.top_pairs:
+        raise SystemExit(f"--champion-pairs {n} needs --top-pairs >= {n}: champions face the reward's top images")
+    return ChampionArchive(n)
 
 
 def make_pool(args: argparse.Namespace):
@@ -938,6 +1031,7 @@ class Trainer:
         # --reward-centre anchors: the frames the reward is centred on (the anchors when stability is on)
         self.centre_images: torch.Tensor | None = None
         self.pool = make_pool(args)                # component 4
+        self.champions = make_champions(args)      # beyond the paper: --champion-pairs
 
         # counters (all in the checkpoint)
         self.env_steps = 0
@@ -1026,6 +1120,8 @@ class Trainer:
                                   else None if self.stability is None else self.stability.anchor_images)
         for k, v in state["counters"].items():
             setattr(self, k, v)
+        if self.champions is not None:               # a function of the stored rounds
+            self.champions.rebuild(self.labels, self.rounds_done)
         if self.frozen and self.args.drop_images_after_freeze:
             drop_replay_images(self.buffer)        # the saved buffer has no images either
         self.wall_before = float(state["wall_s"])
@@ -1084,7 +1180,11 @@ class Trainer:
                      "progress_a": self.buffer.progress[ia_t].cpu().numpy(), "progress_b": self.buffer.progress[ib_t].cpu().numpy(),
                      "success_a": self.buffer.success[ia_t].cpu().numpy(), "success_b": self.buffer.success[ib_t].cpu().numpy(),
                      "view_a": self.buffer.view[ia_t].cpu().numpy(), "view_b": self.buffer.view[ib_t].cpu().numpy(),
-                     "slots": ia.astype(np.int64), "slots_b": ib.astype(np.int64), "env_steps": np.array(self.env_steps)}
+                     "slots": ia.astype(np.int64), "slots_b": ib.astype(np.int64), "env_steps": np.array(self.env_steps),
+                     "top_count": np.array(self.pool.last_top[0])}
+            if self.champions is not None:
+                pairs["champion_pairs"] = np.array(self.champions.challenge(
+                    pairs, self.pool.last_top, lambda im: self.ensemble.reward(torch.as_tensor(im, device=self.device)).float().cpu().numpy()))
             self.labels.save_round(r, pairs)
             source = "labeler"
         known = self.labels.answers.get(r, {})
@@ -1169,6 +1269,10 @@ class Trainer:
 
         self.rounds_done = r + 1
         self.pairs_asked += n
+        if self.champions is not None:
+            self.run.append_jsonl("events.jsonl", {"event": "champions", "round": r, "env_steps": self.env_steps,
+                                                   "pairs": int(pairs.get("champion_pairs", 0)),
+                                                   **self.champions.update(pairs, round_labels)})
         if a.overlap_reward and self.labeled_once:
             self.prime_stability()
             self.start_reward_update(r)
