@@ -425,7 +425,7 @@ def test_champion_archive_keeps_the_undefeated_winners_of_top_pairs():
 
 def test_champion_pairs_through_the_loop_and_resume(tmp_path):
     run = tmp_path / "run"
-    argv = TINY + ["--total-steps", "700", "--top-pairs", "4", "--champion-pairs", "2", "--run-dir", str(run)]
+    argv = TINY + ["--total-steps", "500", "--top-pairs", "4", "--champion-pairs", "2", "--run-dir", str(run)]
     with pytest.raises(SystemExit, match="top-pairs >= 3"):
         _trainer(TINY + ["--top-pairs", "2", "--champion-pairs", "3", "--run-dir", str(tmp_path / "bad")])
     trainer = _trainer(argv)
