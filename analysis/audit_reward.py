@@ -55,7 +55,11 @@ decile, the labelled images' highest reward (and the progress of the images scor
 share of policy frames above that, and per member (each less its own mean over the labelled
 images) the policy's mean minus the done frames' mean, with how many members rank the policy above
 done. A policy well above done at low progress, with every member agreeing, is an exploit that an
-ensemble-disagreement penalty would not see. audit.png plots reward against progress;
+ensemble-disagreement penalty would not see. ``disagreement`` asks the converse: the members'
+spread (std over members, each centred as in ``exploit``) per class and on the policy's frames,
+and the smallest beta for which "mean + beta x spread" (an ensemble-disagreement exploration
+bonus) would score the done frames above the policy's; None when done is no less agreed on than
+the policy's frames, so that no bonus of this kind could lead there. audit.png plots reward against progress;
 audit_frames.png shows the frames: the policy's and the expert's first episode, and the labelled
 images with the highest reward and with the highest progress, each titled with both.
 
@@ -497,6 +501,35 @@ def exploit_section(frames: dict, pol: dict, lab: dict) -> dict:
     return out
 
 
+def member_spread(members: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Per frame, the std over members of their rewards, each member less its own mean over
+    ``reference`` (members, frames). The members' free constants (a Bradley-Terry reward is fixed
+    only up to one) differ by several reward units and would otherwise read as disagreement."""
+    c = reference.mean(1, keepdims=True)
+    return (members - c).std(0)
+
+
+def disagreement_section(frames: dict, pol: dict, lab: dict) -> dict:
+    """Would an optimism bonus (mean + beta x member spread, as in ensemble-disagreement
+    exploration) lead the policy from its frames to success? The mean member spread per class
+    and on the policy's frames, members centred on the labelled images (else on the scripted
+    frames), and the smallest beta at which the done frames' bonused mean exceeds the policy's
+    (None where the spread is no larger on done than on the policy's frames: no beta would)."""
+    ref = lab["members"] if lab else frames["members"]
+    spread = member_spread(frames["members"], ref)
+    out = {"centred_on": "labelled images" if lab else "scripted frames",
+           "classes": {c: _r(spread[frames["cls"] == c].mean()) if np.any(frames["cls"] == c) else None
+                       for c in CLASSES},
+           "policy": _r(member_spread(pol["members"], ref).mean())}
+    done_sel = frames["cls"] == "done"
+    out["beta_done_above_policy"] = None
+    if done_sel.any():
+        gain = out["classes"]["done"] - out["policy"]
+        gap = float(pol["reward"].mean() - frames["reward"][done_sel].mean())
+        out["beta_done_above_policy"] = 0.0 if gap < 0 else (_r(gap / gain, 4) if gain > 0 else None)
+    return out
+
+
 def frames_figure(path: pathlib.Path, rows: list[tuple[str, dict]], title: str) -> None:
     """audit_frames.png: one row of STRIP frames per (name, strip), each titled with its reward
     and progress."""
@@ -536,6 +569,10 @@ def print_table(report: dict) -> None:
               f"{e['done_mean']}; its top decile: reward {e['policy_top_decile']['reward_mean']} at progress "
               f"{e['policy_top_decile']['progress_mean']}; members ranking policy above done: "
               f"{e.get('members_policy_above_done', '-')}")
+    d = report["disagreement"]
+    print(f"member spread (centred on the {d['centred_on']}): " + ", ".join(
+        f"{k} {v}" for k, v in [*d["classes"].items(), ("policy", d["policy"])]) +
+        f"; beta for done above the policy: {d['beta_done_above_policy']}")
     o = report["labels"]["overall"]
     if o.get("pairs"):
         print(f"labels: {o['pairs']} pairs, -1 {o['no_preference']}, |dprogress| < 0.005 {o['progress_gap_lt_0.005']}, "
@@ -637,6 +674,7 @@ def audit(run_dir, episodes: int = 4, num_envs: int = 4, seed: int = 0, out=None
                      "labelled_pairs": labelled},
         "policy": policy_summary(pol),
         "exploit": exploit_section(frames, pol, lab),
+        "disagreement": disagreement_section(frames, pol, lab),
         "labels": labels_section(run_dir),
         "buffer_pearson": buffer_pearson(run_dir),
         "figure": "audit.png",

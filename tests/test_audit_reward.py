@@ -97,6 +97,19 @@ def test_audit_of_a_tiny_run(run_dir, tmp_path, capsys):
     assert np.mean(e["members_policy_minus_done"]) == pytest.approx(e["policy_mean"] - e["done_mean"], abs=1e-3)
     assert e["labelled_reward_max"] >= e["policy_mean"] or e["policy_above_labelled_max"] > 0
 
+    d = report["disagreement"]
+    assert d["centred_on"] == "labelled images" and list(d["classes"]) == list(audit_reward.CLASSES)
+    assert all(v >= 0 for v in d["classes"].values()) and d["policy"] >= 0
+    beta = d["beta_done_above_policy"]
+    gap = e["policy_mean"] - e["done_mean"]
+    if gap < 0:
+        assert beta == 0.0
+    elif d["classes"]["done"] > d["policy"]:      # the bonus it names closes the gap exactly
+        assert beta * (d["classes"]["done"] - d["policy"]) == pytest.approx(gap, rel=1e-2, abs=1e-4)
+    else:
+        assert beta is None
+    assert "member spread (centred on the labelled images)" in printed
+
 
 def test_progress_parts_recompose_the_progress():
     """reach and done recompose the task's progress (0.25 reach (1 - done) + done) on expert frames."""
@@ -123,6 +136,38 @@ def test_rank_statistics():
     assert audit_reward.spearman([1, 1, 1, 1], [1, 2, 3, 4]) is None
     assert list(audit_reward.ranks([3.0, 1.0, 3.0])) == [1.5, 0.0, 1.5]
     assert audit_reward.share_above([2, 3], [0, 1]) == 1.0 and audit_reward.share_above([1], [1]) == 0.5
+
+
+def test_member_spread_ignores_the_members_constants():
+    # two members that agree up to a constant of 10 have no spread once each is centred
+    ref = np.array([[0.0, 1.0, 2.0], [10.0, 11.0, 12.0]])
+    frames = np.array([[5.0, -1.0], [15.0, 9.0]])
+    assert np.allclose(audit_reward.member_spread(frames, ref), 0.0)
+    assert np.allclose(frames.std(0), 5.0)                      # what an uncentred std would say
+    # a member that ranks a frame 2 units higher than the other (after centring) spreads by 1
+    assert np.allclose(audit_reward.member_spread(np.array([[3.0], [11.0]]), ref), 1.0)
+
+
+def test_disagreement_section_names_the_bonus_that_would_reach_done():
+    members = np.array([[0.0, 0.0, 4.0, 4.0], [0.0, 0.0, 0.0, 0.0]])   # done frames (last two): spread 2
+    frames = {"members": members, "reward": members.mean(0),
+              "cls": np.array(["random", "random", "done", "done"])}
+    pol_members = np.array([[9.0, 9.0], [1.0, 1.0]])                   # policy: mean 5
+    pol = {"members": pol_members, "reward": pol_members.mean(0)}
+    d = audit_reward.disagreement_section(frames, pol, {})
+    assert d["centred_on"] == "scripted frames"
+    # members centred on the scripted frames (means 2 and 0): done spread 1, policy (7 and 1) 3
+    assert d["classes"]["done"] == pytest.approx(1.0) and d["policy"] == pytest.approx(3.0)
+    assert d["beta_done_above_policy"] is None                          # the policy is less agreed on
+    pol_members = np.array([[7.0, 7.0], [3.0, 3.0]])                    # mean 5, centred: 5 and 3, spread 1
+    d = audit_reward.disagreement_section(frames, {"members": pol_members, "reward": pol_members.mean(0)}, {})
+    assert d["classes"]["random"] == pytest.approx(1.0) and d["policy"] == pytest.approx(1.0)
+    assert d["beta_done_above_policy"] is None
+    frames["members"] = np.array([[0.0, 0.0, 8.0, 8.0], [0.0, 0.0, 0.0, 0.0]])   # done mean 4, spread 2
+    frames["reward"] = frames["members"].mean(0)
+    d = audit_reward.disagreement_section(frames, {"members": pol_members, "reward": pol_members.mean(0)}, {})
+    assert d["classes"]["done"] == pytest.approx(2.0) and d["policy"] == pytest.approx(0.0)
+    assert d["beta_done_above_policy"] == pytest.approx((5.0 - 4.0) / 2.0)
 
 
 def test_bad_run_dirs_are_clear_errors(tmp_path, capsys):
