@@ -453,3 +453,50 @@ def test_champion_pairs_through_the_loop_and_resume(tmp_path):
     rebuilt = rapid.ChampionArchive(2)
     rebuilt.rebuild(trainer.labels, trainer.rounds_done)
     assert list(resumed.champions.entries) == list(rebuilt.entries) == list(trainer.champions.entries)
+
+
+def test_explore_bonus_is_the_centred_member_spread():
+    from reward_model import RewardEnsemble
+    ens = RewardEnsemble(device="cpu", seed=0, output="linear")
+    rng = np.random.default_rng(0)
+    ref = rng.integers(0, 255, (6, 128, 128, 3), dtype=np.uint8)
+    other = rng.integers(0, 255, (5, 128, 128, 3), dtype=np.uint8)
+    with torch.no_grad():                         # members that differ by large constants
+        ens.net.head_b.add_(torch.tensor([5.0, -7.0, 2.0]))
+    m_ref = ens.member_rewards(ref).double()
+    ens.centre_on(ref)
+    assert torch.allclose(ens.member_offsets.double(), m_ref.mean(1), atol=1e-5)
+    assert ens.offset == pytest.approx(float(m_ref.mean()), abs=1e-5)
+    m = ens.member_rewards(other).double()
+    want = (m - m_ref.mean(1, keepdim=True)).std(0, unbiased=False)
+    assert torch.allclose(ens.spread(ens.member_rewards(other)).double(), want, atol=1e-5)
+    assert float(m.std(0, unbiased=False).mean()) > float(want.mean())   # the constants are not disagreement
+    plain, bonused = ens.reward(other), ens.reward(other, bonus=2.5)
+    assert torch.allclose((bonused - plain).double(), 2.5 * want, atol=1e-4)
+    # the scorer's copy and a checkpoint carry the member offsets
+    assert torch.equal(ens.inference_copy().member_offsets, ens.member_offsets)
+    again = RewardEnsemble(device="cpu", seed=1, output="linear")
+    again.load_state_dict(ens.state_dict())
+    assert torch.allclose(again.reward(other, bonus=2.5), bonused, atol=1e-5)
+
+
+def test_explore_bonus_through_the_loop(tmp_path):
+    with pytest.raises(SystemExit, match="reward-centre anchors"):
+        _trainer(TINY + ["--explore-bonus", "1", "--run-dir", str(tmp_path / "bad")])
+    with pytest.raises(SystemExit, match=">= 0"):
+        _trainer(TINY + ["--explore-bonus", "-1", "--reward-centre", "anchors", "--run-dir", str(tmp_path / "bad2")])
+    run = tmp_path / "run"
+    trainer = _trainer(TINY + ["--total-steps", "500", "--reward-output", "linear", "--reward-centre", "anchors",
+                               "--explore-bonus", "3", "--run-dir", str(run)])
+    trainer.train()
+    assert json.loads((run / "config.json").read_text())["explore_bonus"] == 3.0
+    assert trainer.ensemble.member_offsets is not None
+    buf, ens = trainer.buffer, trainer.ensemble
+    idx = buf.stored_indices()
+    images = buf.images[idx]
+    stored = buf.reward[idx]
+    # every stored reward is what the last reward model says, plus 3 x its centred member spread
+    assert torch.allclose(stored, ens.reward(images, bonus=3.0), atol=1e-4)
+    spread = ens.spread(ens.member_rewards(images))
+    assert float(spread.min()) > 0
+    assert torch.allclose(stored - ens.reward(images), 3.0 * spread, atol=1e-4)

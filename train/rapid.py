@@ -271,6 +271,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="beyond the paper (needs --top-pairs >= N): the first N top pairs face labelled images that "
                         "no label has ranked below another (kept after they leave the buffer, the lowest-scored "
                         "first) instead of pool images, so a success seen once keeps meeting the reward's maximum")
+    g.add_argument("--explore-bonus", type=float, default=0.0,
+                   help="beyond the paper (needs --reward-centre anchors): SAC's reward is the ensemble mean plus BETA "
+                        "x the members' spread (their std, each member less its own mean on the centre frames), an "
+                        "optimism bonus where the labels have not yet settled the reward (0 = none)")
 
     g = p.add_argument_group("evaluation")
     g.add_argument("--eval-every", type=int, default=10_000, help="env steps between evaluations (paper 10k)")
@@ -851,6 +855,18 @@ def make_champions(args: argparse.Namespace) -> ChampionArchive | None:
     return ChampionArchive(n)
 
 
+def check_explore_bonus(args: argparse.Namespace) -> float:
+    beta = float(getattr(args, "explore_bonus", 0.0) or 0.0)
+    if beta < 0:
+        raise SystemExit(f"--explore-bonus must be >= 0, got {beta}")
+    if beta and args.reward_centre != "anchors":
+        raise SystemExit("--explore-bonus needs --reward-centre anchors: the members' spread is taken with each member "
+                         "less its own mean on the centre frames (their free constants are not disagreement)")
+    if beta and args.reward == "privileged":
+        raise SystemExit("--explore-bonus needs --reward learned: the privileged progress has no ensemble to disagree")
+    return beta
+
+
 def make_pool(args: argparse.Namespace):
     if args.sampling == "representative":
         return RepresentativePool(args.candidates, args.pool_size, args.sample_features, args.feature_res,
@@ -1021,6 +1037,7 @@ class Trainer:
         self.labels = LabelStore(self.run, self.device)
         # --overlap-reward: new frames are scored by a copy of the model while it trains
         self.scorer = self.ensemble.inference_copy() if args.overlap_reward else self.ensemble
+        self.bonus = check_explore_bonus(args)    # beyond the paper: --explore-bonus
         self.reward_job = None        # --overlap-reward: the reward update in flight
         self._reward_stream = (torch.cuda.Stream(self.device)
                                if args.overlap_reward and self.device.type == "cuda" else None)
@@ -1290,7 +1307,7 @@ class Trainer:
             train = {"trained": False, "reason": "first round: its labels are trained on from the next round on"}
         train_s = time.time() - t
         t = time.time()
-        relabelled = self.buffer.relabel(lambda im: self.ensemble.reward(im, a.relabel_batch), a.relabel_batch)
+        relabelled = self.buffer.relabel(lambda im: self.ensemble.reward(im, a.relabel_batch, bonus=self.bonus), a.relabel_batch)
         common.synchronize(self.device)     # the relabel timer covers the GPU work
         relabel_s = time.time() - t
         self.timers.totals["reward_train"] += train_s
@@ -1388,7 +1405,7 @@ class Trainer:
             if stream is not None:
                 stream.wait_stream(torch.cuda.current_stream(self.device))   # the images stored so far
             with torch.cuda.stream(stream) if stream is not None else contextlib.nullcontext():
-                job["values"] = self.buffer.relabel_values(lambda im: self.ensemble.reward(im, a.relabel_batch),
+                job["values"] = self.buffer.relabel_values(lambda im: self.ensemble.reward(im, a.relabel_batch, bonus=self.bonus),
                                                            a.relabel_batch)
                 if stream is not None:
                     job["event"] = torch.cuda.Event()
@@ -1405,7 +1422,7 @@ class Trainer:
             torch.cuda.current_stream(self.device).wait_event(event)
             job["values"].record_stream(torch.cuda.current_stream(self.device))
         rescored = self.buffer.apply_relabel(job["values"], job["total_then"],
-                                             lambda im: self.ensemble.reward(im, a.relabel_batch), a.relabel_batch)
+                                             lambda im: self.ensemble.reward(im, a.relabel_batch, bonus=self.bonus), a.relabel_batch)
         self.scorer.copy_weights_from(self.ensemble)
         self.reward_job = None
         self.timers.totals["relabel"] += time.time() - t
@@ -1651,7 +1668,7 @@ class Trainer:
                                                             info["progress"], info["success"], view)
             with self.timers("reward_infer"):
                 reward = (torch.as_tensor(prog, dtype=torch.float32, device=self.device) if self.privileged
-                          else self.scorer.reward(im, a.relabel_batch))
+                          else self.scorer.reward(im, a.relabel_batch, bonus=self.bonus))
         with self.timers("update"):
             self.agent.join_updates()   # the buffer is written from here on
         if n_new:

@@ -295,6 +295,7 @@ class RewardEnsemble:
         # subtracted from the ensemble-mean reward that ``reward`` returns (``centre_on``): a
         # Bradley-Terry reward is fixed only up to a constant, so this changes no preference
         self.offset = 0.0
+        self.member_offsets = None   # (members,) each member's mean on the same frames (``spread``)
 
     def _adam_step(self) -> None:
         self.opt.step()
@@ -319,16 +320,36 @@ class RewardEnsemble:
             return torch.zeros((self.n_members, 0), device=self.device)
         return torch.cat(out, dim=1)
 
-    def reward(self, images, batch_size: int = 256, centred: bool = True) -> torch.Tensor:
+    def reward(self, images, batch_size: int = 256, centred: bool = True, bonus: float = 0.0) -> torch.Tensor:
         """Ensemble-mean reward (B,) for uint8 images (B, H, W, 3), less ``offset`` (unless not
-        ``centred``)."""
-        r = self.member_rewards(images, batch_size).mean(0)
+        ``centred``); with ``bonus`` > 0 plus ``bonus`` x ``spread`` (an exploration bonus where
+        the members disagree)."""
+        m = self.member_rewards(images, batch_size)
+        r = m.mean(0)
+        if bonus:
+            r = r + bonus * self.spread(m)
         return r - self.offset if centred and self.offset else r
+
+    def spread(self, member_rewards: torch.Tensor) -> torch.Tensor:
+        """Per image, the std over members of their rewards, each member less its own mean on the
+        frames of the last ``centre_on`` (``member_offsets``). A Bradley-Terry reward is fixed only
+        up to a constant per member, and those constants differ by several reward units: without
+        the per-member centring they would read as disagreement on every image."""
+        off = self.member_offsets
+        if off is not None:
+            member_rewards = member_rewards - off.to(member_rewards.device, member_rewards.dtype)[:, None]
+        return member_rewards.std(0, unbiased=False)
 
     def centre_on(self, images, batch_size: int = 256) -> float:
         """Set ``offset`` to the mean raw reward of ``images`` (fixed reference frames), so that
-        they score 0 on average from now on; returns the offset."""
-        self.offset = float(self.reward(images, batch_size, centred=False).double().mean()) if len(images) else 0.0
+        they score 0 on average from now on, and ``member_offsets`` to each member's mean on them;
+        returns the offset."""
+        if not len(images):
+            self.offset, self.member_offsets = 0.0, None
+            return 0.0
+        means = self.member_rewards(images, batch_size).double().mean(1)
+        self.member_offsets = means.float()
+        self.offset = float(means.mean())
         return self.offset
 
     @torch.no_grad()
@@ -416,7 +437,8 @@ class RewardEnsemble:
         """A scoring-only ensemble with a copy of the current weights (``reward``, ``member_rewards``
         and ``features`` work; it cannot train). ``copy_weights_from`` refreshes it."""
         c = object.__new__(RewardEnsemble)
-        for k in ("device", "bf16_inference", "bf16_training", "n_members", "image_size", "channels_last", "offset"):
+        for k in ("device", "bf16_inference", "bf16_training", "n_members", "image_size", "channels_last", "offset",
+                  "member_offsets"):
             setattr(c, k, getattr(self, k))
         c.net = copy.deepcopy(self.net).eval()
         for p_ in c.net.parameters():
@@ -428,6 +450,7 @@ class RewardEnsemble:
         for mine, theirs in zip(self.net.parameters(), other.net.parameters()):
             mine.copy_(theirs)
         self.offset = other.offset
+        self.member_offsets = other.member_offsets
 
     @torch.no_grad()
     def accuracy(self, images_a, images_b, labels) -> float:
@@ -443,7 +466,8 @@ class RewardEnsemble:
     # -- checkpointing
     def state_dict(self) -> dict:
         return {"net": self.net.state_dict(), "opt": self.opt.state_dict(),
-                "rounds_trained": self.rounds_trained, "output": self.net.output, "offset": self.offset}
+                "rounds_trained": self.rounds_trained, "output": self.net.output, "offset": self.offset,
+                "member_offsets": None if self.member_offsets is None else self.member_offsets.cpu()}
 
     def load_state_dict(self, state: dict) -> None:
         if "members" in state:
@@ -456,6 +480,8 @@ class RewardEnsemble:
         common.load_optimizer_state(self.opt, state["opt"])
         self.rounds_trained = int(state["rounds_trained"])
         self.offset = float(state.get("offset", 0.0))
+        mo = state.get("member_offsets")
+        self.member_offsets = None if mo is None else mo.to(self.device)
         if self._graphs is not None:
             self._graphs.drop()    # the optimiser's state tensors were replaced
 
