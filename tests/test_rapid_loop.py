@@ -1,12 +1,15 @@
 """End-to-end tests of train/rapid.py on the real MuJoCo env with the scripted oracle: the run
-directory contract, kill -9 + --resume (labels reused, never asked twice), and a labeller that
-stops the run (LabelingStopped) followed by a resume."""
+directory contract, kill -9 + --resume (labels reused, never asked twice), a labeller that
+stops the run (LabelingStopped) followed by a resume, and the exit codes of early stops
+(SIGTERM, --max-wall-s)."""
 
 import json
 import os
 import pathlib
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -16,6 +19,7 @@ TRAIN = pathlib.Path(__file__).resolve().parents[1] / "train"
 sys.path.insert(0, str(TRAIN))
 torch.set_num_threads(1)
 pytest.importorskip("franka_pref_envs")
+import common  # noqa: E402
 import labelers  # noqa: E402
 import rapid  # noqa: E402
 
@@ -130,6 +134,50 @@ def test_kill_and_resume_reuses_stored_labels(tmp_path):
     assert steps == [300, 600, 900]                         # no evaluation line twice
 
 
+def test_sigterm_stops_with_a_checkpoint_and_exit_143(tmp_path):
+    """A real SIGTERM (what a job scheduler sends) once the loop is past its first rounds: the run
+    saves a checkpoint and summary.json, exits 128 + 15, and --resume finishes it with exit 0."""
+    run = tmp_path / "run"
+    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, str(TRAIN / "rapid.py"), *TINY, "--total-steps", "3000",
+                             "--run-dir", str(run)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and proc.poll() is None:
+            events = run / "events.jsonl"
+            if events.exists() and sum('"label_round"' in line for line in events.read_text().splitlines()) >= 2:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, "the run ended before it could be stopped"
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, err[-3000:]
+    assert "SIGTERM received" in err and "exit 143" in err
+    s = json.loads((run / "summary.json").read_text())
+    assert not s["complete"] and s["exit_code"] == 143 and s["stopped_reason"] == "SIGTERM received"
+    assert 200 <= s["env_steps"] < 3000
+    assert json.loads((run / "checkpoint.json").read_text())["env_steps"] == s["env_steps"]
+    assert _jsonl(run / "events.jsonl")[-2] == {"event": "stopped", "reason": "SIGTERM received",
+                                                 "env_steps": s["env_steps"]}
+    done = _run(["--resume", str(run), "--total-steps", str(s["env_steps"] + 200)])
+    assert done.returncode == 0, done.stderr[-3000:]
+    final = json.loads((run / "summary.json").read_text())
+    assert final["complete"] and final["exit_code"] == 0 and final["stopped_reason"] is None
+
+
+def test_max_wall_s_exits_3(tmp_path):
+    run = tmp_path / "run"
+    r = _run(TINY + ["--total-steps", "100000", "--max-wall-s", "15", "--run-dir", str(run)])
+    assert r.returncode == common.EXIT_WALL_CLOCK == 3, r.stderr[-3000:]
+    assert "--max-wall-s 15.0 reached (exit 3)" in r.stderr
+    s = json.loads((run / "summary.json").read_text())
+    assert not s["complete"] and s["exit_code"] == 3 and 0 < s["env_steps"] < 100000
+    assert (run / "checkpoint.pt").exists()
+
+
 class StoppingOracle(labelers.OracleLabeler):
     """The oracle, but it 'runs out of credits' halfway through its third batch."""
 
@@ -164,6 +212,8 @@ def test_labeler_stop_then_resume(tmp_path, monkeypatch):
     monkeypatch.setattr(labelers, "make_labeler", lambda args, goal, run_dir: StoppingOracle())
     s = rapid.main(TINY + ["--total-steps", "600", "--run-dir", str(run)])
     assert not s["complete"] and "credits" in s["stopped_reason"] and s["env_steps"] == 400
+    assert s["exit_code"] == common.EXIT_LABELER == 4          # the script exits 4, never 0
+    assert common.exit_status(s, "rapid.py") == 4
     assert s["label_rounds"] == 2 and s["labels"] == 16
     assert len(_jsonl(run / "labels.jsonl")) == 20          # the 4 answered pairs of round 2 are kept
     assert json.loads((run / "checkpoint.json").read_text())["env_steps"] == 400

@@ -110,6 +110,21 @@ def test_standalone_script_on_real_env(tmp_path, overlap):
     assert 90 <= summary["sac_updates"] <= 110 and (run / "checkpoint.pt").exists()
     assert json.loads((run / "config.json").read_text())["reward"] == "progress"
     assert math.isfinite(lines[-1]["critic_loss"])
+    assert summary["complete"] and summary["exit_code"] == 0 and summary["stopped_reason"] is None
+
+
+def test_standalone_script_wall_clock_stop_exits_3(tmp_path, capsys):
+    pytest.importorskip("franka_pref_envs")
+    run = tmp_path / "sac_run"
+    summary = sac.main(["--env", "FrankaOpenDrawer-v0", "--num-envs", "2", "--reward", "progress",
+                        "--total-steps", "100000", "--seed-steps", "100", "--eval-episodes", "2",
+                        "--hidden", "32", "--device", "cpu", "--run-dir", str(run), "--no-progress-bar",
+                        "--max-wall-s", "0"])
+    assert not summary["complete"] and summary["exit_code"] == sac.common.EXIT_WALL_CLOCK == 3
+    assert summary["env_steps"] == 2 and "--max-wall-s 0.0 reached" in summary["stopped_reason"]
+    assert [json.loads(x)["env_steps"] for x in (run / "metrics.jsonl").read_text().splitlines()] == [2]
+    assert sac.common.exit_status(summary, "sac.py") == 3
+    assert "sac.py: stopped at 2 env steps" in capsys.readouterr().err
 
 
 class ReferenceSAC:

@@ -115,3 +115,29 @@ def test_run_index_runs_one(tmp_path, monkeypatch):
     assert len(fake.calls) == 1 and "FrankaSweepInto-v0" in fake.calls[0][0]
     with pytest.raises(SystemExit):
         sweep.main(["--root", str(tmp_path), "--configs", "C5", "--seeds", "2", "--run-index", "5"])
+
+
+class CodesRunner(FakeRunner):
+    """Each run's process exits with the next code of ``codes``."""
+
+    def __init__(self, codes):
+        super().__init__()
+        self.codes = list(codes)
+
+    def __call__(self, cmd, stdout=None, stderr=None, env=None, cwd=None):
+        super().__call__(cmd, stdout, stderr, env, cwd)
+        return subprocess.CompletedProcess(cmd, self.codes.pop(0))
+
+
+def test_early_stops_are_told_apart_from_failures(tmp_path, capsys):
+    assert [sweep.stopped_early(c) for c in (None, 0, 3, 4, 130, 143, 1, 2, 137, -9)] == \
+        [False, False, True, True, True, True, False, False, False, False]
+    runs = sweep.grid(tasks=["FrankaOpenDrawer-v0"], configs=["C1", "C5"], seeds=[0])
+    stopped = sweep.run_queue(runs, tmp_path / "a", [], jobs=1, gpus=[], runner=CodesRunner([0, 3]))
+    assert "stopped early; run the sweep again to resume it" in capsys.readouterr().out
+    assert sweep.sweep_exit_code(stopped) == 3
+    failed = sweep.run_queue(runs, tmp_path / "b", [], jobs=1, gpus=[], runner=CodesRunner([143, 1]))
+    assert sweep.sweep_exit_code(failed) == 1                 # a failure outranks an early stop
+    assert sweep.sweep_exit_code(sweep.run_queue(runs, tmp_path / "c", [], jobs=1, gpus=[],
+                                                 runner=CodesRunner([0, 0]))) == 0
+    assert sweep.sweep_exit_code(["line"]) == 0 and sweep.sweep_exit_code({"sbatch": "x", "runs": 2}) == 0

@@ -13,6 +13,8 @@ Everything here is about the plumbing around learning, not learning itself:
 * ``QueueDepth``       -- how far the host runs ahead of the GPU (is the loop GPU- or host-bound?).
 * ``CudaGraphs``       -- capture a training step once in a CUDA graph and replay it (SAC's
                           update, the reward ensemble's minibatch step).
+* ``StopRequests``     -- SIGTERM / Ctrl-C become a clean stop at the loop's next step.
+* ``EXIT_*``, ``exit_status`` -- the exit codes of a run that stopped before its last step.
 
 The scripts in train/ are flat and import each other by putting train/ on ``sys.path``.
 """
@@ -26,7 +28,9 @@ import json
 import os
 import pathlib
 import random
+import signal
 import subprocess
+import threading
 import time
 import sys
 from typing import Any, Iterable
@@ -41,6 +45,71 @@ REPO_DIR = TRAIN_DIR.parent
 # equal to one of these words or ending in "_<word>" ("api_key", "hf_token"; not "max_tokens"
 # and not "api_key_env", which holds the *name* of an environment variable).
 SECRET_WORDS = ("key", "api_key", "token", "secret", "password", "authorization")
+
+
+# --------------------------------------------------------------------------------------------
+# exit codes and stop requests
+# --------------------------------------------------------------------------------------------
+# A training script exits 0 only when it ran to its last step. Every early stop leaves a
+# checkpoint to --resume from (rapid.py) and says why on stderr and in summary.json.
+EXIT_COMPLETE = 0
+EXIT_WALL_CLOCK = 3     # --max-wall-s reached
+EXIT_LABELER = 4        # the labeller stopped the run: out of credit (402), circuit breaker, ...
+# a signal: 128 + its number, as a shell reports a process killed by it (SIGINT 130, SIGTERM 143)
+
+
+def signal_exit_code(signum: int) -> int:
+    return 128 + int(signum)
+
+
+class StopRequests:
+    """SIGTERM and SIGINT (Ctrl-C) turn into a stop request that the training loop reads between
+    steps, so a job scheduler's or a user's stop still saves a checkpoint and summary.json.
+
+    A second signal of either kind gets the default behaviour (KeyboardInterrupt for Ctrl-C,
+    termination for SIGTERM): a loop stuck in a long call can still be stopped at once.
+    Handlers can only be installed from the main thread; elsewhere this is inert.
+    """
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.reason: str | None = None
+        self.code = EXIT_COMPLETE
+        self._old: dict = {}
+
+    def __enter__(self) -> "StopRequests":
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, old in self._old.items():
+            signal.signal(s, old)
+        self._old = {}
+
+    def _handle(self, signum, frame) -> None:
+        if self.reason is not None:          # the second one: stop now
+            self.__exit__()
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            os.kill(os.getpid(), signum)
+            return
+        name = signal.Signals(signum).name
+        self.reason = f"{name} received"
+        self.code = signal_exit_code(signum)
+        print(f"{name}: stopping at the next step (checkpoint and summary.json first; "
+              f"send it again to stop at once)", file=sys.stderr, flush=True)
+
+
+def exit_status(summary: dict, script: str) -> int:
+    """The exit code of a finished script run, with the stop's reason on stderr when it is not 0."""
+    code = int(summary.get("exit_code") or 0)
+    if code:
+        print(f"{script}: stopped at {summary.get('env_steps')} env steps before the last step: "
+              f"{summary.get('stopped_reason')} (exit {code})", file=sys.stderr, flush=True)
+    return code
 
 
 # --------------------------------------------------------------------------------------------

@@ -1073,6 +1073,8 @@ class Trainer:
         self.labelled_at = None       # (env_steps, wall_s) when the first labelling finished
         self.gpu_queue = common.QueueDepth(self.device)
         self.stopped_reason = None
+        self.exit_code = common.EXIT_COMPLETE   # non-zero once the run stops before its last step
+        self.stops = None             # a common.StopRequests (main() installs SIGTERM / Ctrl-C)
         self.train_info: dict = {}
         self.in_flight = None         # --async-labels: (job, future) of the round being labelled
         self.pending_eval = None      # --overlap-eval: the evaluation being played alongside training
@@ -1261,7 +1263,7 @@ class Trainer:
         r, pairs, missing = job["round"], job["pairs"], job["missing"]
         n = len(pairs["images_a"])
         if answer["stopped"] is not None:
-            self.stopped_reason = answer["stopped"]
+            self.stop(answer["stopped"], common.EXIT_LABELER)
         if len(missing):
             full = np.full(n, -1, np.int64)
             full[missing] = answer["got"]
@@ -1546,8 +1548,7 @@ class Trainer:
         autoreset = self.clock.pending
         try:
             while self.env_steps < a.total_steps and self.stopped_reason is None:
-                if a.max_wall_s is not None and time.time() - self.t0 > a.max_wall_s:
-                    self.stopped_reason = f"--max-wall-s {a.max_wall_s} reached"
+                if self.stop_requested():
                     break
                 self.profile_window()
                 if self.labelled_at is not None:
@@ -1605,6 +1606,21 @@ class Trainer:
         self.env.close()
         self.eval_env.close()
         return summary
+
+    def stop(self, reason: str, code: int) -> None:
+        """End the run before its last step (the first reason stands): the loop saves a
+        checkpoint, summary.json records the reason and main() exits with ``code``."""
+        if self.stopped_reason is None:
+            self.stopped_reason, self.exit_code = reason, code
+
+    def stop_requested(self) -> bool:
+        """--max-wall-s or a signal (SIGTERM, Ctrl-C): stop before the next step?"""
+        a = self.args
+        if self.stops is not None and self.stops.reason is not None:
+            self.stop(self.stops.reason, self.stops.code)
+        elif a.max_wall_s is not None and time.time() - self.t0 > a.max_wall_s:
+            self.stop(f"--max-wall-s {a.max_wall_s} reached", common.EXIT_WALL_CLOCK)
+        return self.stopped_reason is not None
 
     def profile_window(self, end: bool = False) -> None:
         """``--profile-steps START:STOP``: start torch.profiler at env step START, stop and write
@@ -1715,7 +1731,7 @@ class Trainer:
         return {
             "env": self.args.env, "config": self.args.config, "seed": self.args.seed,
             "complete": self.env_steps >= self.args.total_steps and self.stopped_reason is None,
-            "stopped_reason": self.stopped_reason,
+            "stopped_reason": self.stopped_reason, "exit_code": self.exit_code,
             "env_steps": self.env_steps, "wall_s": round(self.wall_s(), 2),
             "final_success": float(np.mean(last)) if last else None,
             "best_success": max((m["success"] for m in metrics), default=None),
@@ -1734,13 +1750,17 @@ class Trainer:
 
 
 def main(argv=None) -> dict:
+    """Run (or resume) one run and return its summary. As a script, the exit code is the
+    summary's ``exit_code``: 0 only when the run reached its last step (README, "Exit codes")."""
     args = parse_args(argv)
     trainer = Trainer(args)
-    summary = trainer.train()
+    with common.StopRequests() as stops:
+        trainer.stops = stops
+        summary = trainer.train()
     print(json.dumps({k: summary[k] for k in ("env_steps", "wall_s", "final_success", "labeler_calls", "vlm_calls",
-                                              "labels", "complete", "stopped_reason")}))
+                                              "labels", "complete", "stopped_reason", "exit_code")}))
     return summary
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(common.exit_status(main(), "rapid.py"))

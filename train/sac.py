@@ -750,48 +750,56 @@ def main(argv=None) -> dict:
     env_steps, next_eval, metrics = 0, args.eval_every, []
     train_info: dict = {}
     out_of_time = False
-    while env_steps < args.total_steps and not out_of_time:
-        if env_steps < args.seed_steps:
-            action = random_actions(args.num_envs, act_dim, obs, rng)
-        else:
-            action = agent.act(obs)
-        n_new = int(keep.sum())
-        if args.overlap_updates and env_steps + n_new >= args.seed_steps and len(buffer) >= args.batch_size:
-            # this step's updates, on the buffer as it is before the step's transitions
-            train_info = agent.queue_updates(buffer, schedule.updates_for(n_new))
-        next_obs, _, term, trunc, info = env.step(action)
-        reward = info["progress"] if args.reward == "progress" else info["success"]
-        agent.join_updates()
-        if n_new:
-            buffer.add(*take_rows(keep, obs, action, reward, next_obs, term))
-        keep = ~clock.step(info)
-        obs = next_obs
-        env_steps += n_new
-        bar.update(n_new)
+    stopped_reason, exit_code = None, common.EXIT_COMPLETE
+    with common.StopRequests() as stops:   # SIGTERM / Ctrl-C: a last evaluation, then stop
+        while env_steps < args.total_steps and not out_of_time:
+            if env_steps < args.seed_steps:
+                action = random_actions(args.num_envs, act_dim, obs, rng)
+            else:
+                action = agent.act(obs)
+            n_new = int(keep.sum())
+            if args.overlap_updates and env_steps + n_new >= args.seed_steps and len(buffer) >= args.batch_size:
+                # this step's updates, on the buffer as it is before the step's transitions
+                train_info = agent.queue_updates(buffer, schedule.updates_for(n_new))
+            next_obs, _, term, trunc, info = env.step(action)
+            reward = info["progress"] if args.reward == "progress" else info["success"]
+            agent.join_updates()
+            if n_new:
+                buffer.add(*take_rows(keep, obs, action, reward, next_obs, term))
+            keep = ~clock.step(info)
+            obs = next_obs
+            env_steps += n_new
+            bar.update(n_new)
 
-        if not args.overlap_updates and env_steps >= args.seed_steps and len(buffer) >= args.batch_size:
-            train_info = agent.update_from(buffer, schedule.updates_for(n_new))
+            if not args.overlap_updates and env_steps >= args.seed_steps and len(buffer) >= args.batch_size:
+                train_info = agent.update_from(buffer, schedule.updates_for(n_new))
 
-        out_of_time = args.max_wall_s is not None and time.time() - t0 > args.max_wall_s
-        if env_steps >= next_eval or env_steps >= args.total_steps or out_of_time:
-            next_eval += args.eval_every
-            clock.check(term, trunc)
-            ev = evaluate(agent, eval_env, args.eval_episodes, seed=args.seed + 1_000_000)
-            scalars = {k: round(float(v), 5) for k, v in train_info.items()}
-            rec = {"env_steps": env_steps, "wall_s": round(time.time() - t0, 2), **ev,
-                   "sac_updates": agent.num_updates, **scalars}
-            metrics.append(rec)
-            run.append_jsonl("metrics.jsonl", rec)
-            logger.scalars(env_steps, {f"eval/{k}": v for k, v in ev.items()})
-            logger.scalars(env_steps, {f"train/{k}": v for k, v in scalars.items()})
-            bar.write(f"steps {env_steps:>8d}  success {ev['success']:.2f}  "
-                      f"progress {ev['final_progress']:.3f}  wall {rec['wall_s']:.0f}s")
-            common.atomic_torch_save({"sac": agent.state_dict(), "env_steps": env_steps},
-                                     run / "checkpoint.pt")
+            if stops.reason is not None:
+                stopped_reason, exit_code = stops.reason, stops.code
+            elif args.max_wall_s is not None and time.time() - t0 > args.max_wall_s:
+                stopped_reason, exit_code = f"--max-wall-s {args.max_wall_s} reached", common.EXIT_WALL_CLOCK
+            out_of_time = stopped_reason is not None and env_steps < args.total_steps
+            if env_steps >= next_eval or env_steps >= args.total_steps or out_of_time:
+                next_eval += args.eval_every
+                clock.check(term, trunc)
+                ev = evaluate(agent, eval_env, args.eval_episodes, seed=args.seed + 1_000_000)
+                scalars = {k: round(float(v), 5) for k, v in train_info.items()}
+                rec = {"env_steps": env_steps, "wall_s": round(time.time() - t0, 2), **ev,
+                       "sac_updates": agent.num_updates, **scalars}
+                metrics.append(rec)
+                run.append_jsonl("metrics.jsonl", rec)
+                logger.scalars(env_steps, {f"eval/{k}": v for k, v in ev.items()})
+                logger.scalars(env_steps, {f"train/{k}": v for k, v in scalars.items()})
+                bar.write(f"steps {env_steps:>8d}  success {ev['success']:.2f}  "
+                          f"progress {ev['final_progress']:.3f}  wall {rec['wall_s']:.0f}s")
+                common.atomic_torch_save({"sac": agent.state_dict(), "env_steps": env_steps},
+                                         run / "checkpoint.pt")
     bar.close()
     logger.close()
     last = metrics[-10:]
     summary = {"env_steps": env_steps, "wall_s": round(time.time() - t0, 2),
+               "complete": env_steps >= args.total_steps, "stopped_reason": stopped_reason if out_of_time else None,
+               "exit_code": exit_code if out_of_time else common.EXIT_COMPLETE,
                "final_success": float(np.mean([m["success"] for m in last])) if last else None,
                "best_success": max((m["success"] for m in metrics), default=None),
                "sac_updates": agent.num_updates}
@@ -802,4 +810,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(common.exit_status(main(), "sac.py"))

@@ -21,6 +21,10 @@ started again at any time:
                                             started again
 * nothing                                -> started
 
+The sweep exits 0 when every selected run has finished, 1 when a run failed, and otherwise with
+the code of the first run that stopped early (3 --max-wall-s, 4 the labeller, 143 SIGTERM): run
+the same command again to resume those.
+
 Local runs: a queue, ``--jobs`` runs at a time (default: one per visible GPU, each pinned with
 CUDA_VISIBLE_DEVICES and ``--device cuda``; one on a machine without a GPU). stdout/stderr of a run
 go to ``<root>/logs/<task>-<name>-s<seed>.log``.
@@ -144,6 +148,23 @@ def execute(run: Run, root: pathlib.Path, extra: list[str], env: dict | None = N
     return state, proc.returncode
 
 
+def stopped_early(returncode: int | None) -> bool:
+    """A run that stopped before its last step but left a checkpoint (--max-wall-s, the labeller,
+    SIGTERM / Ctrl-C): the sweep run again resumes it. Any other non-zero code is a failure."""
+    if not returncode:
+        return False
+    import common   # the exit codes live with the scripts (imports torch, so only here)
+    return returncode in (common.EXIT_WALL_CLOCK, common.EXIT_LABELER) or returncode > 128 and \
+        returncode - 128 in (int(s) for s in common.StopRequests.SIGNALS)
+
+
+def outcome(state: str, returncode: int | None) -> str:
+    if returncode is None:
+        return state
+    note = " (stopped early; run the sweep again to resume it)" if stopped_early(returncode) else ""
+    return f"{state} -> exit {returncode}{note}"
+
+
 def visible_gpus() -> list[str]:
     """Ids of the local GPUs (CUDA_VISIBLE_DEVICES when set, else torch's count; none without torch/CUDA)."""
     env = os.environ.get("CUDA_VISIBLE_DEVICES")
@@ -186,7 +207,7 @@ def run_queue(runs: list[Run], root: pathlib.Path, extra: list[str], jobs: int |
             state, rc = execute(r, root, more, env=env, runner=runner)
             with lock:
                 results[r.label] = {"state": state, "returncode": rc, "gpu": gpu}
-                print(f"{r.label}: {state}" + ("" if rc is None else f" -> exit {rc}"), flush=True)
+                print(f"{r.label}: {outcome(state, rc)}", flush=True)
 
     threads = [threading.Thread(target=worker, args=(g,), daemon=True) for g in slots]
     for t in threads:
@@ -265,16 +286,28 @@ def main(argv=None) -> dict | list:
             raise SystemExit(f"--run-index {args.run_index} is outside 0..{len(runs) - 1}")
         r = runs[args.run_index]
         state, rc = execute(r, root, extra)
-        print(f"{r.label}: {state}" + ("" if rc is None else f" -> exit {rc}"))
+        print(f"{r.label}: {outcome(state, rc)}")
         if rc:
             raise SystemExit(rc)
         return {r.label: {"state": state, "returncode": rc}}
     results = run_queue(runs, root, extra, jobs=args.jobs)
-    failed = [k for k, v in results.items() if v["returncode"]]
+    stopped = [k for k, v in results.items() if stopped_early(v["returncode"])]
+    failed = [k for k, v in results.items() if v["returncode"] and k not in stopped]
     print(f"{len(results)} runs: {sum(v['state'] == 'done' for v in results.values())} already done, "
-          f"{len(failed)} failed" + (f" ({', '.join(failed)})" if failed else ""))
+          f"{len(stopped)} stopped early" + (f" ({', '.join(stopped)})" if stopped else "")
+          + f", {len(failed)} failed" + (f" ({', '.join(failed)})" if failed else ""))
     return results
 
 
+def sweep_exit_code(results) -> int:
+    """0 when every run finished; 1 when one failed; else the first early stop's code (resumable)."""
+    if not isinstance(results, dict) or not all(isinstance(v, dict) and "returncode" in v for v in results.values()):
+        return 0                              # --dry-run, --slurm: nothing was run here
+    codes = [v["returncode"] for v in results.values() if v["returncode"]]
+    if any(not stopped_early(c) for c in codes):
+        return 1
+    return codes[0] if codes else 0
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(sweep_exit_code(main()))
