@@ -1,6 +1,6 @@
 """Reading run directories and VLM-benchmark results for the scripts in analysis/.
 
-A run directory (written by ``train/rapid.py``; see DESIGN.md, "Run directory") holds
+A run directory (written by ``train/rapid.py``; README.md, "Where results go") holds
 
     config.json    every resolved flag: ``config`` (preset name), ``env``, ``seed``, ``num_envs``,
                    ``prompt``, ``stability``, ``sampling``, ``sample_features``, ``feature_res``, ...

@@ -4,7 +4,7 @@ Everything here is about the plumbing around learning, not learning itself:
 
 * ``resolve_device``   -- "auto" / "cpu" / "cuda" to a ``torch.device``.
 * ``seed_everything``  -- seed python, numpy and torch in one call.
-* ``RunDir``           -- the crash-safe run directory (see DESIGN.md, "Run directory"):
+* ``RunDir``           -- the crash-safe run directory (README.md, "Where results go"):
                           atomic JSON writes, fsync'ed JSON-lines appends.
 * ``code_version``     -- the git commit (and whether the tree is dirty) for config.json.
 * ``available_memory`` -- free RAM (or free GPU memory) in bytes, for the replay memory check.

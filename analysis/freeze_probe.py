@@ -24,12 +24,14 @@ the anchors' mean reward, and the ensemble's accuracy on 500 held-out clear pair
 (|progress_a - progress_b| > 0.1 or one success) and on up to 500 hard ones (neither a success,
 progress 0.01-0.1 apart). Usage (from the repository root):
 
-  python results/study/freeze_probe/probe.py --rounds 30 --out results/study/freeze_probe/rounds.jsonl
-  python results/study/freeze_probe/probe.py --sampling representative --variants noiseless,equal0.02 ...
+  python analysis/freeze_probe.py --rounds 30 --out results/study/freeze_probe/rounds.jsonl
+  python analysis/freeze_probe.py --sampling representative --variants noiseless,equal0.02 ...
 
 ``--sampling`` draws the pairs from a window of recent frames that slides forward each round,
 uniformly (``fifo``) or from the 50 that farthest-point sampling picks (``representative``,
 C5's pool, with rapid.py's own feature and selection functions).
+
+The measured tables (2026-12-16) are in results/study/freeze_probe/README.md.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ import time
 import numpy as np
 import torch
 
-ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 sys.path.insert(0, os.path.join(ROOT, "train"))
 
 from labelers import OracleLabeler, oracle_like_mistake  # noqa: E402
@@ -60,7 +62,7 @@ VARIANTS = {
 }
 
 
-def main(argv=None):
+def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="FrankaPushButton-v0")
     p.add_argument("--num-envs", type=int, default=16)
@@ -76,16 +78,17 @@ def main(argv=None):
                         "features (RAPID's)")
     p.add_argument("--window", type=int, default=1000, help="fifo / representative: frames in the window")
     p.add_argument("--pool-size", type=int, default=50)
+    p.add_argument("--held-out", type=int, default=500, help="held-out clear pairs, and at most as many hard ones")
+    p.add_argument("--anchors", type=int, default=512, help="anchor frames of the stability check (rapid.py: 512)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     unknown = set(a.variants.split(",")) - {*VARIANTS, "image-noise", "boltzmann"}
     if unknown:
         p.error(f"unknown --variants {sorted(unknown)}; known: {', '.join([*VARIANTS, 'image-noise', 'boltzmann'])}")
-    torch.set_num_threads(max(1, os.cpu_count() or 1))
 
     t0 = time.time()
-    frames, progress, success, _ = collect_frames(a.task, a.num_envs, a.episodes, a.frame_every, a.seed)
+    frames, progress, success, _goal, _view = collect_frames(a.task, a.num_envs, a.episodes, a.frame_every, a.seed)
     n = len(frames)
     print(f"{n} frames in {time.time() - t0:.0f} s; progress quantiles 10/50/90%: "
           f"{np.quantile(progress, [0.1, 0.5, 0.9]).round(3).tolist()}, success {success.mean():.2f}", flush=True)
@@ -93,15 +96,15 @@ def main(argv=None):
     # held-out clear pairs and the anchors (evenly spaced, as rapid.py takes them over the buffer)
     ta, tb = rng.integers(0, n, 4000), rng.integers(0, n, 4000)
     clear = (np.abs(progress[ta] - progress[tb]) > 0.1) | (success[ta] != success[tb])
-    ta, tb = ta[clear][:500], tb[clear][:500]
+    ta, tb = ta[clear][:a.held_out], tb[clear][:a.held_out]
     tl = np.where(success[ta] != success[tb], success[tb], progress[tb] > progress[ta]).astype(np.int8)
     # and held-out hard pairs: neither succeeded, progress apart by 0.01-0.1 (the bulk of random data)
     ha, hb = rng.integers(0, n, 20000), rng.integers(0, n, 20000)
     d = np.abs(progress[ha] - progress[hb])
     hard = ~success[ha] & ~success[hb] & (d > 0.01) & (d < 0.1)
-    ha, hb = ha[hard][:500], hb[hard][:500]
+    ha, hb = ha[hard][:a.held_out], hb[hard][:a.held_out]
     hl = (progress[hb] > progress[ha]).astype(np.int8)
-    anchors = torch.as_tensor(frames[np.linspace(0, n - 1, 512).round().astype(int)])
+    anchors = torch.as_tensor(frames[np.linspace(0, n - 1, a.anchors).round().astype(int)])
     # image-noise: one z per frame; sigma by bisection to 65.1% on the clear pairs
     utility = progress + success
     z = np.random.default_rng(a.seed + 2).standard_normal(n)
@@ -141,11 +144,12 @@ def main(argv=None):
             j = (i + rng.integers(1, len(cand), a.pairs)) % len(cand)    # two distinct entries
             pairs.append((cand[i], cand[j]))
     out = open(a.out, "w") if a.out else None
+    rows = []
     for name in a.variants.split(","):
         # image-noise: the oracle's rule (no noise) on the perceived utility, success folded in
         labeler = OracleLabeler(seed=a.seed, **variants.get(name, {}))   # image-noise: no noise of its own
         model = RewardEnsemble(3, 128, seed=a.seed, device="cpu")
-        monitor = StabilityMonitor(512, 0.99, 0.025, 2)
+        monitor = StabilityMonitor(a.anchors, 0.99, 0.025, 2)
         monitor.anchor_images = anchors
         ia, ib, lab = [], [], []
         freeze = None
@@ -175,11 +179,16 @@ def main(argv=None):
                    "clear_acc": round(float(model.accuracy(frames[ta], frames[tb], tl)), 4),
                    "hard_acc": round(float(model.accuracy(frames[ha], frames[hb], hl)), 4),
                    "train_s": round(time.time() - t1, 2), "frozen": freeze is not None}
+            rows.append(row)
             print(json.dumps(row), flush=True)
             if out:
                 out.write(json.dumps(row) + "\n"); out.flush()
         print(f"{name}: first freeze at round {freeze}", flush=True)
+    if out:
+        out.close()
+    return rows
 
 
 if __name__ == "__main__":
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
     main()

@@ -1,0 +1,36 @@
+"""analysis/freeze_probe.py: the offline replay of the labelling rounds and the stability rule,
+on real Push Button rollouts (tiny: 2 envs, one episode, two rounds)."""
+
+import json
+import pathlib
+import sys
+
+import pytest
+
+ANALYSIS = pathlib.Path(__file__).resolve().parents[1] / "analysis"
+sys.path.insert(0, str(ANALYSIS))
+pytest.importorskip("franka_pref_envs")
+import freeze_probe  # noqa: E402
+
+
+def test_probe_rounds_on_real_frames(tmp_path):
+    out = tmp_path / "rounds.jsonl"
+    rows = freeze_probe.main(["--num-envs", "2", "--episodes", "1", "--frame-every", "10", "--rounds", "2",
+                              "--pairs", "8", "--held-out", "40", "--anchors", "32",
+                              "--variants", "noiseless,equal0.02", "--out", str(out)])
+    assert [json.loads(line) for line in out.read_text().splitlines()] == rows
+    assert [(r["variant"], r["round"]) for r in rows] == [("noiseless", 0), ("noiseless", 1),
+                                                          ("equal0.02", 0), ("equal0.02", 1)]
+    by = {(r["variant"], r["round"]): r for r in rows}
+    for v in ("noiseless", "equal0.02"):
+        assert 0 < by[v, 0]["labels"] <= by[v, 1]["labels"] <= 16       # labels accumulate, -1 dropped
+        assert by[v, 0]["rho"] is None and by[v, 0]["streak"] == 0        # nothing to compare with yet
+        assert -1 <= by[v, 1]["rho"] <= 1 and by[v, 1]["delta"] >= 0
+        assert all(0 <= by[v, r][k] <= 1 for r in (0, 1) for k in ("train_acc", "clear_acc", "hard_acc"))
+    # the near-tie rule answers a subset of the same pairs
+    assert by["equal0.02", 1]["labels"] <= by["noiseless", 1]["labels"]
+
+
+def test_unknown_variant_is_an_error():
+    with pytest.raises(SystemExit):
+        freeze_probe.main(["--variants", "noiseless,nope"])
