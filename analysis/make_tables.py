@@ -865,13 +865,22 @@ RESULTS_END = "<!-- results:end -->"
 
 
 def write_results(path: pathlib.Path, section: str) -> None:
-    """Write the Results section to ``path``: between the markers when the file has them (the rest
-    of the file is kept), else as the whole file."""
+    """Write the Results section to ``path`` between the markers, keeping the rest of the file.
+    A new or empty file gets the section alone; a file with text but no markers gets it appended
+    (between markers, so the next run replaces it in place); a file with only one of the two
+    markers is left untouched and is an error."""
     text = path.read_text() if path.exists() else ""
-    if RESULTS_START in text and RESULTS_END in text:
+    block = f"{RESULTS_START}\n{section.rstrip()}\n{RESULTS_END}"
+    has_start, has_end = RESULTS_START in text, RESULTS_END in text
+    if has_start and has_end:
         head, rest = text.split(RESULTS_START, 1)
         _, tail = rest.split(RESULTS_END, 1)
-        path.write_text(f"{head}{RESULTS_START}\n{section.rstrip()}\n{RESULTS_END}{tail}")
+        path.write_text(f"{head}{block}{tail}")
+    elif has_start or has_end:
+        raise SystemExit(f"--readme {path}: it has only one of the markers {RESULTS_START!r} and {RESULTS_END!r}; "
+                         "fix the file (both, or neither) and run again")
+    elif text.strip():
+        path.write_text(f"{text.rstrip()}\n\n{block}\n")
     else:
         path.write_text(section)
 

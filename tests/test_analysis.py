@@ -724,6 +724,19 @@ def test_readme_section_replaced_between_markers(tmp_path):
     plain = tmp_path / "RESULTS.md"
     mt.write_results(plain, "## Results\n")
     assert plain.read_text() == "## Results\n"
+    # a README without the markers keeps every line: the section is appended, then replaced in place
+    bare = tmp_path / "BARE.md"
+    bare.write_text("# project\n\nintro\n")
+    mt.write_results(bare, "## Results\n\nfirst\n")
+    mt.write_results(bare, "## Results\n\nsecond\n")
+    text = bare.read_text()
+    assert text.startswith("# project\n\nintro\n") and "second" in text and "first" not in text
+    assert text.count(mt.RESULTS_START) == 1 and text.rstrip().endswith(mt.RESULTS_END)
+    broken = tmp_path / "BROKEN.md"
+    broken.write_text(f"# project\n{mt.RESULTS_START}\nno end marker\n")
+    with pytest.raises(SystemExit, match="only one of the markers"):
+        mt.write_results(broken, "## Results\n")
+    assert broken.read_text() == f"# project\n{mt.RESULTS_START}\nno end marker\n"   # untouched
 
 
 def test_collect_runs_copies_the_small_files_only(runs_root, tmp_path):
