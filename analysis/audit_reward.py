@@ -359,10 +359,22 @@ def member_scores(ensemble, images: np.ndarray, batch: int = 256) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # labels and events
 # --------------------------------------------------------------------------------------------
+MOVED = 0.1   # an object "visibly moved" in a labelled frame: its task progress above this
+
+
+def object_moved(records: list[dict]) -> np.ndarray | None:
+    """Per pair: did either frame show the object moved (``task_progress`` > MOVED)? None when
+    labels.jsonl has no view fields (runs without the env's ``visible_state``)."""
+    if not records or "task_progress_a" not in records[0]:
+        return None
+    return np.array([max(float(r["task_progress_a"]), float(r["task_progress_b"])) > MOVED for r in records])
+
+
 def label_stats(records: list[dict]) -> dict:
     """How informative a set of labelled pairs was."""
     if not records:
         return {"pairs": 0}
+    moved = object_moved(records)
     lab = np.array([int(r["label"]) for r in records])
     pa = np.array([float(r["progress_a"]) for r in records])
     pb = np.array([float(r["progress_b"]) for r in records])
@@ -374,15 +386,35 @@ def label_stats(records: list[dict]) -> dict:
     return {"pairs": int(len(lab)), "no_preference": _r(np.mean(lab == -1), 4),
             "progress_gap_lt_0.005": _r(np.mean(gap < 0.005), 4), "progress_gap_lt_0.02": _r(np.mean(gap < 0.02), 4),
             "success_either": _r(np.mean(sa | sb), 4),
+            "object_moved": None if moved is None else _r(np.mean(moved), 4),
             # of the answers with a preference on pairs 0.02 or more apart: the higher progress chosen
             "agrees_with_progress": _r(agree[clear].mean(), 4) if clear.any() else None}
 
 
 def labels_section(run_dir: pathlib.Path) -> dict:
+    """Label statistics overall and per round, and whether the labels had seen the task happen
+    (a success, the object moved) before the reward froze: a frozen reward that never saw it
+    can only reward the approach (results/learning section 14)."""
     records, _ = rundata.read_jsonl(run_dir / "labels.jsonl")
     rounds = sorted({int(r["round"]) for r in records})
+    events, _ = rundata.read_jsonl(run_dir / "events.jsonl") if (run_dir / "events.jsonl").exists() else ([], None)
+    freeze = next((int(e["env_steps"]) for e in events if e.get("event") == "freeze"), None)
+    moved = object_moved(records)
+    success = [bool(r["success_a"]) or bool(r["success_b"]) for r in records]
+
+    def first(flags):
+        steps = [int(r["env_steps"]) for r, f in zip(records, flags) if f]
+        return min(steps) if steps else None
+
+    before = [r for r in records if freeze is None or int(r["env_steps"]) <= freeze]
     return {"overall": label_stats(records),
-            "per_round": [{"round": k, **label_stats([r for r in records if int(r["round"]) == k])} for k in rounds]}
+            "per_round": [{"round": k, **label_stats([r for r in records if int(r["round"]) == k])} for k in rounds],
+            "freeze_step": freeze,
+            "first_success_step": first(success),
+            "first_object_moved_step": None if moved is None else first(moved),
+            "before_freeze": {"success_pairs": int(sum(bool(r["success_a"]) or bool(r["success_b"]) for r in before)),
+                              "object_moved_pairs": None if moved is None else int(object_moved(before).sum()) if before else 0,
+                              "pairs": len(before)}}
 
 
 def labelled_images(run_dir: pathlib.Path, ensemble) -> tuple[dict, dict]:
@@ -576,7 +608,13 @@ def print_table(report: dict) -> None:
     o = report["labels"]["overall"]
     if o.get("pairs"):
         print(f"labels: {o['pairs']} pairs, -1 {o['no_preference']}, |dprogress| < 0.005 {o['progress_gap_lt_0.005']}, "
-              f"< 0.02 {o['progress_gap_lt_0.02']}, success on either side {o['success_either']}")
+              f"< 0.02 {o['progress_gap_lt_0.02']}, success on either side {o['success_either']}, "
+              f"object moved (task progress > {MOVED}) {o['object_moved']}")
+        lb = report["labels"]
+        b = lb["before_freeze"]
+        print(f"labels up to the freeze ({lb['freeze_step'] or 'never frozen: all'}): {b['pairs']} pairs, "
+              f"{b['success_pairs']} with a success, {b['object_moved_pairs']} with the object moved; first success "
+              f"label at {lb['first_success_step']}, first object moved at {lb['first_object_moved_step']}")
 
 
 # --------------------------------------------------------------------------------------------

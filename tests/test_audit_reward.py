@@ -81,6 +81,12 @@ def test_audit_of_a_tiny_run(run_dir, tmp_path, capsys):
             assert 0 <= row[key] <= 1, key
         assert row["progress_gap_lt_0.005"] <= row["progress_gap_lt_0.02"]
     assert labels["overall"]["no_preference"] == 0.0            # the oracle always prefers one side
+    rapid_labels = [json.loads(x) for x in (run_dir / "labels.jsonl").read_text().splitlines() if x.strip()]
+    moved_pairs = [r for r in rapid_labels if max(r["task_progress_a"], r["task_progress_b"]) > audit_reward.MOVED]
+    assert labels["overall"]["object_moved"] == pytest.approx(len(moved_pairs) / 24, abs=1e-4)
+    assert labels["first_object_moved_step"] == (min(r["env_steps"] for r in moved_pairs) if moved_pairs else None)
+    assert labels["freeze_step"] is None and labels["before_freeze"]["pairs"] == 24      # never frozen: every label
+    assert labels["before_freeze"]["object_moved_pairs"] == len(moved_pairs)
     curve = report["buffer_pearson"]
     assert [c["round"] for c in curve] == [0, 1, 2] and [c["env_steps"] for c in curve] == [200, 400, 600]
     assert (out / "audit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -267,3 +273,24 @@ def _roundtrip(state: dict) -> dict:
     torch.save(state, buf)
     buf.seek(0)
     return torch.load(buf, map_location="cpu", weights_only=False)
+
+
+def test_labels_before_the_freeze(tmp_path):
+    """Hand-made labels and a freeze at 20k: what the labels had seen when the reward froze."""
+    def rec(step, tp_a, tp_b, succ_b=False):
+        return {"round": step // 10000, "pair": 0, "label": 1, "env_steps": step, "progress_a": 0.1, "progress_b": 0.2,
+                "success_a": False, "success_b": succ_b, "task_progress_a": tp_a, "task_progress_b": tp_b,
+                "gripper_distance_a": 0.1, "gripper_distance_b": 0.05}
+    records = [rec(10000, 0.0, 0.0), rec(20000, 0.0, 0.3), rec(30000, 0.0, 1.0, succ_b=True)]
+    (tmp_path / "labels.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    (tmp_path / "events.jsonl").write_text(json.dumps({"event": "freeze", "env_steps": 20000}) + "\n")
+    s = audit_reward.labels_section(tmp_path)
+    assert s["freeze_step"] == 20000 and s["first_object_moved_step"] == 20000 and s["first_success_step"] == 30000
+    assert s["before_freeze"] == {"pairs": 2, "success_pairs": 0, "object_moved_pairs": 1}
+    assert s["overall"]["object_moved"] == pytest.approx(2 / 3, abs=1e-4)
+    for r in records:                      # labels without the env's view: no object statistics
+        del r["task_progress_a"], r["task_progress_b"]
+    (tmp_path / "labels.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    s = audit_reward.labels_section(tmp_path)
+    assert s["overall"]["object_moved"] is None and s["first_object_moved_step"] is None
+    assert s["before_freeze"]["object_moved_pairs"] is None and s["before_freeze"]["success_pairs"] == 0
