@@ -5,7 +5,7 @@ step runs ``frame_skip`` physics steps per env inside MuJoCo (``mj_step(..., nst
 releases the GIL), the envs split over a thread pool. Task logic (observations, success,
 progress, the expert's targets) is batched over envs and written once in the task modules.
 
-Contract (README.md, "The environments"): actions ``Box(-1, 1, (8,))`` -- seven joint-position targets as scaled
+Contract (docs/environments.md, "Contract"): actions ``Box(-1, 1, (8,))`` -- seven joint-position targets as scaled
 offsets from the home pose, then the gripper (> 0 closes); observations float32 state; reward
 always 0; ``info["success"]``/``info["progress"]`` per env; truncation at ``max_episode_steps``.
 

@@ -592,6 +592,16 @@ def test_empty_results_directory_shows_the_paper(tmp_path):
     assert (study / "tables.md").exists() and (study / "success_by_task.csv").exists()
     assert all(set(r[1:]) == {"-"} for r in tables["coverage"].rows) and "135 of them are not here yet" in \
         tables["coverage"].notes[0]
+    # --readme-tables: the README shows two tables and points to tables.md for the rest
+    make_tables.main(["--runs", str(study), "--out", str(study), "--format", "md,csv", "--quiet", "--readme", str(readme),
+                      "--readme-tables", "success_by_task", "components"])
+    short = readme.read_text()
+    assert tables["success_by_task"].title in short and tables["components"].title in short
+    assert tables["stability"].title not in short and f"are in `{study / 'tables.md'}`" in short
+    assert len(short) < len(text)
+    with pytest.raises(SystemExit, match="unknown"):
+        make_tables.main(["--runs", str(study), "--out", str(study), "--quiet", "--readme", str(readme),
+                          "--readme-tables", "nope"])
 
 
 def test_figures_written_and_their_numbers(runs_root, tmp_path):

@@ -1,4 +1,4 @@
-"""The vector-env contract (README.md, "The environments"), on the real MuJoCo simulation (CPU backend)."""
+"""The vector-env contract (docs/environments.md), on the real MuJoCo simulation (CPU backend)."""
 
 import gymnasium as gym
 import numpy as np
