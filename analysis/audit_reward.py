@@ -216,7 +216,7 @@ def pearson(x, y) -> float | None:
     """Pearson's r (rapid.py's, the stability check's); None for fewer than 3 points or a constant side."""
     if len(x) < 3:
         return None
-    r = rapid.pearson(torch.as_tensor(np.asarray(x, np.float64)), torch.as_tensor(np.asarray(y, np.float64)))
+    r = float(common.pearson(torch.as_tensor(np.asarray(x, np.float64)), torch.as_tensor(np.asarray(y, np.float64))))
     return None if math.isnan(r) else r
 
 

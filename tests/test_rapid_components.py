@@ -104,8 +104,10 @@ def test_monitor_never_freezes_on_anticorrelation_or_constants():
     for _ in range(5):
         assert not flat.observe(torch.zeros(512))   # constant: no correlation (NaN), never stable
     assert flat.last["rho"] is None
-    assert np.isnan(rapid.pearson(torch.ones(4), torch.arange(4.0)))
-    assert rapid.pearson(torch.arange(5.0), 2 * torch.arange(5.0) + 1) == pytest.approx(1.0)
+    assert np.isnan(float(common.pearson(torch.ones(4), torch.arange(4.0))))
+    assert float(common.pearson(torch.arange(5.0), 2 * torch.arange(5.0) + 1)) == pytest.approx(1.0)
+    assert float(common.pearson(torch.arange(5.0), -torch.arange(5.0))) == pytest.approx(-1.0)
+    assert np.isnan(float(common.pearson(torch.full((6,), 0.3), torch.arange(6.0))))   # constant float32 side
 
 
 def _buffer(n, capacity, shape=(4, 4, 3)):

@@ -14,6 +14,7 @@ Everything here is about the plumbing around learning, not learning itself:
 * ``CudaGraphs``       -- capture a training step once in a CUDA graph and replay it (SAC's
                           update, the reward ensemble's minibatch step).
 * ``StopRequests``     -- SIGTERM / Ctrl-C become a clean stop at the loop's next step.
+* ``pearson``          -- Pearson's r of two tensors, on their device.
 * ``EXIT_*``, ``exit_status`` -- the exit codes of a run that stopped before its last step.
 
 The scripts in train/ are flat and import each other by putting train/ on ``sys.path``.
@@ -56,6 +57,15 @@ EXIT_COMPLETE = 0
 EXIT_WALL_CLOCK = 3     # --max-wall-s reached
 EXIT_LABELER = 4        # the labeller stopped the run: out of credit (402), circuit breaker, ...
 # a signal: 128 + its number, as a shell reports a process killed by it (SIGINT 130, SIGTERM 143)
+
+
+def pearson(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Pearson correlation of two tensors (flattened), in float64, as a 0-d tensor on their
+    device (no host sync); NaN when either side is (numerically) constant."""
+    x, y = x.double().flatten(), y.double().flatten()
+    xc, yc = x - x.mean(), y - y.mean()
+    den = torch.sqrt((xc * xc).sum() * (yc * yc).sum())
+    return torch.where(den > 1e-12, (xc * yc).sum() / den.clamp_min(1e-300), torch.full_like(den, float("nan")))
 
 
 def signal_exit_code(signum: int) -> int:

@@ -435,14 +435,6 @@ def make_schedule(args: argparse.Namespace):
 # --------------------------------------------------------------------------------------------
 # component 3: stability stopping
 # --------------------------------------------------------------------------------------------
-def pearson(x: torch.Tensor, y: torch.Tensor) -> float:
-    """Pearson correlation of two 1-D tensors; NaN when either is constant."""
-    x, y = x.double().flatten(), y.double().flatten()
-    xc, yc = x - x.mean(), y - y.mean()
-    den = torch.sqrt((xc * xc).sum() * (yc * yc).sum())
-    return float((xc * yc).sum() / den) if den > 0 else float("nan")
-
-
 def pair_view(pairs: dict, side: str, rows) -> dict | None:
     """The labeller's ``view_a``/``view_b`` for ``rows`` of a round's pairs: the stored
     ``VIEW_FIELDS`` of side ``a`` or ``b`` as a dict of arrays (None for a round written before
@@ -521,7 +513,7 @@ class StabilityMonitor:
             if len(current) < len(self.previous):
                 raise ValueError(f"stability frames shrank from {len(self.previous)} to {len(current)}")
             shared = current[:len(self.previous)]
-            rho = pearson(shared, self.previous)
+            rho = float(common.pearson(shared, self.previous))
             delta = self.delta(shared, self.previous)
             stable = rho >= self.rho_min and delta <= self.delta_max   # NaN rho: False
             self.last = {"check": self.checks, "rho": None if math.isnan(rho) else round(rho, 6),

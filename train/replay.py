@@ -236,13 +236,10 @@ class ReplayBuffer:
         if self.size == 0:
             return {"mean": None, "std": None, "pearson_progress": None}
         r = self.reward[:self.size].double()
-        p = self.progress[:self.size].double()
-        rc, pc = r - r.mean(), p - p.mean()
-        denom = (rc.square().sum() * pc.square().sum()).sqrt()
-        stats = torch.stack([r.mean(), r.std(correction=0), (rc * pc).sum(), denom]).tolist()
-        mean, std, cov, den = stats
+        mean, std, corr = torch.stack([r.mean(), r.std(correction=0),
+                                       common.pearson(r, self.progress[:self.size])]).tolist()
         return {"mean": round(mean, 5), "std": round(std, 5),
-                "pearson_progress": round(cov / den, 5) if den > 1e-12 else None}
+                "pearson_progress": None if math.isnan(corr) else round(corr, 5)}
 
     # -- persistence (optional: part of a checkpoint when small enough)
     def stored_bytes(self) -> int:
