@@ -9,7 +9,7 @@ Contract (docs/environments.md, "Contract"): actions ``Box(-1, 1, (8,))`` -- sev
 offsets from the home pose, then the gripper (> 0 closes); observations float32 state; reward
 always 0; ``info["success"]``/``info["progress"]`` per env; truncation at ``max_episode_steps``.
 
-Reset: the arm at ``panda.HOME_QPOS`` with the position-actuator targets there, the fingers
+Reset: the arm at its home pose (``panda.HOME_QPOS``; see ``home_pose``) with the position-actuator targets there, the fingers
 open, the task's objects placed by ``Task.sample`` from the env's own generator (one per env,
 spawned from the reset seed). Scene options (kwargs, the same on both backends, recorded in
 ``metadata["scene"]``):
@@ -27,6 +27,12 @@ spawned from the reset seed). Scene options (kwargs, the same on both backends, 
   gripper's centre, a visual-only geom (no contact, no mass: the physics are unchanged). With
   ``hide_robot=True`` it is all the frames show of the robot: where the gripper is, with nothing
   of the arm to occlude the objects or to stand in for the task's state.
+* ``home_pose="near"``: the arm's home pose (where every episode starts, and the centre of the
+  action mapping) puts the gripper a few centimetres from the task's object at its nominal pose
+  (``Task.near_home_offset``, solved by inverse kinematics once at construction) instead of
+  ``panda.HOME_QPOS``'s 25-33 cm above it. Random actions then touch the objects: the paper's
+  scene has its objects where the seed phase's exploration goes (docs/environments.md, "Scene
+  options"). ``"standard"`` (default) is ``panda.HOME_QPOS``. The pose is ``home_qpos``.
 * ``hide_arm=True``: the camera draws the hand and fingers only; the arm's links go to
   ``HIDDEN_GROUP`` as with ``hide_robot``. The frames show where the gripper is and, from its size
   and what it covers, how far away, but not the pose of the arm behind it. Physics unchanged;
@@ -56,6 +62,7 @@ _BAD_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADCTRL,
 )
 _MODES = {m.value: m for m in AutoresetMode}
+HOME_POSES = ("standard", "near")
 ROBOT_ROOT_BODY = "panda_base"  # the Panda's root body (panda.panda_parts): arm, hand, fingers
 HAND_BODY = "right_hand"  # the hand's body (panda.panda_parts): the hand and fingers hang below it
 HIDDEN_GROUP = 5  # a geom group that neither camera draws (both draw groups 0-2 only)
@@ -81,7 +88,8 @@ class FrankaVectorEnv(VectorEnv):
     radians: the arm starts at the home pose plus per-joint uniform noise in [-home_noise,
     home_noise], drawn from the env's seeded generator, clipped to the joint range),
     ``gripper_marker`` (False; True: a small green ball drawn at the gripper's centre),
-    ``hide_arm`` (False; True: of the robot the camera draws the hand and fingers only).
+    ``hide_arm`` (False; True: of the robot the camera draws the hand and fingers only),
+    ``home_pose`` ("standard"; "near": the arm starts with the gripper a few cm from the object).
     """
 
     metadata = {
@@ -111,6 +119,7 @@ class FrankaVectorEnv(VectorEnv):
         home_noise: float = 0.0,
         gripper_marker: bool = False,
         hide_arm: bool = False,
+        home_pose: str = "standard",
         **unknown,
     ):
         if unknown:
@@ -118,7 +127,7 @@ class FrankaVectorEnv(VectorEnv):
                 f"unknown keyword argument(s) for Franka envs: {', '.join(sorted(unknown))}; "
                 "accepted: num_envs, render_mode, width, height, max_episode_steps, "
                 "autoreset_mode, backend, num_threads, frame_skip, render_samples, "
-                "hide_robot, randomize_objects, home_noise, gripper_marker, hide_arm"
+                "hide_robot, randomize_objects, home_noise, gripper_marker, hide_arm, home_pose"
             )
         for name, v in (("hide_robot", hide_robot), ("randomize_objects", randomize_objects),
                         ("gripper_marker", gripper_marker), ("hide_arm", hide_arm)):
@@ -131,6 +140,8 @@ class FrankaVectorEnv(VectorEnv):
             raise TypeError(f"home_noise must be a number (radians), got {home_noise!r}")
         if not np.isfinite(home_noise) or home_noise < 0:
             raise ValueError(f"home_noise must be finite and >= 0 (radians), got {home_noise!r}")
+        if home_pose not in HOME_POSES:
+            raise ValueError(f"home_pose must be one of {HOME_POSES}, got {home_pose!r}")
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if render_mode not in (None, "rgb_array"):
@@ -168,9 +179,10 @@ class FrankaVectorEnv(VectorEnv):
         self.home_noise = float(home_noise)
         self.gripper_marker = bool(gripper_marker)
         self.hide_arm = bool(hide_arm)
+        self.home_pose = str(home_pose)
         self.metadata["scene"] = {"hide_robot": self.hide_robot, "randomize_objects": self.randomize_objects,
                                   "home_noise": self.home_noise, "gripper_marker": self.gripper_marker,
-                                  "hide_arm": self.hide_arm}
+                                  "hide_arm": self.hide_arm, "home_pose": self.home_pose}
         self.goal_phrase = self.task.goal_phrase
         self.control_dt = TIMESTEP * self.frame_skip
 
@@ -191,6 +203,7 @@ class FrankaVectorEnv(VectorEnv):
         if self.gripper_marker:     # part of the robot's subtree, but drawn whatever hide_robot says
             self.model.geom_group[self.model.geom("grip_marker").id] = 0
         self._index_model()
+        self.home_qpos = self._solve_home()
 
         obs_dim = 7 + 7 + 1 + 3 + self._obj_dim + 8
         self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
@@ -245,6 +258,25 @@ class FrankaVectorEnv(VectorEnv):
         mujoco.mj_forward(m, d)
         self._obj_dim = int(np.asarray(t.object_obs(self._state([d], goal=np.zeros((1, 3)))[0])).shape[1])
 
+    def _solve_home(self) -> np.ndarray:
+        """The arm's home pose (7,): ``panda.HOME_QPOS``, or with ``home_pose="near"`` the pose
+        that puts the gripper centre at the task's object (site 0, objects at their nominal
+        pose) plus ``Task.near_home_offset``, gripper pointing down."""
+        if self.home_pose == "standard":
+            return panda.HOME_QPOS.copy()
+        from .experts import pose_for
+
+        d = mujoco.MjData(self.model)
+        self.home_qpos = panda.HOME_QPOS.copy()
+        self._initial_state(d, np.random.default_rng(0), nominal=True)
+        target = d.site_xpos[self._site_ids[0]] + np.asarray(self.task.near_home_offset, dtype=np.float64)
+        q, err = pose_for(self.model, d, self._grip_site, self._arm_dadr, self._arm_qadr, self._q_lo, self._q_hi,
+                          target)
+        if err > 0.005:
+            raise RuntimeError(f"task {self.task.name}: no arm pose puts the gripper at {target.round(3).tolist()} "
+                               f"(near_home_offset {tuple(self.task.near_home_offset)}; {err:.3f} m off)")
+        return q
+
     # ------------------------------------------------------------------------------ state
     def _state(self, datas=None, goal=None) -> State:
         datas = self._datas if datas is None else datas
@@ -296,17 +328,19 @@ class FrankaVectorEnv(VectorEnv):
         root = np.random.SeedSequence(seed)
         self._rngs = [np.random.default_rng(s) for s in root.spawn(self.num_envs)]
 
-    def _initial_state(self, d: mujoco.MjData, rng: np.random.Generator) -> np.ndarray:
+    def _initial_state(self, d: mujoco.MjData, rng: np.random.Generator, nominal: bool = False) -> np.ndarray:
         """Put ``d`` in a fresh initial state drawn from the task's reset distribution (robot
-        at home, or near it with ``home_noise``; fingers open; objects placed, at their nominal
-        pose without ``randomize_objects``); returns the episode's goal point. Both backends
-        draw their initial states through this one function. Draws from ``rng``: the objects
-        first (none when not randomized), then the seven joint offsets (only if home_noise > 0)."""
+        at ``home_qpos``, or near it with ``home_noise``; fingers open; objects placed, at their
+        nominal pose without ``randomize_objects``); returns the episode's goal point. Both
+        backends draw their initial states through this one function. Draws from ``rng``: the
+        objects first (none when not randomized), then the seven joint offsets (only if
+        home_noise > 0). ``nominal``: the objects at their nominal pose and no joint noise,
+        whatever the scene options say."""
         m, t = self.model, self.task
         mujoco.mj_resetData(m, d)
-        cfg = t.sample(rng, randomize=self.randomize_objects)
-        q0 = panda.HOME_QPOS
-        if self.home_noise > 0:
+        cfg = t.sample(rng, randomize=self.randomize_objects and not nominal)
+        q0 = self.home_qpos
+        if self.home_noise > 0 and not nominal:
             noise = rng.uniform(-self.home_noise, self.home_noise, len(q0))
             q0 = np.clip(q0 + noise, self._q_lo, self._q_hi)
         d.qpos[self._arm_qadr] = q0
@@ -387,13 +421,13 @@ class FrankaVectorEnv(VectorEnv):
 
     def joint_targets(self, actions: np.ndarray) -> np.ndarray:
         """Joint-position targets (N, 7) that actions (N, 8) command."""
-        q = panda.HOME_QPOS + actions[:, :7] * panda.ACTION_SCALE
+        q = self.home_qpos + actions[:, :7] * panda.ACTION_SCALE
         return np.clip(q, self._q_lo, self._q_hi)
 
     def actions_for(self, q_target: np.ndarray, grip: np.ndarray) -> np.ndarray:
         """Inverse of ``joint_targets``: actions that command joint targets (N, 7) and gripper
         commands (N,) (> 0 closes)."""
-        a = (np.asarray(q_target) - panda.HOME_QPOS) / panda.ACTION_SCALE
+        a = (np.asarray(q_target) - self.home_qpos) / panda.ACTION_SCALE
         return np.concatenate([np.clip(a, -1, 1), np.where(np.asarray(grip) > 0, 1.0, -1.0)[:, None]], 1).astype(np.float32)
 
     def _physics(self, chunk):

@@ -233,7 +233,7 @@ class WarpVectorEnv(FrankaVectorEnv):
         self._last_action = torch.zeros((n, 8), dtype=torch.float32, device=dev)
         self._last_action_wp = wp.from_torch(self._last_action)
         self._goal = torch.zeros((n, 3), dtype=torch.float32, device=dev)
-        self._home = torch.as_tensor(panda.HOME_QPOS, dtype=torch.float32, device=dev)
+        self._home = torch.as_tensor(self.home_qpos, dtype=torch.float32, device=dev)
         self._scale = torch.as_tensor(panda.ACTION_SCALE, dtype=torch.float32, device=dev)
         self._lo = torch.as_tensor(self._q_lo, dtype=torch.float32, device=dev)
         self._hi = torch.as_tensor(self._q_hi, dtype=torch.float32, device=dev)

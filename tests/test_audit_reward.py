@@ -202,7 +202,8 @@ def test_scene_of_reads_both_layouts():
     assert audit_reward.scene_of({"hide_robot": True, "home_noise": 0.1})["hide_robot"] is True
     nested = audit_reward.scene_of({"scene": {"randomize_objects": False}})
     assert nested == {"hide_robot": False, "randomize_objects": False, "home_noise": 0.0, "gripper_marker": False,
-                      "hide_arm": False}
+                      "hide_arm": False, "home_pose": "standard"}
+    assert audit_reward.scene_of({"scene": {"home_pose": "near"}})["home_pose"] == "near"
     assert audit_reward.scene_of({"scene": {"hide_arm": True}})["hide_arm"] is True
     # runs from before the marker existed read as drawn without it; newer ones keep it
     assert audit_reward.scene_of({"scene": {"hide_robot": True, "gripper_marker": True}})["gripper_marker"] is True

@@ -170,10 +170,10 @@ def test_scene_flags_reach_the_envs_and_the_config(tmp_path):
     run = tmp_path / "run"
     trainer = _trainer(TINY + ["--total-steps", "200", "--hide-robot", "--no-randomize-objects",
                                "--home-noise", "0.1", "--gripper-marker", "--oracle-rule", "visible",
-                               "--run-dir", str(run)])
+                               "--home-pose", "near", "--run-dir", str(run)])
     config = json.loads((run / "config.json").read_text())
     assert config["scene"] == {"hide_robot": True, "randomize_objects": False, "home_noise": 0.1,
-                               "gripper_marker": True, "hide_arm": False}
+                               "gripper_marker": True, "hide_arm": False, "home_pose": "near"}
     for env in (trainer.env, trainer.eval_env):
         assert env.unwrapped.metadata["scene"] == config["scene"]
     assert trainer.labeler.gripper_visible          # the marker shows the gripper to the visible rule

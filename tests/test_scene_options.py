@@ -1,5 +1,5 @@
 """Scene options of the envs (``hide_robot``, ``randomize_objects``, ``home_noise``,
-``gripper_marker``, ``hide_arm``), on the real
+``gripper_marker``, ``hide_arm``, ``home_pose``), on the real
 MuJoCo simulation: the CPU backend for every task, the warp backend on warp's CPU device."""
 
 import gymnasium as gym
@@ -397,17 +397,19 @@ def test_home_noise_is_clipped_to_the_joint_range():
 def test_metadata_and_single_env():
     env = make("FrankaPushButton-v0", 2, hide_robot=True, randomize_objects=False, home_noise=0.1)
     assert env.unwrapped.metadata["scene"] == {"hide_robot": True, "randomize_objects": False,
-                                               "home_noise": 0.1, "gripper_marker": False, "hide_arm": False}
+                                               "home_noise": 0.1, "gripper_marker": False, "hide_arm": False,
+                                               "home_pose": "standard"}
     env.close()
     env = make("FrankaPushButton-v0", 2)
     assert env.unwrapped.metadata["scene"] == {"hide_robot": False, "randomize_objects": True,
-                                               "home_noise": 0.0, "gripper_marker": False, "hide_arm": False}
+                                               "home_noise": 0.0, "gripper_marker": False, "hide_arm": False,
+                                               "home_pose": "standard"}
     env.close()
     single = gym.make("FrankaSoccer-v0", hide_robot=True, randomize_objects=False, home_noise=0.05)
     try:
         assert single.unwrapped.metadata["scene"] == {"hide_robot": True, "randomize_objects": False,
                                                       "home_noise": 0.05, "gripper_marker": False,
-                                                      "hide_arm": False}
+                                                      "hide_arm": False, "home_pose": "standard"}
         o1, _ = single.reset(seed=0)
         o2, _ = single.reset(seed=1)
         np.testing.assert_array_equal(o1[18:], o2[18:])  # objects fixed
@@ -429,6 +431,8 @@ def test_metadata_and_single_env():
     ({"home_noise": -0.1}, ValueError),
     ({"home_noise": float("nan")}, ValueError),
     ({"home_noise": float("inf")}, ValueError),
+    ({"home_pose": "low"}, ValueError),
+    ({"home_pose": None}, ValueError),
 ])
 def test_bad_scene_kwargs(kw, err):
     with pytest.raises(err, match=next(iter(kw))):
@@ -436,7 +440,7 @@ def test_bad_scene_kwargs(kw, err):
 
 
 def test_unknown_kwarg_lists_the_scene_options():
-    with pytest.raises(TypeError, match="hide_robot, randomize_objects, home_noise, gripper_marker, hide_arm"):
+    with pytest.raises(TypeError, match="hide_robot, randomize_objects, home_noise, gripper_marker, hide_arm, home_pose"):
         make("FrankaPushButton-v0", 1, hide_gripper=True)
 
 
@@ -445,6 +449,74 @@ def test_numpy_scalars_accepted():
     assert env.unwrapped.metadata["scene"]["hide_robot"] is True
     assert env.unwrapped.metadata["scene"]["home_noise"] == pytest.approx(0.1)
     env.close()
+
+
+def test_home_pose_near_puts_the_gripper_by_the_object(task_id):
+    """home_pose="near": at reset the gripper centre sits at the object (nominal pose) plus the
+    task's near_home_offset, pointing down; zero actions hold it there (the action mapping is
+    centred on the new home); the standard home is unchanged."""
+    t = get_task(task_id)
+    env = make(task_id, 2, randomize_objects=False, home_pose="near")
+    std = make(task_id, 1)
+    try:
+        u = env.unwrapped
+        assert u.metadata["scene"]["home_pose"] == "near"
+        np.testing.assert_array_equal(std.unwrapped.home_qpos, panda.HOME_QPOS)
+        env.reset(seed=0)
+        np.testing.assert_array_equal(arm_qpos(env), np.broadcast_to(u.home_qpos, (2, 7)))
+        s = u.state()
+        off = np.asarray(s.ee) - np.asarray(s.site_pos)[:, 0]
+        np.testing.assert_allclose(off, np.broadcast_to(t.near_home_offset, (2, 3)), atol=1e-3)
+        R = u._datas[0].site_xmat[u._grip_site].reshape(3, 3)
+        assert R[2, 2] < -0.99                      # the gripper points down
+        np.testing.assert_allclose(u.actions_for(u.home_qpos[None], np.zeros(1))[0, :7], 0.0, atol=1e-12)
+        for _ in range(10):
+            env.step(np.zeros((2, 8), np.float32))
+        ee = np.asarray(u.state().ee)
+        # held within 2 cm (the position actuators sag a little under gravity)
+        assert np.linalg.norm(ee - (np.asarray(s.site_pos)[:, 0] + t.near_home_offset), axis=1).max() < 0.02
+        # far nearer than from the standard home (25-33 cm)
+        std.reset(seed=0)
+        assert np.linalg.norm(np.asarray(std.unwrapped.state().ee) - np.asarray(std.unwrapped.state().site_pos)[:, 0]) > 0.2
+    finally:
+        env.close(), std.close()
+
+
+@pytest.mark.parametrize("tid", ["FrankaOpenDrawer-v0", "FrankaPushButton-v0"])
+def test_home_pose_near_random_actions_move_the_object(tid):
+    """What the option is for: uniform random actions (the seed phase's) move the object from the
+    near home within one episode, and not from the standard home (results/learning section 17)."""
+    gains = {}
+    for pose in ("standard", "near"):
+        env = make(tid, 10, randomize_objects=False, home_noise=0.1, home_pose=pose)
+        rng = np.random.default_rng(0)
+        try:
+            env.reset(seed=0)
+            tp0 = np.asarray(env.unwrapped.visible_state()["task_progress"])
+            gain = np.zeros(10)
+            for _ in range(env.unwrapped.max_episode_steps):
+                env.step(rng.uniform(-1, 1, (10, 8)).astype(np.float32))
+                gain = np.maximum(gain, np.asarray(env.unwrapped.visible_state()["task_progress"]) - tp0)
+            gains[pose] = gain
+        finally:
+            env.close()
+    assert gains["standard"].max() < 1e-3, gains
+    assert (gains["near"] > 0.05).sum() >= 1, gains
+
+
+@pytest.mark.parametrize("tid", ["FrankaOpenDrawer-v0", "FrankaSoccer-v0"])
+def test_expert_solves_from_the_near_home(tid):
+    from franka_pref_envs.experts import expert_action
+    env = make(tid, 2, randomize_objects=False, home_pose="near")
+    try:
+        env.reset(seed=0)
+        done = np.zeros(2, bool)
+        for _ in range(env.unwrapped.max_episode_steps):
+            *_, info = env.step(expert_action(env))
+            done |= np.asarray(info["success"], bool)
+        assert done.all()
+    finally:
+        env.close()
 
 
 # ------------------------------------------------------------------------------------------- warp
@@ -540,3 +612,25 @@ def test_warp_backend_draws_the_hand_only():
         assert (fw != fv).any(-1).sum() > 100          # the arm, where it is in view, is not drawn
     finally:
         w.close(), wv.close(), c.close()
+
+
+@pytest.mark.slow
+def test_warp_backend_home_pose_near():
+    """warp on its CPU device with home_pose="near": the same home pose and initial observations
+    as the CPU backend, and zero actions command that pose."""
+    pytest.importorskip("mujoco_warp")
+    pytest.importorskip("torch")
+    kw = dict(randomize_objects=False, home_noise=0.1, home_pose="near")
+    w = gym.make_vec("FrankaPushButton-v0", num_envs=2, backend="warp", device="cpu", **kw)
+    c = gym.make_vec("FrankaPushButton-v0", num_envs=2, **kw)
+    try:
+        np.testing.assert_array_equal(w.unwrapped.home_qpos, c.unwrapped.home_qpos)
+        assert w.unwrapped.metadata["scene"] == c.unwrapped.metadata["scene"]
+        ow, _ = w.reset(seed=3)
+        oc, _ = c.reset(seed=3)
+        np.testing.assert_allclose(ow.numpy(), oc, atol=1e-5)
+        z = np.zeros((2, 8), np.float32)
+        np.testing.assert_allclose(w.unwrapped.joint_targets(w.unwrapped._torch.as_tensor(z)).numpy(),
+                                   np.broadcast_to(c.unwrapped.home_qpos, (2, 7)), atol=1e-6)
+    finally:
+        w.close(), c.close()

@@ -21,7 +21,9 @@ Scenes: ``drawn-random`` (robot drawn, objects randomised: today's default), ``d
 (robot drawn, one object pose, 0.1 rad joint noise at reset), ``hidden-fixed`` (the paper's: robot
 not drawn, one object pose, 0.1 rad), ``marker-fixed`` (as hidden-fixed, with the green ball at the
 gripper's centre, ``gripper_marker``: the frames show where the gripper is, nothing of the arm),
-``hand-fixed`` (as drawn-fixed with only the hand and fingers drawn, ``hide_arm``).
+``hand-fixed`` (as drawn-fixed with only the hand and fingers drawn, ``hide_arm``), and
+``drawn-near`` / ``hidden-near`` (as drawn-fixed / hidden-fixed with the arm's home pose a few cm
+from the object, ``home_pose="near"``: random actions reach and move the objects).
 
 Rules (the oracle of train/labelers.py, what it compares):
   progress      the privileged progress (reach + task), every pair answered (today's oracle)
@@ -66,6 +68,8 @@ SCENES = {
     "hidden-fixed": dict(hide_robot=True, randomize_objects=False, home_noise=0.1),
     "marker-fixed": dict(hide_robot=True, randomize_objects=False, home_noise=0.1, gripper_marker=True),
     "hand-fixed": dict(hide_robot=False, randomize_objects=False, home_noise=0.1, hide_arm=True),
+    "drawn-near": dict(hide_robot=False, randomize_objects=False, home_noise=0.1, home_pose="near"),
+    "hidden-near": dict(hide_robot=True, randomize_objects=False, home_noise=0.1, home_pose="near"),
 }
 RULES = ("progress", "margin0.01", "object", "dist0.02")
 

@@ -637,7 +637,7 @@ def make_vec_env(env_id: str, num_envs: int, render: bool = False, image_size: i
     ``backend="warp"`` builds the MuJoCo Warp env on ``device`` (its arrays are torch tensors
     there; ``stream_priority`` -1 gives its CUDA stream high priority); ``mujoco`` the CPU one
     (numpy). ``scene``: the env's scene options (``hide_robot``, ``randomize_objects``,
-    ``home_noise``, ``gripper_marker``, ``hide_arm``; see :func:`scene_from_args`), passed on as
+    ``home_noise``, ``gripper_marker``, ``hide_arm``, ``home_pose``; see :func:`scene_from_args`), passed on as
     keyword arguments."""
     import gymnasium
     try:
@@ -655,7 +655,7 @@ def make_vec_env(env_id: str, num_envs: int, render: bool = False, image_size: i
 
 
 SCENE_DEFAULTS = {"hide_robot": False, "randomize_objects": True, "home_noise": 0.0, "gripper_marker": False,
-                  "hide_arm": False}
+                  "hide_arm": False, "home_pose": "standard"}
 
 
 def add_scene_args(parser: argparse.ArgumentParser) -> None:
@@ -675,6 +675,9 @@ def add_scene_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--hide-arm", action=argparse.BooleanOptionalAction, default=SCENE_DEFAULTS["hide_arm"],
                    help="of the robot draw the hand and fingers only (physics unchanged): where the gripper is "
                         "and how near, without the arm's pose; excludes --hide-robot")
+    g.add_argument("--home-pose", choices=["standard", "near"], default=SCENE_DEFAULTS["home_pose"],
+                   help="where the arm starts and its actions centre: 'near' puts the gripper a few cm from the "
+                        "object (random actions then touch it, as in the paper's scene)")
 
 
 def scene_record(args) -> dict:

@@ -182,6 +182,9 @@ class Task:
     free_joints: tuple = ()
     # episode length in control steps (the same for every task, see tasks/__init__.py)
     max_episode_steps: int = 125
+    # home_pose="near": where the gripper centre starts, relative to site 0 at the nominal pose (m);
+    # on the object's approach side, so that the seed phase's random actions reach it
+    near_home_offset: tuple = (0.0, 0.0, 0.08)
 
     # -- scene ------------------------------------------------------------------------------
     def objects_xml(self) -> str:

@@ -41,6 +41,8 @@ class OpenDrawer(Task):
     joints: tuple = ("drawer_slide",)
     sites: tuple = ("drawer_handle",)
     mocap_bodies: tuple = ("cabinet",)
+    # near home: above the handle and 3 cm on the pulling side (toward the robot)
+    near_home_offset: tuple = (0.0, -0.03, 0.08)
 
     def assets_xml(self) -> str:
         return (

@@ -81,6 +81,8 @@ class Soccer(Task):
     sites: tuple = ("ball_center",)
     mocap_bodies: tuple = ("goal",)
     free_joints: tuple = ("ball_free",)
+    # near home: above the ball and 5 cm on the side away from the goal
+    near_home_offset: tuple = (0.0, -0.05, 0.08)
 
     def assets_xml(self) -> str:
         return (

@@ -65,6 +65,8 @@ class SweepInto(Task):
     camera: Camera = field(default_factory=lambda: Camera((0.162, 1.075, 0.726), (-0.132, 0.567, 0.139), 45.0))
     sites: tuple = ("cube_center",)
     free_joints: tuple = ("cube_free",)
+    # near home: above the cube and 5 cm on the side away from the hole
+    near_home_offset: tuple = (0.0, -0.05, 0.08)
 
     def assets_xml(self) -> str:
         return (
