@@ -31,8 +31,8 @@ spawned from the reset seed). Scene options (kwargs, the same on both backends, 
   action mapping) puts the gripper a few centimetres from the task's object at its nominal pose
   (``Task.near_home_offset``, solved by inverse kinematics once at construction) instead of
   ``panda.HOME_QPOS``'s 25-33 cm above it. Random actions then touch the objects: the paper's
-  scene has its objects where the seed phase's exploration goes (docs/environments.md, "Scene
-  options"). ``"standard"`` (default) is ``panda.HOME_QPOS``. The pose is ``home_qpos``.
+  scene has its objects where the seed phase's exploration goes (docs/learning.md, "The scene a
+  labeller sees"). ``"standard"`` (default) is ``panda.HOME_QPOS``. The pose is ``home_qpos``.
 * ``hide_arm=True``: the camera draws the hand and fingers only; the arm's links go to
   ``HIDDEN_GROUP`` as with ``hide_robot``. The frames show where the gripper is and, from its size
   and what it covers, how far away, but not the pose of the arm behind it. Physics unchanged;

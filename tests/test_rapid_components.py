@@ -320,8 +320,8 @@ def test_preset_resolves_to_the_papers_row(name):
     assert a.config == name and a.preset_overrides == []
     assert (a.num_envs, a.prompt, a.update_cap, a.updates_per_step, a.stability, a.sampling) == EXPECTED[name]
     # every row in the scene and with the head that learned (results/learning/README.md)
-    assert (a.randomize_objects, a.home_noise, a.hide_robot, a.reward_output, a.reward_centre) == \
-        (False, 0.1, False, "linear", "anchors")
+    assert (a.randomize_objects, a.home_noise, a.hide_robot, a.home_pose, a.reward_output, a.reward_centre) == \
+        (False, 0.1, True, "near", "linear", "anchors")
     if a.stability:
         assert (a.anchors, a.stability_rho, a.stability_delta, a.stability_patience, a.stability_frames) == \
             (512, 0.99, 0.025, 2, "anchors+labels")
@@ -329,6 +329,13 @@ def test_preset_resolves_to_the_papers_row(name):
         assert a.stability_frames == "anchors"   # no check to widen
     if a.sampling == "representative":
         assert (a.candidates, a.pool_size, a.sample_features, a.feature_res) == (5000, 50, "pixels", 16)
+
+
+def test_hide_arm_replaces_the_presets_robot_free_camera():
+    a = rapid.parse_args(["--config", "C5", "--hide-arm"])
+    assert a.hide_arm and not a.hide_robot and "hide_robot" in a.preset_overrides
+    a = rapid.parse_args(["--config", "C5", "--no-hide-robot"])
+    assert not a.hide_robot and a.preset_overrides == ["hide_robot"]
 
 
 def test_explicit_flags_override_a_preset_and_names_without_one():
@@ -361,8 +368,10 @@ SINGLE = ["--seed-steps", "60", "--query-every", "40", "--total-steps", "140", "
 def test_tiny_run_per_preset(name, tmp_path):
     run = tmp_path / name
     extra = SINGLE if EXPECTED[name][0] == 1 else PARALLEL
-    if name == "C4":   # permissive thresholds: every check after the first is stable
-        extra = extra + ["--stability-rho", "-1", "--stability-delta", "100"]
+    if name == "C4":   # permissive thresholds: every check after the first is stable; the robot drawn
+        # (in so short a run the presets' robot-free frames hardly differ: a reward constant on
+        # the anchors has no rank correlation, and a round without a valid label is not stable)
+        extra = extra + ["--stability-rho", "-1", "--stability-delta", "100", "--no-hide-robot"]
     s = rapid.main(TINY + extra + ["--config", name, "--run-dir", str(run)])
     num_envs, prompt, cap, alpha, stability, sampling = EXPECTED[name]
 

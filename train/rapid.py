@@ -333,13 +333,16 @@ def _explicit_flags(parser: argparse.ArgumentParser, argv) -> set:
 # the single-request prompt; C3 50 parallel envs with the update budget; C4 stability stopping;
 # C5 representative sampling. C3-two is C3 with the two-stage prompt (what parallelism alone buys).
 # Every row runs in the scene and with the reward head that made learning work here
-# (results/learning/README.md): the paper's scene without hiding the robot (one object pose,
-# 0.1 rad of joint noise at reset), an unbounded reward head (the paper's tanh saturated and
-# the policy exploited it), centred on the anchors after every update (the unbounded head's
-# constant drifts, and SAC's Q targets follow it), and, where stability is on, a check that
-# also scores the labelled frames (the anchors alone froze Open Drawer before any opening was
-# labelled; section 6 there).
-_SCENE = dict(randomize_objects=False, home_noise=0.1, reward_output="linear", reward_centre="anchors")
+# (results/learning/README.md): the paper's scene (the robot not drawn, one object pose, 0.1 rad
+# of joint noise at reset) with the arm's home a few cm from the object (home_pose="near": random
+# actions then move the objects, so robot-free labels carry a preference from the first round;
+# from the standard home nothing moved, section 17), an unbounded reward head (the paper's tanh
+# saturated and the policy exploited it), centred on the anchors after every update (the
+# unbounded head's constant drifts, and SAC's Q targets follow it), and, where stability is on, a
+# check that also scores the labelled frames (the anchors alone froze Open Drawer before any
+# opening was labelled; section 6 there).
+_SCENE = dict(hide_robot=True, randomize_objects=False, home_noise=0.1, home_pose="near", reward_output="linear",
+              reward_centre="anchors")
 _BASELINE = dict(num_envs=1, prompt="two", updates_per_step=1.0, update_cap=0, stability=False,
                  sampling="fifo", **_SCENE)
 _PARALLEL = dict(num_envs=50, updates_per_step=0.5, update_cap=50)
@@ -374,7 +377,11 @@ def apply_preset(args: argparse.Namespace, explicit: set) -> argparse.Namespace:
     for key, value in preset.items():
         if key not in explicit:
             setattr(args, key, value)
+    if getattr(args, "hide_arm", False) and "hide_robot" not in explicit:
+        args.hide_robot = False     # an explicit --hide-arm (draw the hand) replaces the preset's robot-free camera
     args.preset_overrides = sorted(k for k in preset if k in explicit and getattr(args, k) != preset[k])
+    if getattr(args, "hide_arm", False) and "hide_robot" not in explicit and preset.get("hide_robot"):
+        args.preset_overrides = sorted(set(args.preset_overrides) | {"hide_robot"})
     return args
 
 
