@@ -162,6 +162,7 @@ def build_ensemble(config: dict, state: dict, device):
     load_weights(ens.net, state["reward"]["net"])
     ens.rounds_trained = int(state["reward"].get("rounds_trained", 0))
     ens.offset = float(state["reward"].get("offset", 0.0))
+    ens.scale = float(state["reward"].get("scale", 1.0))
     return ens
 
 
@@ -188,7 +189,7 @@ def weights_only(state: dict) -> dict:
     tens: small enough to bring back from a remote machine and audit here)."""
     sac, reward = state["sac"], state["reward"]
     return {"sac": {"actor": sac["actor"], "num_updates": sac.get("num_updates"), "config": sac.get("config")},
-            "reward": {k: reward[k] for k in ("net", "output", "offset", "rounds_trained") if k in reward},
+            "reward": {k: reward[k] for k in ("net", "output", "offset", "scale", "rounds_trained") if k in reward},
             **{k: state[k] for k in ("counters", "wall_s", "labeler_calls") if k in state}}
 
 
@@ -349,11 +350,11 @@ def score(ensemble, images: np.ndarray, batch: int = 256) -> np.ndarray:
 
 
 def member_scores(ensemble, images: np.ndarray, batch: int = 256) -> np.ndarray:
-    """(members, frames) rewards, each less the ensemble's offset, so that their mean is
-    ``score``."""
+    """(members, frames) rewards, each less the ensemble's offset and times its scale, so that
+    their mean is ``score``."""
     with torch.no_grad():
         m = ensemble.member_rewards(images, batch).float().cpu().numpy().astype(np.float64)
-    return m - float(ensemble.offset or 0.0)
+    return (m - float(ensemble.offset or 0.0)) * float(getattr(ensemble, "scale", 1.0))
 
 
 # --------------------------------------------------------------------------------------------

@@ -223,6 +223,57 @@ def test_centre_on_shifts_the_reward_and_survives_copies_and_checkpoints():
     assert copy.offset == offset
 
 
+def test_scale_on_gives_unit_std_and_survives_copies_and_checkpoints():
+    from reward_model import RewardEnsemble
+    ens = RewardEnsemble(3, 128, seed=0, output="linear")
+    rng = np.random.default_rng(1)
+    ref = rng.integers(0, 256, (8, 128, 128, 3), dtype=np.uint8)
+    other = rng.integers(0, 256, (4, 128, 128, 3), dtype=np.uint8)
+    raw_other = ens.reward(other, centred=False)
+    offset = ens.centre_on(ref)
+    centred_other = ens.reward(other)
+    scale = ens.scale_on(ref)
+    assert scale > 0 and scale != 1.0
+    assert float(ens.reward(ref).double().std(unbiased=False)) == pytest.approx(1.0, rel=1e-4)
+    assert float(ens.reward(ref).double().mean()) == pytest.approx(0.0, abs=1e-5)       # still centred
+    torch.testing.assert_close(ens.reward(other), centred_other * scale)               # one factor for every frame
+    torch.testing.assert_close(ens.reward(other, centred=False), raw_other)            # the raw path is unchanged
+    assert (ens.reward(other).argsort() == centred_other.argsort()).all()              # no preference changes
+    copy = ens.inference_copy()
+    torch.testing.assert_close(copy.reward(other), ens.reward(other))
+    copy.scale = 1.0
+    copy.copy_weights_from(ens)
+    assert copy.scale == scale
+    fresh = RewardEnsemble(3, 128, seed=1, output="linear")
+    fresh.load_state_dict(ens.state_dict())
+    assert (fresh.offset, fresh.scale) == (offset, scale)
+    assert ens.scale_on(ref[:1]) == 1.0 and ens.scale == 1.0                          # too few frames: no scale
+
+
+def test_reward_scale_unit_through_the_loop(tmp_path):
+    run = tmp_path / "run"
+    trainer = _trainer(TINY + ["--total-steps", "600", "--reward-output", "linear", "--reward-centre", "anchors",
+                               "--reward-scale", "unit", "--no-stability", "--run-dir", str(run)])
+    trainer.train()
+    updates = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "reward_update"]
+    scales = [u["reward_train"]["reward_scale"] for u in updates[1:]]
+    assert len(scales) == 4 and all(x > 0 for x in scales)
+    assert trainer.ensemble.scale == pytest.approx(scales[-1], rel=1e-5)
+    ia, ib, _ = trainer.labels.dataset(range(trainer.rounds_done))
+    frames = torch.cat([trainer.centre_images, ia, ib])
+    assert float(trainer.ensemble.reward(frames).double().std(unbiased=False)) == pytest.approx(1.0, rel=1e-3)
+    idx = trainer.buffer.stored_indices()     # SAC's rewards are the scaled ones
+    torch.testing.assert_close(trainer.buffer.reward[idx], trainer.ensemble.reward(trainer.buffer.images[idx]),
+                               atol=1e-5, rtol=1e-5)
+    assert json.loads((run / "config.json").read_text())["reward_scale"] == "unit"
+    resumed = _trainer(["--resume", str(run)])
+    resumed.load_checkpoint()
+    assert resumed.ensemble.scale == trainer.ensemble.scale
+    trainer.env.close(), trainer.eval_env.close()
+    with pytest.raises(SystemExit, match="--reward-centre anchors"):
+        _trainer(TINY + ["--reward-scale", "unit", "--run-dir", str(tmp_path / "bad")])
+
+
 @pytest.mark.parametrize("stability", [True, False])
 def test_reward_centre_keeps_the_anchor_frames_at_zero(tmp_path, stability):
     run = tmp_path / "run"

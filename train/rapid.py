@@ -182,6 +182,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="beyond the paper: after each trained reward update, shift the reward so that fixed "
                         "seed-phase frames (the stability anchors, --anchors of them) score 0 on average "
                         "(changes no preference; keeps an unbounded reward from drifting under SAC's critic)")
+    g.add_argument("--reward-scale", choices=["none", "unit"], default="none",
+                   help="beyond the paper (needs --reward-centre anchors): after each centring, scale SAC's reward to "
+                        "unit std over the centre frames and the labelled images (a positive factor: no preference "
+                        "changes; keeps an unbounded reward's Q targets in the range the tanh head gave)")
     g.add_argument("--train-first-round", action=argparse.BooleanOptionalAction, default=False,
                    help="train the reward model on the first round's labels at once (the paper's code does not: "
                         "its first labels are trained on from the second round on, with the next round's)")
@@ -863,6 +867,8 @@ def check_explore_bonus(args: argparse.Namespace) -> float:
                          "less its own mean on the centre frames (their free constants are not disagreement)")
     if beta and args.reward == "privileged":
         raise SystemExit("--explore-bonus needs --reward learned: the privileged progress has no ensemble to disagree")
+    if getattr(args, "reward_scale", "none") != "none" and args.reward_centre != "anchors":
+        raise SystemExit("--reward-scale unit needs --reward-centre anchors: the scale is taken after the centring")
     return beta
 
 
@@ -1345,6 +1351,10 @@ class Trainer:
             else:
                 self.centre_images = evenly_spaced(self.buffer, self.args.anchors)[1]
         train["centre_offset"] = round(self.ensemble.centre_on(self.centre_images, self.args.relabel_batch), 6)
+        if self.args.reward_scale == "unit":
+            ia, ib, _ = self.labels.dataset(range(self.rounds_done))
+            frames = torch.cat([self.centre_images, ia.to(self.centre_images.device), ib.to(self.centre_images.device)])
+            train["reward_scale"] = round(self.ensemble.scale_on(frames, self.args.relabel_batch), 6)
 
     def reward_updated(self, r: int, train: dict, relabelled: int, train_s: float, relabel_s: float,
                        **extra) -> None:

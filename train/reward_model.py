@@ -296,6 +296,9 @@ class RewardEnsemble:
         # Bradley-Terry reward is fixed only up to a constant, so this changes no preference
         self.offset = 0.0
         self.member_offsets = None   # (members,) each member's mean on the same frames (``spread``)
+        # multiplies the centred reward that ``reward`` returns (``scale_on``): a positive factor,
+        # so it changes no preference either; 1.0 leaves the reward as the head gives it
+        self.scale = 1.0
 
     def _adam_step(self) -> None:
         self.opt.step()
@@ -321,14 +324,18 @@ class RewardEnsemble:
         return torch.cat(out, dim=1)
 
     def reward(self, images, batch_size: int = 256, centred: bool = True, bonus: float = 0.0) -> torch.Tensor:
-        """Ensemble-mean reward (B,) for uint8 images (B, H, W, 3), less ``offset`` (unless not
-        ``centred``); with ``bonus`` > 0 plus ``bonus`` x ``spread`` (an exploration bonus where
-        the members disagree)."""
+        """Ensemble-mean reward (B,) for uint8 images (B, H, W, 3), less ``offset`` and times
+        ``scale`` (unless not ``centred``: the head's raw mean); with ``bonus`` > 0 plus ``bonus``
+        x ``spread`` (an exploration bonus where the members disagree)."""
         m = self.member_rewards(images, batch_size)
         r = m.mean(0)
         if bonus:
             r = r + bonus * self.spread(m)
-        return r - self.offset if centred and self.offset else r
+        if not centred:
+            return r
+        if self.offset:
+            r = r - self.offset
+        return r * self.scale if self.scale != 1.0 else r
 
     def spread(self, member_rewards: torch.Tensor) -> torch.Tensor:
         """Per image, the std over members of their rewards, each member less its own mean on the
@@ -351,6 +358,17 @@ class RewardEnsemble:
         self.member_offsets = means.float()
         self.offset = float(means.mean())
         return self.offset
+
+    def scale_on(self, images, batch_size: int = 256) -> float:
+        """Set ``scale`` so that the centred reward has unit standard deviation over ``images``
+        (1.0 when they are fewer than two or score alike); returns the scale."""
+        if len(images) < 2:
+            self.scale = 1.0
+            return 1.0
+        r = self.member_rewards(images, batch_size).double().mean(0)
+        std = float(r.std(unbiased=False))
+        self.scale = 1.0 / std if std > 1e-6 else 1.0
+        return self.scale
 
     @torch.no_grad()
     def features(self, images, batch_size: int = 256) -> torch.Tensor:
@@ -438,7 +456,7 @@ class RewardEnsemble:
         and ``features`` work; it cannot train). ``copy_weights_from`` refreshes it."""
         c = object.__new__(RewardEnsemble)
         for k in ("device", "bf16_inference", "bf16_training", "n_members", "image_size", "channels_last", "offset",
-                  "member_offsets"):
+                  "member_offsets", "scale"):
             setattr(c, k, getattr(self, k))
         c.net = copy.deepcopy(self.net).eval()
         for p_ in c.net.parameters():
@@ -451,6 +469,7 @@ class RewardEnsemble:
             mine.copy_(theirs)
         self.offset = other.offset
         self.member_offsets = other.member_offsets
+        self.scale = other.scale
 
     @torch.no_grad()
     def accuracy(self, images_a, images_b, labels) -> float:
@@ -467,7 +486,8 @@ class RewardEnsemble:
     def state_dict(self) -> dict:
         return {"net": self.net.state_dict(), "opt": self.opt.state_dict(),
                 "rounds_trained": self.rounds_trained, "output": self.net.output, "offset": self.offset,
-                "member_offsets": None if self.member_offsets is None else self.member_offsets.cpu()}
+                "member_offsets": None if self.member_offsets is None else self.member_offsets.cpu(),
+                "scale": self.scale}
 
     def load_state_dict(self, state: dict) -> None:
         if "members" in state:
@@ -480,6 +500,7 @@ class RewardEnsemble:
         common.load_optimizer_state(self.opt, state["opt"])
         self.rounds_trained = int(state["rounds_trained"])
         self.offset = float(state.get("offset", 0.0))
+        self.scale = float(state.get("scale", 1.0))
         mo = state.get("member_offsets")
         self.member_offsets = None if mo is None else mo.to(self.device)
         if self._graphs is not None:
