@@ -62,9 +62,11 @@ def _plan():
     if _presets_available():
         small = ["--update-cap", "4", "--anchors", "64", "--candidates", "200", "--pool-size", "16"]
         a = ["--config", "C3"] + small
-        # C5 trains on its first round at once here, so that its second round is already a check
+        # C5 trains on its first round at once here, so that its second round is already a check; the
+        # robot drawn, since in so short a run the presets' robot-free anchors look alike (a reward
+        # constant on them has no rank correlation, and the check cannot pass)
         b = ["--config", "C5"] + small + ["--stability-rho", "-1", "--stability-delta", "100", "--stability-patience", "1",
-                                          "--train-first-round"]
+                                          "--train-first-round", "--no-hide-robot"]
         variant = b + ["--feature-res", "32"]
         button = ["--config", "C3-two"] + small
     else:

@@ -23,7 +23,9 @@ not drawn, one object pose, 0.1 rad), ``marker-fixed`` (as hidden-fixed, with th
 gripper's centre, ``gripper_marker``: the frames show where the gripper is, nothing of the arm),
 ``hand-fixed`` (as drawn-fixed with only the hand and fingers drawn, ``hide_arm``), and
 ``drawn-near`` / ``hidden-near`` (as drawn-fixed / hidden-fixed with the arm's home pose a few cm
-from the object, ``home_pose="near"``: random actions reach and move the objects).
+from the object, ``home_pose="near"``: random actions reach and move the objects), and
+``hidden-near-random`` (hidden-near with the objects randomised; the home is solved for their
+nominal pose).
 
 Rules (the oracle of train/labelers.py, what it compares):
   progress      the privileged progress (reach + task), every pair answered (today's oracle)
@@ -70,6 +72,7 @@ SCENES = {
     "hand-fixed": dict(hide_robot=False, randomize_objects=False, home_noise=0.1, hide_arm=True),
     "drawn-near": dict(hide_robot=False, randomize_objects=False, home_noise=0.1, home_pose="near"),
     "hidden-near": dict(hide_robot=True, randomize_objects=False, home_noise=0.1, home_pose="near"),
+    "hidden-near-random": dict(hide_robot=True, randomize_objects=True, home_noise=0.1, home_pose="near"),
 }
 RULES = ("progress", "margin0.01", "object", "dist0.02")
 
