@@ -260,6 +260,7 @@ def test_reward_scale_unit_through_the_loop(tmp_path):
     assert len(scales) == 4 and all(x > 0 for x in scales)
     assert trainer.ensemble.scale == pytest.approx(scales[-1], rel=1e-5)
     ia, ib, _ = trainer.labels.dataset(range(trainer.rounds_done))
+    assert 2 * len(ia) < rapid.SCALE_FRAMES          # all labelled images enter the scale here
     frames = torch.cat([trainer.centre_images, ia, ib])
     assert float(trainer.ensemble.reward(frames).double().std(unbiased=False)) == pytest.approx(1.0, rel=1e-3)
     idx = trainer.buffer.stored_indices()     # SAC's rewards are the scaled ones

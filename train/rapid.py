@@ -858,6 +858,9 @@ def make_champions(args: argparse.Namespace) -> ChampionArchive | None:
     return ChampionArchive(n)
 
 
+SCALE_FRAMES = 4096  # --reward-scale unit: at most this many labelled images enter the scale
+
+
 def check_explore_bonus(args: argparse.Namespace) -> float:
     beta = float(getattr(args, "explore_bonus", 0.0) or 0.0)
     if beta < 0:
@@ -1353,7 +1356,10 @@ class Trainer:
         train["centre_offset"] = round(self.ensemble.centre_on(self.centre_images, self.args.relabel_batch), 6)
         if self.args.reward_scale == "unit":
             ia, ib, _ = self.labels.dataset(range(self.rounds_done))
-            frames = torch.cat([self.centre_images, ia.to(self.centre_images.device), ib.to(self.centre_images.device)])
+            labelled = torch.cat([ia, ib])
+            if len(labelled) > SCALE_FRAMES:     # bounded cost: evenly spaced over the labelled images
+                labelled = labelled[torch.linspace(0, len(labelled) - 1, SCALE_FRAMES).long()]
+            frames = torch.cat([self.centre_images, labelled.to(self.centre_images.device)])
             train["reward_scale"] = round(self.ensemble.scale_on(frames, self.args.relabel_batch), 6)
 
     def reward_updated(self, r: int, train: dict, relabelled: int, train_s: float, relabel_s: float,
