@@ -320,8 +320,8 @@ def test_preset_resolves_to_the_papers_row(name):
     assert a.config == name and a.preset_overrides == []
     assert (a.num_envs, a.prompt, a.update_cap, a.updates_per_step, a.stability, a.sampling) == EXPECTED[name]
     # every row in the scene and with the head that learned (results/learning/README.md)
-    assert (a.randomize_objects, a.home_noise, a.hide_robot, a.home_pose, a.reward_output, a.reward_centre) == \
-        (False, 0.1, True, "near", "linear", "anchors")
+    assert (a.randomize_objects, a.home_noise, a.hide_robot, a.home_pose, a.reward_output, a.reward_centre,
+            a.reward_scale) == (False, 0.1, True, "near", "linear", "anchors", "unit")
     if a.stability:
         assert (a.anchors, a.stability_rho, a.stability_delta, a.stability_patience, a.stability_frames) == \
             (512, 0.99, 0.025, 2, "anchors+labels")

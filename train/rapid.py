@@ -183,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "seed-phase frames (the stability anchors, --anchors of them) score 0 on average "
                         "(changes no preference; keeps an unbounded reward from drifting under SAC's critic)")
     g.add_argument("--reward-scale", choices=["none", "unit"], default="none",
-                   help="beyond the paper (needs --reward-centre anchors): after each centring, scale SAC's reward to "
+                   help="beyond the paper, on in every preset (needs --reward-centre anchors): after each centring, scale SAC's reward to "
                         "unit std over the centre frames and the labelled images (a positive factor: no preference "
                         "changes; keeps an unbounded reward's Q targets in the range the tanh head gave)")
     g.add_argument("--train-first-round", action=argparse.BooleanOptionalAction, default=False,
@@ -344,9 +344,11 @@ def _explicit_flags(parser: argparse.ArgumentParser, argv) -> set:
 # saturated and the policy exploited it), centred on the anchors after every update (the
 # unbounded head's constant drifts, and SAC's Q targets follow it), and, where stability is on, a
 # check that also scores the labelled frames (the anchors alone froze Open Drawer before any
-# opening was labelled; section 6 there).
+# opening was labelled; section 6 there). The centred reward is also scaled to unit std
+# (reward_scale="unit"): the unbounded head's rewards put Q in the thousands and the critic's
+# loss in the hundreds of thousands; scaled, Q stayed within its bound on four tasks (section 20).
 _SCENE = dict(hide_robot=True, randomize_objects=False, home_noise=0.1, home_pose="near", reward_output="linear",
-              reward_centre="anchors")
+              reward_centre="anchors", reward_scale="unit")
 _BASELINE = dict(num_envs=1, prompt="two", updates_per_step=1.0, update_cap=0, stability=False,
                  sampling="fifo", **_SCENE)
 _PARALLEL = dict(num_envs=50, updates_per_step=0.5, update_cap=50)
