@@ -367,3 +367,51 @@ def test_compile_mode_is_checked():
     assert not agent.compiled                     # the CPU runs the eager functions
     with pytest.raises(ValueError, match="compile_mode"):
         SAC(4, 2, SACConfig(hidden=16), compile=True, compile_mode="fastest")
+
+
+def test_layer_norm_critic_matches_per_member_layer_norm_mlps_and_bounds_q():
+    """``--critic-norm layer``: each member is Linear -> LayerNorm -> ReLU per hidden layer, then
+    Linear; the stacked forward equals that member by member, its gains and shifts learn, it
+    survives a checkpoint, and Q stays bounded however far the input lies from the data."""
+    torch.manual_seed(0)
+    agent = SAC(4, 2, SACConfig(hidden=32, depth=2, batch_size=16, critic_norm="layer"))
+    stacked = agent.critic.q
+    assert len(stacked.norm_gains) == 2 and stacked.norm_gains[0].shape == (2, 1, 32)
+    with torch.no_grad():                       # non-trivial gains and shifts
+        for g, s in zip(stacked.norm_gains, stacked.norm_shifts):
+            g.uniform_(0.5, 1.5)
+            s.uniform_(-0.2, 0.2)
+    x = torch.randn(9, 6)
+    out = stacked(x)
+    for k in range(2):
+        h = x
+        for i in range(3):
+            h = h @ stacked.weights[i][k] + stacked.biases[i][k, 0]
+            if i < 2:
+                h = torch.nn.functional.layer_norm(h, (32,), stacked.norm_gains[i][k, 0], stacked.norm_shifts[i][k, 0])
+                h = torch.relu(h)
+        torch.testing.assert_close(out[k], h, rtol=1e-5, atol=1e-5)
+    # without the option the critic has no norm parameters (checkpoints of earlier runs load)
+    assert len(SAC(4, 2, SACConfig(hidden=32, depth=2)).critic.q.norm_gains) == 0
+    before = [p.clone() for p in stacked.norm_gains.parameters()]
+    for i in range(3):
+        agent.update(_batch(16, seed=i))
+    assert any(not torch.equal(a, b) for a, b in zip(before, stacked.norm_gains.parameters()))
+    other = SAC(4, 2, SACConfig(hidden=32, depth=2, critic_norm="layer"))
+    other.load_state_dict(agent.state_dict())
+    obs, act = torch.randn(5, 4), torch.rand(5, 2) * 2 - 1
+    torch.testing.assert_close(other.critic(obs, act), agent.critic(obs, act))
+    # the last layer sees normalised features: |Q| <= sum |w_out| * max feature + |b_out|
+    far = torch.randn(5, 4) * 1e6
+    with torch.no_grad():
+            bound = max(float(stacked.weights[2][k].abs().sum() * (stacked.norm_gains[1][k].abs().max() * math.sqrt(32)
+                    + stacked.norm_shifts[1][k].abs().max()) + stacked.biases[2][k].abs().max()) for k in range(2))
+    assert agent.critic(far, act).abs().max() <= bound
+    plain = SAC(4, 2, SACConfig(hidden=32, depth=2))
+    assert plain.critic(far, act).abs().max() > 1e3 * bound     # the plain critic extrapolates linearly
+
+
+def test_critic_norm_flag_reaches_the_agent():
+    args = sac.parse_args(["--env", "FrankaPushButton-v0", "--critic-norm", "layer"])
+    assert sac.sac_config_from_args(args).critic_norm == "layer"
+    assert sac.sac_config_from_args(sac.parse_args(["--env", "FrankaPushButton-v0"])).critic_norm == "none"

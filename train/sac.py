@@ -95,9 +95,13 @@ class StackedMLP(nn.Module):
     d_out)``, so a forward pass is one batched matmul (``baddbmm``) per layer for all members
     instead of ``n`` separate ones. Each member is initialised like ``mlp`` + ``orthogonal_init``
     (orthogonal weights, zero biases). ``forward(x)`` takes ``(B, d)`` (the same input for every
-    member) or ``(n, B, d)`` and returns ``(n, B, out_dim)``."""
+    member) or ``(n, B, d)`` and returns ``(n, B, out_dim)``.
 
-    def __init__(self, n: int, in_dim: int, out_dim: int, hidden: int, depth: int):
+    ``layer_norm``: each hidden layer's pre-activations are normalised over their features (per
+    member and sample) and given a learned per-member gain and shift, before the ReLU. This bounds
+    the last layer's input, so Q cannot grow by extrapolation faster than the output weights do."""
+
+    def __init__(self, n: int, in_dim: int, out_dim: int, hidden: int, depth: int, layer_norm: bool = False):
         super().__init__()
         self.n = n
         dims = [in_dim] + [hidden] * depth + [out_dim]
@@ -111,6 +115,12 @@ class StackedMLP(nn.Module):
                 w[k] = m.T
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(torch.zeros(n, 1, d_out)))
+        self.norm_gains = nn.ParameterList()
+        self.norm_shifts = nn.ParameterList()
+        if layer_norm:
+            for _ in range(depth):
+                self.norm_gains.append(nn.Parameter(torch.ones(n, 1, hidden)))
+                self.norm_shifts.append(nn.Parameter(torch.zeros(n, 1, hidden)))
 
     def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
         """``detach_params``: use the weights as constants (gradients reach ``x`` only), e.g. for
@@ -122,6 +132,11 @@ class StackedMLP(nn.Module):
                 w, b = w.detach(), b.detach()
             h = torch.baddbmm(b, h, w)
             if i < last:
+                if len(self.norm_gains):
+                    g, s = self.norm_gains[i], self.norm_shifts[i]
+                    if detach_params:
+                        g, s = g.detach(), s.detach()
+                    h = torch.addcmul(s, F.layer_norm(h, h.shape[-1:]), g)
                 h = F.relu(h)
         return h
 
@@ -130,9 +145,9 @@ class TwinCritic(nn.Module):
     """The twin Q networks Q1(s, a), Q2(s, a) as one ``StackedMLP``: both in one batched matmul
     per layer. ``forward`` returns ``(2, B)``: row 0 is Q1, row 1 is Q2."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int, depth: int):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, depth: int, layer_norm: bool = False):
         super().__init__()
-        self.q = StackedMLP(2, obs_dim + act_dim, 1, hidden, depth)
+        self.q = StackedMLP(2, obs_dim + act_dim, 1, hidden, depth, layer_norm)
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
         return self.q(torch.cat([obs, action], dim=-1), detach_params).squeeze(-1)
@@ -157,6 +172,7 @@ class SACConfig:
     grad_clip: float = 1.0
     log_std_min: float = -5.0
     log_std_max: float = 2.0
+    critic_norm: str = "none"     # "layer": LayerNorm in the critics' hidden layers (beyond the paper)
 
 
 COMPILE_MODES = {"default": None, "max-autotune-no-cudagraphs": "max-autotune-no-cudagraphs"}
@@ -177,6 +193,9 @@ def add_sac_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--tau", type=float, default=d.tau)
     g.add_argument("--target-update-every", type=int, default=d.target_update_every)
     g.add_argument("--grad-clip", type=float, default=d.grad_clip)
+    g.add_argument("--critic-norm", choices=["none", "layer"], default=d.critic_norm,
+                   help="beyond the paper: 'layer' normalises the critics' hidden layers (LayerNorm with a learned "
+                        "gain and shift before each ReLU), a known remedy for Q diverging past the reward's bound")
     g.add_argument("--cuda-graphs", action=argparse.BooleanOptionalAction, default=True,
                    help="on CUDA: capture the SAC update in CUDA graphs and replay them (no effect on the CPU)")
     g.add_argument("--compile", action=argparse.BooleanOptionalAction, default=False,
@@ -210,7 +229,7 @@ def sac_config_from_args(args: argparse.Namespace) -> SACConfig:
                      critic_lr=args.critic_lr, alpha_lr=args.alpha_lr,
                      init_temperature=args.init_temperature, discount=args.discount, tau=args.tau,
                      target_update_every=args.target_update_every, batch_size=args.batch_size,
-                     grad_clip=args.grad_clip)
+                     grad_clip=args.grad_clip, critic_norm=getattr(args, "critic_norm", "none"))
 
 
 GRAPH_WARMUP = 3   # eager updates (real, counted ones) on the capture stream before the first capture
@@ -286,7 +305,7 @@ class SAC:
         """Fresh critic weights (and target, and optimiser). After the first call the weights
         are overwritten in place, so compiled functions keep their parameters."""
         c = self.cfg
-        fresh = TwinCritic(self.obs_dim, self.act_dim, c.hidden, c.depth).to(self.device)
+        fresh = TwinCritic(self.obs_dim, self.act_dim, c.hidden, c.depth, c.critic_norm == "layer").to(self.device)
         if getattr(self, "critic", None) is None:
             self.critic = fresh
             self.critic_target = copy.deepcopy(fresh)
