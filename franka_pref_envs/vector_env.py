@@ -1,9 +1,11 @@
 """One native gymnasium vector env for every task; the single-env view on top of it.
 
-Backend ``mujoco`` (the default, CPU): one ``MjData`` per env sharing one ``MjModel``; a control
-step runs ``frame_skip`` physics steps per env inside MuJoCo (``mj_step(..., nstep=...)``, which
-releases the GIL), the envs split over a thread pool. Task logic (observations, success,
-progress, the expert's targets) is batched over envs and written once in the task modules.
+``FrankaVectorEnv`` owns the gymnasium contract once, for both backends; the simulation is a
+physics object it composes (physics.py, docs/environments.md, "Backends"): ``MujocoPhysics``
+for ``backend="mujoco"`` (the default, CPU: one ``MjData`` per env sharing one ``MjModel``, a
+thread pool), ``WarpPhysics`` (warp_env.py) for ``backend="warp"`` (MuJoCo Warp on a GPU; torch
+tensors on the device). Task logic (observations, success, progress, the expert's targets) is
+batched over envs and written once in the task modules.
 
 Contract (docs/environments.md, "Contract"): actions ``Box(-1, 1, (8,))`` -- seven joint-position targets as scaled
 offsets from the home pose, then the gripper (> 0 closes); observations float32 state; reward
@@ -41,8 +43,7 @@ spawned from the reset seed). Scene options (kwargs, the same on both backends, 
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
+from types import SimpleNamespace
 
 import gymnasium as gym
 import mujoco
@@ -50,26 +51,29 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from . import panda
+from .physics import MujocoPhysics, Physics
 from .tasks import get_task
 from .tasks.base import State, geoms_of, scene_xml
 
 TIMESTEP = 0.005  # s, physics step
 FRAME_SKIP = 8  # physics steps per control step -> 40 ms control period (25 Hz)
-_BAD_WARNINGS = (
-    mujoco.mjtWarning.mjWARN_BADQPOS,
-    mujoco.mjtWarning.mjWARN_BADQVEL,
-    mujoco.mjtWarning.mjWARN_BADQACC,
-    mujoco.mjtWarning.mjWARN_BADCTRL,
-)
 _MODES = {m.value: m for m in AutoresetMode}
 HOME_POSES = ("standard", "near")
 ROBOT_ROOT_BODY = "panda_base"  # the Panda's root body (panda.panda_parts): arm, hand, fingers
 HAND_BODY = "right_hand"  # the hand's body (panda.panda_parts): the hand and fingers hang below it
 HIDDEN_GROUP = 5  # a geom group that neither camera draws (both draw groups 0-2 only)
+_GENERAL_KWARGS = ("num_envs, render_mode, width, height, max_episode_steps, autoreset_mode, backend, "
+                   "num_threads, frame_skip, render_samples, hide_robot, randomize_objects, home_noise, "
+                   "gripper_marker, hide_arm, home_pose")
 
 
-def _default_threads(num_envs: int) -> int:
-    return max(1, min(num_envs, os.cpu_count() or 1))
+def physics_class(backend: str) -> type[Physics]:
+    """The physics of a backend: ``MujocoPhysics`` or (imported on demand) ``WarpPhysics``."""
+    if backend == "warp":
+        from .warp_env import WarpPhysics
+
+        return WarpPhysics
+    return MujocoPhysics
 
 
 class FrankaVectorEnv(VectorEnv):
@@ -81,6 +85,7 @@ class FrankaVectorEnv(VectorEnv):
     ("mujoco"; "warp" where MuJoCo Warp is installed), ``num_threads`` (CPU threads stepping the
     physics; default: the machine's cores), ``frame_skip`` (physics steps per control step, 8),
     ``render_samples`` (multisample anti-aliasing of the CPU camera: 0 (default, fastest), 2, 4 or 8).
+    The warp backend's own (``WarpPhysics``): ``device``, ``nconmax``, ``njmax``, ``stream_priority``.
 
     Scene options (see the module docstring; recorded in ``metadata["scene"]``): ``hide_robot``
     (False; True: the camera does not draw the robot, physics unchanged), ``randomize_objects``
@@ -120,14 +125,17 @@ class FrankaVectorEnv(VectorEnv):
         gripper_marker: bool = False,
         hide_arm: bool = False,
         home_pose: str = "standard",
-        **unknown,
+        **options,
     ):
+        if backend not in ("mujoco", "warp"):
+            raise ValueError(f"backend must be 'mujoco' or 'warp', got {backend!r}")
+        physics_cls = physics_class(backend)
+        unknown = sorted(k for k in options if k not in physics_cls.OPTIONS)
         if unknown:
+            extra = "".join(f", {k}" for k in physics_cls.OPTIONS if k != "num_threads")
             raise TypeError(
-                f"unknown keyword argument(s) for Franka envs: {', '.join(sorted(unknown))}; "
-                "accepted: num_envs, render_mode, width, height, max_episode_steps, "
-                "autoreset_mode, backend, num_threads, frame_skip, render_samples, "
-                "hide_robot, randomize_objects, home_noise, gripper_marker, hide_arm, home_pose"
+                f"unknown keyword argument(s) for Franka envs: {', '.join(unknown)}; "
+                f"accepted: {_GENERAL_KWARGS}{extra}"
             )
         for name, v in (("hide_robot", hide_robot), ("randomize_objects", randomize_objects),
                         ("gripper_marker", gripper_marker), ("hide_arm", hide_arm)):
@@ -151,11 +159,6 @@ class FrankaVectorEnv(VectorEnv):
                 raise ValueError(f"{name} must be an integer in [8, 2048], got {v!r}")
         if not isinstance(frame_skip, (int, np.integer)) or frame_skip < 1:
             raise ValueError(f"frame_skip must be an integer >= 1, got {frame_skip!r}")
-        if backend not in ("mujoco", "warp"):
-            raise ValueError(f"backend must be 'mujoco' or 'warp', got {backend!r}")
-        if backend == "warp" and not getattr(self, "_is_warp", False):
-            raise ValueError("backend='warp' is built by franka_pref_envs.warp_env.WarpVectorEnv "
-                             "(gymnasium.make_vec(..., backend='warp') picks it)")
         if isinstance(autoreset_mode, str):
             if autoreset_mode not in _MODES:
                 raise ValueError(f"autoreset_mode must be one of {list(_MODES)}, got {autoreset_mode!r}")
@@ -211,27 +214,62 @@ class FrankaVectorEnv(VectorEnv):
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
 
-        self._renderer = None
         self._rngs = None
         self._ever_reset = False
-        self._init_backend(num_threads=num_threads)
+        self.physics = physics_cls(
+            self.model, self.num_envs, frame_skip=self.frame_skip, width=self.width, height=self.height,
+            **options, **({"num_threads": num_threads} if "num_threads" in physics_cls.OPTIONS else {}),
+        )
+        self.metadata.update(self.physics.metadata)
+        self._init_batch()
 
-    def _init_backend(self, num_threads=None, **_):
-        """CPU: one MjData per env and a thread pool that steps them."""
-        self._datas = [mujoco.MjData(self.model) for _ in range(self.num_envs)]
-        self._threads = int(num_threads or _default_threads(self.num_envs))
-        self._pool = ThreadPoolExecutor(self._threads) if self._threads > 1 else None
-        bounds = np.linspace(0, self.num_envs, self._threads + 1).astype(int)
-        self._bounds = [(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
-        self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
-        self._needs_reset = np.zeros(self.num_envs, dtype=bool)
-        self._last_action = np.zeros((self.num_envs, 8), dtype=np.float32)
-        self._goal = np.zeros((self.num_envs, 3), dtype=np.float64)
-        # each env's initial state of its current episode, where a physics blow-up restarts it
-        m = self.model
-        self._init_qpos = np.zeros((self.num_envs, m.nq))
-        self._init_ctrl = np.zeros((self.num_envs, m.nu))
-        self._init_mocap = np.zeros((self.num_envs, m.nmocap, 3))
+    def _init_batch(self):
+        """The env's own per-env arrays and constants, in the physics' array type."""
+        xp, n = self.physics.xp, self.num_envs
+        self.xp = xp
+        ix = self._ix_host
+        self._ix = SimpleNamespace(**{k: xp.index(v) for k, v in vars(ix).items()})
+        # the action mapping's constants (joint_targets)
+        self._home_b, self._scale_b = xp.asarray(self.home_qpos), xp.asarray(panda.ACTION_SCALE)
+        self._lo_b, self._hi_b = xp.asarray(self._q_lo), xp.asarray(self._q_hi)
+        # a scratch MjData on the host: every initial state is drawn into it (_initial_state)
+        self._host = mujoco.MjData(self.model)
+        mujoco.mj_forward(self.model, self._host)
+        # episode clocks: on the host (what decides which envs reset and truncate; exact, since
+        # every episode lasts max_episode_steps: no task terminates and a blow-up does not restart
+        # the clock), and in the physics' arrays (what step() returns; no device read on the host)
+        self._elapsed_host = np.zeros(n, dtype=np.int64)
+        self._needs_reset = np.zeros(n, dtype=bool)
+        self._elapsed = xp.zeros(n, xp.int64)
+        self._goal = xp.zeros((n, 3), xp.float)
+        self._last_action = self.physics.last_action
+        self._no_env = xp.zeros(n, xp.bool)  # never written: the mask of a step without resets
+        self._nsteps = 0  # step() calls so far (names the step of a late NaN report)
+        self._async_nan = bool(self.physics.asynchronous)
+        if self._async_nan:
+            # asynchronous NaN check: per env, the first step whose action was not finite (-1:
+            # none), copied each step into pinned host memory behind an event
+            torch = self._torch
+            self._bad_step = torch.full((n,), -1, dtype=torch.int64, device=self.device)
+            self._bad_host = torch.full((n,), -1, dtype=torch.int64).pin_memory()
+            self._bad_event = torch.cuda.Event()
+            self._bad_pending = False
+
+    # the physics' own arrays and handles, reached through the env by tests and tools (e.g.
+    # ``envs.unwrapped._datas`` on the CPU backend, ``._qpos``, ``._scoped()``, ``._graph`` on warp)
+    _PHYSICS_NAMES = frozenset({
+        "_datas", "_qpos", "_qvel", "_ctrl", "_mocap_pos", "_site_xpos", "_init_qpos", "_init_ctrl",
+        "_init_mocap", "_blown", "_m", "_d", "_mjw", "_wp", "_torch", "_scoped", "_graph", "_stream",
+        "_wdev", "device",
+    })
+
+    def __getattr__(self, name):  # only called for names the env itself does not have
+        if name in FrankaVectorEnv._PHYSICS_NAMES and "physics" in self.__dict__:
+            try:
+                return getattr(self.__dict__["physics"], name)
+            except AttributeError:
+                pass  # not this backend's
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     # ------------------------------------------------------------------------------ model
     def _index_model(self):
@@ -253,10 +291,15 @@ class FrankaVectorEnv(VectorEnv):
         self._free = {j: (m.jnt_qposadr[jid(j)], m.jnt_dofadr[jid(j)]) for j in t.free_joints}
         self._free_dadr = np.array([[m.jnt_dofadr[jid(j)] + k for k in range(6)] for j in t.free_joints],
                                    dtype=int).reshape(len(t.free_joints), 6)
+        self._ix_host = SimpleNamespace(
+            site_ids=self._site_ids, task_qadr=self._task_qadr, task_dadr=self._task_dadr, grip_site=self._grip_site,
+            finger_qadr=self._finger_qadr, free_dadr=self._free_dadr, arm_qadr=self._arm_qadr, arm_dadr=self._arm_dadr,
+        )
         # size of the task's object features: evaluate once on a dummy state
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
-        self._obj_dim = int(np.asarray(t.object_obs(self._state([d], goal=np.zeros((1, 3)))[0])).shape[1])
+        dummy = self._make_state(d.qpos[None], d.qvel[None], d.site_xpos[None], np.zeros((1, 3)), self._ix_host)
+        self._obj_dim = int(np.asarray(t.object_obs(dummy)).shape[1])
 
     def _solve_home(self) -> np.ndarray:
         """The arm's home pose (7,): ``panda.HOME_QPOS``, or with ``home_pose="near"`` the pose
@@ -278,37 +321,34 @@ class FrankaVectorEnv(VectorEnv):
         return q
 
     # ------------------------------------------------------------------------------ state
-    def _state(self, datas=None, goal=None) -> State:
-        datas = self._datas if datas is None else datas
-        qpos = np.stack([d.qpos for d in datas])
-        qvel = np.stack([d.qvel for d in datas])
-        sites = np.stack([d.site_xpos for d in datas])
+    @staticmethod
+    def _make_state(qpos, qvel, sites, goal, ix) -> State:
         return State(
-            site_pos=sites[:, self._site_ids],
-            qpos=qpos[:, self._task_qadr],
-            qvel=qvel[:, self._task_dadr],
-            ee=sites[:, self._grip_site],
-            grip=qpos[:, self._finger_qadr],
-            goal=self._goal if goal is None else goal,
-            free_qvel=qvel[:, self._free_dadr],
-        ), qpos, qvel
+            site_pos=sites[:, ix.site_ids],
+            qpos=qpos[:, ix.task_qadr],
+            qvel=qvel[:, ix.task_dadr],
+            ee=sites[:, ix.grip_site],
+            grip=qpos[:, ix.finger_qadr],
+            goal=goal,
+            free_qvel=qvel[:, ix.free_dadr],
+        )
+
+    def _state(self):
+        qpos, qvel, sites = self.physics.batch()
+        return self._make_state(qpos, qvel, sites, self._goal, self._ix), qpos, qvel
 
     def _observe(self):
+        xp, ix = self.xp, self._ix
         s, qpos, qvel = self._state()
-        obs = np.concatenate(
-            [
-                qpos[:, self._arm_qadr],
-                qvel[:, self._arm_dadr],
-                s.grip[:, None],
-                s.ee,
-                np.asarray(self.task.object_obs(s)),
-                self._last_action,
-            ],
-            axis=1,
-        ).astype(np.float32)
-        success = np.asarray(self.task.success(s), dtype=bool)
-        progress = np.asarray(self.task.progress(s), dtype=np.float64)
-        return obs, success, progress
+        obs = xp.astype(xp.cat([
+            qpos[:, ix.arm_qadr],
+            qvel[:, ix.arm_dadr],
+            s.grip[:, None],
+            s.ee,
+            self.task.object_obs(s),
+            self._last_action,
+        ]), xp.float32)
+        return obs, xp.astype(self.task.success(s), xp.bool), xp.astype(self.task.progress(s), xp.float)
 
     def state(self) -> State:
         """The batched privileged state the task functions read (for experts and tools)."""
@@ -322,6 +362,10 @@ class FrankaVectorEnv(VectorEnv):
         arrays of the backend (numpy here, device tensors on the warp backend)."""
         s = self.state()
         return {"task_progress": self.task.task_progress(s), "gripper_distance": self.task.gripper_distance(s)}
+
+    def _mirror_matches(self) -> bool:
+        """Whether the host's episode clocks equal the physics' arrays' (reads the device: for tests)."""
+        return bool(np.array_equal(self.xp.to_numpy(self._elapsed), self._elapsed_host))
 
     # ------------------------------------------------------------------------------ reset
     def _seed(self, seed):
@@ -358,33 +402,32 @@ class FrankaVectorEnv(VectorEnv):
         mujoco.mj_forward(m, d)
         return np.asarray(cfg.get("goal", (0.0, 0.0, 0.0)), dtype=np.float64)
 
-    def _reset_one(self, i: int):
-        d = self._datas[i]
-        self._goal[i] = self._initial_state(d, self._rngs[i])
-        self._init_qpos[i], self._init_ctrl[i], self._init_mocap[i] = d.qpos, d.ctrl, d.mocap_pos
-        for w in _BAD_WARNINGS:
-            d.warning[w].number = 0
-        self._elapsed[i] = 0
-        self._last_action[i] = 0.0
-        self._needs_reset[i] = False
-
-    def _restart_episode(self, i: int):
-        """After a physics blow-up: put env ``i`` back in the initial state of its current
-        episode (same goal, zero velocities, last action zero). Its episode clock runs on."""
-        m, d = self.model, self._datas[i]
-        mujoco.mj_resetData(m, d)
-        d.qpos[:], d.ctrl[:], d.mocap_pos[:] = self._init_qpos[i], self._init_ctrl[i], self._init_mocap[i]
-        mujoco.mj_forward(m, d)
-        for w in _BAD_WARNINGS:
-            d.warning[w].number = 0
-        self._last_action[i] = 0.0
-
-    def _reset_many(self, idx: np.ndarray):
-        for i in idx:
-            self._reset_one(int(i))
+    def _reset_envs(self, idx: np.ndarray):
+        """Give the envs ``idx`` (host int array) fresh initial states, drawn on the host by
+        ``_initial_state`` from each env's own generator (the one reset distribution of both
+        backends), and restart their episodes. On a device a rare path: it copies from
+        pageable host memory and waits for the device."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if len(idx) == 0:
+            return
+        m, h, k = self.model, self._host, len(idx)
+        qpos, ctrl = np.empty((k, m.nq)), np.empty((k, m.nu))
+        mocap, goal = np.empty((k, m.nmocap, 3)), np.empty((k, 3))
+        for j, i in enumerate(idx):
+            goal[j] = self._initial_state(h, self._rngs[int(i)])
+            qpos[j], ctrl[j], mocap[j] = h.qpos, h.ctrl, h.mocap_pos
+        self.physics.load(idx, qpos, ctrl, mocap)
+        ti = self.xp.index(idx)
+        self._goal[ti] = self.xp.asarray(goal)
+        self._elapsed[ti] = 0
+        self._elapsed_host[idx] = 0
+        self._needs_reset[idx] = False
 
     def reset(self, *, seed=None, options=None):
-        """Reset every env (or, with ``options={"reset_mask": mask}``, the masked ones)."""
+        """Reset every env (or, with ``options={"reset_mask": mask}``, the masked ones). With
+        the asynchronous action check, first waits for the check of earlier steps and raises
+        its ``ValueError`` if one was not finite."""
+        self._raise_late_nan(wait=True)
         if seed is not None or self._rngs is None:
             if isinstance(seed, (list, tuple, np.ndarray)):
                 raise TypeError("seed must be one int for the whole batch (envs get spawned seeds)")
@@ -399,30 +442,69 @@ class FrankaVectorEnv(VectorEnv):
             if mask.shape != (self.num_envs,):
                 raise ValueError(f"reset_mask must have shape ({self.num_envs},), got {mask.shape}")
             idx = np.flatnonzero(mask)
-        self._reset_many(idx)
+        self._reset_envs(idx)
         self._ever_reset = True
         obs, success, progress = self._observe()
         return obs, {"success": success, "progress": progress}
 
     # ------------------------------------------------------------------------------ step
-    def _check_action(self, actions) -> np.ndarray:
-        if hasattr(actions, "detach"):
-            actions = actions.detach().cpu().numpy()
-        a = np.asarray(actions, dtype=np.float64)
-        if a.shape != (self.num_envs, 8):
-            if self.num_envs == 1 and a.shape == (8,):
+    def _check_action(self, actions):
+        """Actions as a (num_envs, 8) array of the physics, clipped to [-1, 1], and the per-env
+        mask of finite rows (None where the check is immediate: non-finite rows raise)."""
+        xp = self.xp
+        a = xp.actions(actions)
+        if tuple(a.shape) != (self.num_envs, 8):
+            if self.num_envs == 1 and tuple(a.shape) == (8,):
                 a = a[None]
             else:
-                raise ValueError(f"actions must have shape ({self.num_envs}, 8), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            bad = np.flatnonzero(~np.isfinite(a).all(axis=1))
-            raise ValueError(f"actions contain NaN or inf (envs {bad.tolist()})")
-        return np.clip(a, -1.0, 1.0)
+                raise ValueError(f"actions must have shape ({self.num_envs}, 8), got {tuple(a.shape)}")
+        finite = xp.finite_rows(a)
+        if not self._async_nan:
+            if not bool(finite.all()):
+                bad = np.flatnonzero(~xp.to_numpy(finite)).tolist()
+                raise ValueError(f"actions contain NaN or inf (envs {bad})")
+            return xp.clip(a, -1.0, 1.0), None
+        # on a CUDA device: remember the step of each env's first non-finite action on the device
+        # and send that record to pinned host memory; a later call reads it once its event has
+        # completed. Those rows are ignored (the env keeps its control and last action).
+        torch = self._torch
+        self._raise_late_nan(wait=False)
+        first = (~finite) & (self._bad_step < 0)
+        self._bad_step.copy_(torch.where(first, self._nsteps, self._bad_step))
+        self._bad_host.copy_(self._bad_step, non_blocking=True)
+        self._bad_event.record(torch.cuda.current_stream(self.device))
+        self._bad_pending = True
+        a = torch.where(finite[:, None], a, torch.zeros_like(a)).clamp(-1.0, 1.0)
+        return a, finite
 
-    def joint_targets(self, actions: np.ndarray) -> np.ndarray:
-        """Joint-position targets (N, 7) that actions (N, 8) command."""
-        q = self.home_qpos + actions[:, :7] * panda.ACTION_SCALE
-        return np.clip(q, self._q_lo, self._q_hi)
+    def _raise_late_nan(self, wait: bool):
+        """Asynchronous check: raise the ``ValueError`` of an earlier step whose actions were
+        not finite, once its check has reached the host (``wait``: wait for it; else only if it
+        already has)."""
+        if not self._async_nan or not self._bad_pending:
+            return
+        if wait:
+            self._bad_event.synchronize()
+        elif not self._bad_event.query():
+            return
+        self._bad_pending = False  # the copy has landed and no later one is queued
+        rec = self._bad_host.numpy()
+        if (rec < 0).all():
+            return
+        step = int(rec[rec >= 0].min())
+        envs = np.flatnonzero(rec == step).tolist()
+        rec[:] = -1
+        self._bad_step.fill_(-1)  # raised once; the env stays usable
+        raise ValueError(
+            f"actions contain NaN or inf (envs {envs}) at step {step} (counting step() calls from 0; "
+            f"this is step {self._nsteps}: on CUDA the check is asynchronous, and those rows were "
+            "ignored: the worlds kept their previous control)"
+        )
+
+    def joint_targets(self, actions):
+        """Joint-position targets (N, 7) that actions (N, 8) command (arrays of the backend)."""
+        a = self.xp.asarray(actions)
+        return self.xp.clip(self._home_b + a[:, :7] * self._scale_b, self._lo_b, self._hi_b)
 
     def actions_for(self, q_target: np.ndarray, grip: np.ndarray) -> np.ndarray:
         """Inverse of ``joint_targets``: actions that command joint targets (N, 7) and gripper
@@ -430,105 +512,91 @@ class FrankaVectorEnv(VectorEnv):
         a = (np.asarray(q_target) - self.home_qpos) / panda.ACTION_SCALE
         return np.concatenate([np.clip(a, -1, 1), np.where(np.asarray(grip) > 0, 1.0, -1.0)[:, None]], 1).astype(np.float32)
 
-    def _physics(self, chunk):
-        m, n = self.model, self.frame_skip
-        for d in chunk:
-            mujoco.mj_step(m, d, nstep=n)
-
     def step(self, actions):
         if not self._ever_reset:
             raise RuntimeError("call reset() before step()")
-        a = self._check_action(actions)
-        resetting = self._needs_reset.copy() if self.autoreset_mode == AutoresetMode.NEXT_STEP else np.zeros(self.num_envs, bool)
-        for i in np.flatnonzero(resetting):
-            self._reset_one(int(i))
-        q_target = self.joint_targets(a)
-        grip = np.where(a[:, 7] > 0, panda.FINGER_CLOSED, panda.FINGER_OPEN)
-        for i, d in enumerate(self._datas):
-            if not resetting[i]:
-                d.ctrl[:7] = q_target[i]
-                d.ctrl[7] = grip[i]
-        stepping = [[self._datas[i] for i in range(a, b) if not resetting[i]] for a, b in self._bounds]
-        if self._pool is not None:
-            list(self._pool.map(self._physics, stepping))
+        xp, n = self.xp, self.num_envs
+        a, finite = self._check_action(actions)
+        self._nsteps += 1
+        # envs whose step is only their reset (NextStep): from the host's clocks, no device read
+        if self.autoreset_mode == AutoresetMode.NEXT_STEP:
+            idx = np.flatnonzero(self._needs_reset)
         else:
-            for c in stepping:
-                self._physics(c)
-        self._last_action[~resetting] = a[~resetting].astype(np.float32)
+            idx = np.zeros(0, dtype=np.int64)
+        resetting_h = np.zeros(n, dtype=bool)
+        resetting_h[idx] = True
+        if len(idx):  # rare: once per episode, all envs together
+            self._reset_envs(idx)
+            ti = xp.index(idx)
+            resetting = xp.zeros(n, xp.bool)
+            resetting[ti] = True
+        else:
+            ti, resetting = None, self._no_env
+        keep = ~resetting if finite is None else finite & ~resetting
+        grip = xp.where(a[:, 7] > 0, panda.FINGER_CLOSED, panda.FINGER_OPEN)
+        self.physics.apply(a, self.joint_targets(a), grip, keep)
+        # the resetting envs keep their fresh initial states; a blow-up puts that env back at the
+        # initial state of its current episode (its episode clock runs on, so every episode still
+        # lasts max_episode_steps) and zeroes its last action
+        blown = self.physics.step(skip=ti)
 
-        # physics blow-ups: MuJoCo flags non-finite state/acceleration with a warning and resets
-        # the MjData to the model's defaults; we put that env back in the initial state of its
-        # current episode and say so (info["physics_reset"]). Its episode clock runs on, so every
-        # episode still lasts max_episode_steps (the warp backend does the same on the device).
-        blowup = np.zeros(self.num_envs, dtype=bool)
-        for i, d in enumerate(self._datas):
-            if resetting[i]:
-                continue
-            if any(d.warning[w].number for w in _BAD_WARNINGS) or not (
-                np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
-            ):
-                blowup[i] = True
-                self._restart_episode(i)
-
-        self._elapsed[~resetting] += 1
+        self._elapsed += xp.astype(~resetting, xp.int64)
+        self._elapsed_host[~resetting_h] += 1
+        truncated_h = (self._elapsed_host >= self.max_episode_steps) & ~resetting_h
         obs, success, progress = self._observe()
         truncated = (self._elapsed >= self.max_episode_steps) & ~resetting
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        reward = np.zeros(self.num_envs, dtype=np.float64)
+        terminated = xp.zeros(n, xp.bool)
+        reward = xp.zeros(n, xp.float)
         info = {"success": success, "progress": progress}
-        if blowup.any():
-            info["physics_reset"] = blowup
-            info["_physics_reset"] = blowup.copy()
+        if blown is not None:  # the CPU backend says so when some env blew up; warp always
+            blowup = blown & ~resetting
+            info["physics_reset"], info["_physics_reset"] = blowup, xp.copy(blowup)
 
         if self.autoreset_mode == AutoresetMode.NEXT_STEP:
-            self._needs_reset = truncated | terminated
-        elif self.autoreset_mode == AutoresetMode.SAME_STEP and (truncated | terminated).any():
+            self._needs_reset = truncated_h  # no task terminates
+        elif self.autoreset_mode == AutoresetMode.SAME_STEP and truncated_h.any():
             done = truncated | terminated
-            final_obs = np.zeros_like(obs)
-            final_obs[done] = obs[done]
-            info["final_obs"], info["_final_obs"] = final_obs, done.copy()
+            info["final_obs"] = xp.where(done[:, None], obs, xp.zeros_like(obs))
+            info["_final_obs"] = xp.copy(done)
             info["final_info"] = {
-                "success": np.where(done, success, False), "_success": done.copy(),
-                "progress": np.where(done, progress, 0.0), "_progress": done.copy(),
+                "success": success & done, "_success": xp.copy(done),
+                "progress": xp.where(done, progress, xp.zeros_like(progress)), "_progress": xp.copy(done),
             }
-            info["_final_info"] = done.copy()
-            for i in np.flatnonzero(done):
-                self._reset_one(int(i))
+            info["_final_info"] = xp.copy(done)
+            self._reset_envs(np.flatnonzero(truncated_h))
             obs2, success2, progress2 = self._observe()
-            obs[done], success[done], progress[done] = obs2[done], success2[done], progress2[done]
+            obs = xp.where(done[:, None], obs2, obs)
+            info["success"] = success = xp.where(done, success2, success)
+            info["progress"] = progress = xp.where(done, progress2, progress)
         # DISABLED: the caller resets with reset(options={"reset_mask": ...})
         return obs, reward, terminated, truncated, info
 
     # ------------------------------------------------------------------------------ render
     def render(self):
-        """Frames of every env in gymnasium's vector convention: a tuple of ``num_envs`` frames
-        (height, width, 3) uint8, one per env, or None without render_mode. The frames are views
-        of the one array that ``render_batch()`` fills (one render call, no per-env copies), so
-        gymnasium's vector wrappers (``gymnasium.wrappers.vector.RecordVideo``) work. For the
-        whole batch as one array, call ``render_batch()``."""
+        """Frames of every env in gymnasium's vector convention: a tuple of ``num_envs`` numpy
+        frames (height, width, 3) uint8, one per env, or None without render_mode. On the CPU
+        backend they are views of the one array that ``render_batch()`` fills (one render call,
+        no per-env copies); on the warp backend views of one host copy of the batch (one
+        device-to-host transfer per call), because gymnasium's wrappers turn frames into numpy
+        arrays. So gymnasium's vector wrappers (``gymnasium.wrappers.vector.RecordVideo``) work.
+        For the whole batch as one array, call ``render_batch()``."""
         batch = self.render_batch()
-        return None if batch is None else tuple(batch)
+        return None if batch is None else tuple(self.xp.to_numpy(batch))
 
     def render_batch(self):
-        """Frames of every env in one array, (num_envs, height, width, 3) uint8 (numpy here, a
-        torch tensor on the device for the warp backend), or None without render_mode. This is
-        what train/ reads: one call, no per-env copies."""
+        """Frames of every env in one array, (num_envs, height, width, 3) uint8 (numpy on the
+        CPU backend, a torch tensor on the env's device for the warp backend, no copy to the
+        host), or None without render_mode. This is what train/ reads: one call, no per-env
+        copies."""
         if self.render_mode is None:
             gym.logger.warn("render() called without render_mode='rgb_array'; returning None")
             return None
-        if self._renderer is None:
-            from .render import TiledRenderer
-
-            self._renderer = TiledRenderer(self.model, self.num_envs, self.width, self.height, "task_cam")
-        return self._renderer.render(self._datas)
+        return self.physics.render()
 
     def close_extras(self, **kwargs):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
+        physics = self.__dict__.get("physics")
+        if physics is not None:
+            physics.close()
 
 
 class FrankaEnv(gym.Env):
@@ -541,6 +609,9 @@ class FrankaEnv(gym.Env):
     def __init__(self, task: str, render_mode: str | None = None, **kwargs):
         if "num_envs" in kwargs:
             raise TypeError("num_envs is for gymnasium.make_vec; gymnasium.make gives one env")
+        if kwargs.get("backend") == "warp":
+            raise ValueError("backend='warp' is for gymnasium.make_vec; gymnasium.make gives one env of "
+                             "the CPU backend")
         if kwargs.pop("max_episode_steps", None) is not None:
             pass  # truncation is TimeLimit's job here
         self._venv = FrankaVectorEnv(

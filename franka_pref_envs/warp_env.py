@@ -3,7 +3,10 @@
     envs = gymnasium.make_vec("FrankaSoccer-v0", num_envs=4096, backend="warp", device="cuda",
                               render_mode="rgb_array")
 
-The same MJCF and the same task modules as the CPU backend. What differs is where arrays live:
+``WarpPhysics`` is the physics that ``FrankaVectorEnv`` composes for ``backend="warp"``
+(physics.py has the interface; the env's contract, autoreset and observations are written once
+in vector_env.py); ``WarpVectorEnv`` is ``FrankaVectorEnv`` with this physics. The same MJCF and
+the same task modules as the CPU backend. What differs is where arrays live:
 
 * physics: one control step (``frame_skip`` substeps of ``mujoco_warp.step``, then the check for
   physics blow-ups) is captured once in a CUDA graph and replayed; on warp's CPU device it runs
@@ -43,10 +46,8 @@ import warnings
 
 import mujoco
 import numpy as np
-from gymnasium.vector import AutoresetMode
 
-from . import panda
-from .tasks.base import State
+from .physics import Physics
 from .vector_env import FrankaVectorEnv
 
 NCONMAX = 24  # contacts per world
@@ -143,31 +144,78 @@ def _kernels(wp):
     return _KERNELS
 
 
-class WarpVectorEnv(FrankaVectorEnv):
-    """``FrankaVectorEnv`` on MuJoCo Warp. Extra kwargs: ``device`` ("cuda" when available,
-    else "cpu"; any torch/warp device string such as "cuda:1"), ``nconmax``/``njmax`` (contact and
-    constraint-row capacity per world), ``stream_priority`` (CUDA: the priority of the env's own
-    stream, 0 the default or -1 high; with other work on the GPU, a high-priority env's physics
-    kernels are scheduled first whenever the GPU has a free SM).
+class TorchArrays:
+    """The array operations of ``FrankaVectorEnv``'s batched logic, on torch tensors on one device."""
 
-    Non-finite actions: on warp's CPU device ``step()`` raises ``ValueError`` at once, as the CPU
-    backend does. On a CUDA device the check is asynchronous, so that ``step()`` never waits for
-    the GPU: the rows with NaN or inf are ignored on the device (those worlds keep their previous
-    control and last action, as a resetting world does, and step on), and the ``ValueError``
-    ("actions contain NaN or inf (envs [...]) at step k") is raised by a later ``step()`` call,
-    the first that finds the check of step k finished, or at the latest by the next ``reset()``,
-    which waits for it. It is raised once; the env stays usable.
+    def __init__(self, torch, device):
+        self._torch, self.device = torch, device
+        self.bool, self.int64 = torch.bool, torch.int64
+        self.float = self.float32 = torch.float32  # progress and reward in float32 too
 
-    Physics blow-ups (non-finite ``qpos``/``qvel`` after a step) put that world back in the initial
-    state of its current episode, on the device; its episode clock runs on (``info["physics_reset"]``
-    marks it; on this backend the key is always there, a device tensor).
-    """
+    def actions(self, actions):
+        """Actions as the physics takes them: float32 on the device."""
+        return self._torch.as_tensor(actions, device=self.device, dtype=self._torch.float32)
 
-    _is_warp = True
-    metadata = dict(FrankaVectorEnv.metadata, backend="warp", array_namespace="torch", zero_copy=True)
+    def asarray(self, x):
+        """Float values as float32 on the device (host arrays rounded to float32 on the host)."""
+        if isinstance(x, np.ndarray):
+            x = np.asarray(x, dtype=np.float32)
+        return self._torch.as_tensor(x, device=self.device, dtype=self._torch.float32)
 
-    def __init__(self, task, num_envs=1, *, device=None, nconmax=NCONMAX, njmax=NJMAX, stream_priority=0, **kwargs):
-        kwargs.pop("backend", None)
+    def index(self, x):
+        """Host indices on the device; a single index as a plain int (no index tensor)."""
+        if np.ndim(x) == 0:
+            return int(x)
+        return self._torch.as_tensor(x, dtype=self._torch.long, device=self.device)
+
+    @staticmethod
+    def to_numpy(x) -> np.ndarray:
+        return x.cpu().numpy()
+
+    def zeros(self, shape, dtype):
+        return self._torch.zeros(shape, dtype=dtype, device=self.device)
+
+    def zeros_like(self, x):
+        return self._torch.zeros_like(x)
+
+    @staticmethod
+    def copy(x):
+        return x.clone()
+
+    @staticmethod
+    def astype(x, dtype):
+        return x.to(dtype)
+
+    def where(self, cond, x, y):
+        return self._torch.where(cond, x, y)
+
+    def clip(self, x, lo, hi):
+        if isinstance(lo, float) and isinstance(hi, float):
+            return x.clamp(lo, hi)
+        return self._torch.minimum(self._torch.maximum(x, lo), hi)
+
+    def cat(self, parts):
+        """Concatenation along the last axis of (N, k) tensors."""
+        return self._torch.cat(parts, dim=1)
+
+    @staticmethod
+    def finite_rows(a):
+        return a.isfinite().all(dim=1)
+
+
+class WarpPhysics(Physics):
+    """Backend ``warp``: every env a world of one MuJoCo Warp model (module docstring). Options:
+    ``device`` ("cuda" when available, else "cpu"; any torch/warp device string such as
+    "cuda:1"), ``nconmax``/``njmax`` (contact and constraint-row capacity per world),
+    ``stream_priority`` (CUDA: the priority of the physics' own stream, 0 the default or -1 high;
+    with other work on the GPU, a high-priority env's physics kernels are scheduled first
+    whenever the GPU has a free SM). On a CUDA device ``asynchronous``: the env's action check
+    then never waits for the GPU."""
+
+    OPTIONS = ("device", "nconmax", "njmax", "stream_priority")
+
+    def __init__(self, model, num_envs, *, frame_skip, width, height, device=None, nconmax=NCONMAX, njmax=NJMAX,
+                 stream_priority=0):
         if stream_priority not in (0, -1):
             raise ValueError(f"stream_priority must be 0 (default) or -1 (high), got {stream_priority!r}")
         self._stream_priority = int(stream_priority)
@@ -181,21 +229,25 @@ class WarpVectorEnv(FrankaVectorEnv):
         self._nconmax, self._njmax = int(nconmax), int(njmax)
         if self._nconmax < 1 or self._njmax < 1:
             raise ValueError("nconmax and njmax (per world) must be >= 1")
-        super().__init__(task, num_envs, backend="warp", **kwargs)
-        self.metadata["device"] = str(self.device)
+        self.model, self.num_envs, self.frame_skip = model, int(num_envs), int(frame_skip)
+        self.width, self.height = int(width), int(height)
+        self.xp = TorchArrays(torch, self.device)
+        self.metadata = {"backend": "warp", "array_namespace": "torch", "zero_copy": True,
+                         "device": str(self.device)}
+        self._init_device()
 
     # ------------------------------------------------------------------------------ setup
-    def _init_backend(self, num_threads=None, **_):
+    def _init_device(self):
         wp, mjw, torch = self._wp, self._mjw, self._torch
         wp.init()
         wdev = "cpu" if self.device.type == "cpu" else f"cuda:{self.device.index or 0}"
         self._wdev = wp.get_device(wdev)
         n, m = self.num_envs, self.model
-        self._host = mujoco.MjData(m)  # scratch data on the host: initial states are drawn into it
-        mujoco.mj_forward(m, self._host)
+        host = mujoco.MjData(m)  # the initial data that put_data copies into every world
+        mujoco.mj_forward(m, host)
         with wp.ScopedDevice(self._wdev):
             self._m = mjw.put_model(m)
-            self._d = mjw.put_data(m, self._host, nworld=n, nconmax=self._nconmax, njmax=self._njmax)
+            self._d = mjw.put_data(m, host, nworld=n, nconmax=self._nconmax, njmax=self._njmax)
             # the initial state of each world's current episode (a blow-up restarts from it)
             self._init_qpos_wp = wp.zeros((n, m.nq), dtype=wp.float32)
             self._init_ctrl_wp = wp.zeros((n, m.nu), dtype=wp.float32)
@@ -223,26 +275,13 @@ class WarpVectorEnv(FrankaVectorEnv):
         self._init_mocap = t(self._init_mocap_wp)
         self._blown = t(self._blown_wp)
         dev = self.device
-        self._elapsed = torch.zeros(n, dtype=torch.int64, device=dev)
-        self._needs_reset = torch.zeros(n, dtype=torch.bool, device=dev)
-        # host mirror of the episode clocks: exact, since every episode lasts max_episode_steps
-        # (no task terminates; a blow-up does not restart the clock). NextStep resets read it.
-        self._elapsed_host = np.zeros(n, dtype=np.int64)
-        self._needs_reset_host = np.zeros(n, dtype=bool)
-        self._no_world = torch.zeros(n, dtype=torch.bool, device=dev)  # never written
         self._last_action = torch.zeros((n, 8), dtype=torch.float32, device=dev)
         self._last_action_wp = wp.from_torch(self._last_action)
-        self._goal = torch.zeros((n, 3), dtype=torch.float32, device=dev)
-        self._home = torch.as_tensor(self.home_qpos, dtype=torch.float32, device=dev)
-        self._scale = torch.as_tensor(panda.ACTION_SCALE, dtype=torch.float32, device=dev)
-        self._lo = torch.as_tensor(self._q_lo, dtype=torch.float32, device=dev)
-        self._hi = torch.as_tensor(self._q_hi, dtype=torch.float32, device=dev)
         self._graph = None
         self._graph_conditional = False
         self._stream = None
-        self._nsteps = 0  # step() calls so far (names the step of a late NaN report)
-        self._async_nan = self.device.type == "cuda"
-        if self._async_nan:
+        self.asynchronous = self.device.type == "cuda"
+        if self.asynchronous:
             # warp works on a stream of its own (CUDA graphs cannot be captured on torch's legacy
             # default stream); events order it after torch's writes and torch's reads after it
             try:
@@ -251,12 +290,10 @@ class WarpVectorEnv(FrankaVectorEnv):
                 warnings.warn("warp backend: this warp has no stream priorities; stream_priority ignored")
                 self._stream = wp.Stream(self._wdev)
             self._stream_t = wp.stream_to_torch(self._stream)
-            # asynchronous NaN check: per world, the first step whose action was not finite
-            # (-1: none), copied each step into pinned host memory behind an event
-            self._bad_step = torch.full((n,), -1, dtype=torch.int64, device=dev)
-            self._bad_host = torch.full((n,), -1, dtype=torch.int64).pin_memory()
-            self._bad_event = torch.cuda.Event()
-            self._bad_pending = False
+
+    @property
+    def last_action(self):
+        return self._last_action
 
     @contextlib.contextmanager
     def _scoped(self):
@@ -350,239 +387,64 @@ class WarpVectorEnv(FrankaVectorEnv):
             if not self._graph_conditional:  # fallback: the host reads the flag (a wait)
                 wp.capture_if(self._any_blown, on_true=self._restore_blown)
 
-    # ------------------------------------------------------------------------------ state
-    def _state(self, datas=None, goal=None):
-        if datas is not None:  # host MjData (model indexing at construction)
-            return super()._state(datas, goal)
-        qpos, qvel, sites = self._qpos, self._qvel, self._site_xpos
-        s = State(
-            site_pos=sites[:, self._site_ids_t],
-            qpos=qpos[:, self._task_qadr_t],
-            qvel=qvel[:, self._task_dadr_t],
-            ee=sites[:, self._grip_site_i],
-            grip=qpos[:, self._finger_qadr_i],
-            goal=self._goal if goal is None else goal,
-            free_qvel=qvel[:, self._free_dadr_t],
-        )
-        return s, qpos, qvel
-
-    def _index_model(self):
-        super()._index_model()
-        torch = self._torch
-        dev = self.device
-        self._site_ids_t = torch.as_tensor(self._site_ids, dtype=torch.long, device=dev)
-        self._task_qadr_t = torch.as_tensor(self._task_qadr, dtype=torch.long, device=dev)
-        self._task_dadr_t = torch.as_tensor(self._task_dadr, dtype=torch.long, device=dev)
-        self._arm_qadr_t = torch.as_tensor(self._arm_qadr, dtype=torch.long, device=dev)
-        self._arm_dadr_t = torch.as_tensor(self._arm_dadr, dtype=torch.long, device=dev)
-        self._free_dadr_t = torch.as_tensor(self._free_dadr, dtype=torch.long, device=dev)
-        # plain ints index without building an index tensor on the host
-        self._grip_site_i, self._finger_qadr_i = int(self._grip_site), int(self._finger_qadr)
-
-    def _observe(self):
-        torch = self._torch
-        s, qpos, qvel = self._state()
-        obs = torch.cat(
-            [
-                qpos[:, self._arm_qadr_t],
-                qvel[:, self._arm_dadr_t],
-                s.grip[:, None],
-                s.ee,
-                self.task.object_obs(s),
-                self._last_action,
-            ],
-            dim=1,
-        ).float()
-        return obs, self.task.success(s).bool(), self.task.progress(s).float()
-
-    def _mirror_matches(self) -> bool:
-        """Whether the host's episode clocks equal the device's (reads the device: for tests)."""
-        return bool(np.array_equal(self._elapsed.cpu().numpy(), self._elapsed_host))
-
-    # ------------------------------------------------------------------------------ reset
-    def _reset_worlds(self, idx: np.ndarray):
-        """Give the worlds ``idx`` (host int array) fresh initial states, on the device. (A rare
-        path: it copies from pageable host memory and runs an uncaptured ``forward``, so it
-        waits for the device.)"""
-        idx = np.asarray(idx, dtype=np.int64)
-        if len(idx) == 0:
-            return
+    # ------------------------------------------------------------------------------ interface
+    def load(self, idx, qpos, ctrl, mocap):
+        """Masked, per world, on the device: ``reset_data`` with a world mask, then a scatter of
+        the new initial states into the worlds being reset, then ``forward``. (A rare path: it
+        copies from pageable host memory and runs an uncaptured ``forward``, so it waits for the
+        device.)"""
         torch, mjw, wp = self._torch, self._mjw, self._wp
-        m, h = self.model, self._host
-        k = len(idx)
-        qpos = np.empty((k, m.nq), np.float32)
-        ctrl = np.empty((k, m.nu), np.float32)
-        mocap = np.empty((k, m.nmocap, 3), np.float32)
-        goal = np.empty((k, 3), np.float32)
-        for j, i in enumerate(idx):
-            goal[j] = self._initial_state(h, self._rngs[int(i)])
-            qpos[j], ctrl[j], mocap[j] = h.qpos, h.ctrl, h.mocap_pos
-        dev = self.device
+        m, dev = self.model, self.device
         mask = torch.zeros(self.num_envs, dtype=torch.bool, device=dev)
         ti = torch.as_tensor(idx, dtype=torch.long, device=dev)
         mask[ti] = True
         with self._scoped():
             wp.copy(self._reset_mask_wp, wp.from_torch(mask))
             mjw.reset_data(self._m, self._d, reset=self._reset_mask_wp)
-        qpos_t, ctrl_t = torch.as_tensor(qpos, device=dev), torch.as_tensor(ctrl, device=dev)
+        qpos_t = torch.as_tensor(np.asarray(qpos, np.float32), device=dev)
+        ctrl_t = torch.as_tensor(np.asarray(ctrl, np.float32), device=dev)
         self._qpos[ti] = qpos_t
         self._qvel[ti] = 0.0
         self._ctrl[ti] = ctrl_t
         self._init_qpos[ti], self._init_ctrl[ti] = qpos_t, ctrl_t
         if m.nmocap:
-            mocap_t = torch.as_tensor(mocap, device=dev)
+            mocap_t = torch.as_tensor(np.asarray(mocap, np.float32), device=dev)
             self._mocap_pos[ti] = mocap_t
             self._init_mocap[ti] = mocap_t
-        self._goal[ti] = torch.as_tensor(goal, device=dev)
-        self._elapsed[ti] = 0
         self._last_action[ti] = 0.0
-        self._needs_reset[ti] = False
-        self._elapsed_host[idx] = 0
-        self._needs_reset_host[idx] = False
         with self._scoped():
             mjw.forward(self._m, self._d)
 
-    def _reset_one(self, i: int):
-        self._reset_worlds(np.array([i]))
-
-    def _reset_many(self, idx: np.ndarray):
-        self._reset_worlds(np.asarray(idx))
-
-    def reset(self, *, seed=None, options=None):
-        """As ``FrankaVectorEnv.reset``; on CUDA it first waits for the asynchronous check of the
-        actions of earlier steps and raises its ``ValueError`` if one was not finite."""
-        self._raise_late_nan(wait=True)
-        return super().reset(seed=seed, options=options)
-
-    # ------------------------------------------------------------------------------ step
-    def _check_action(self, actions):
-        """Actions as a (num_envs, 8) float32 tensor on the device, clipped to [-1, 1], and the
-        per-world mask of finite rows (None where the check is immediate and raises)."""
+    def apply(self, actions, q_target, grip, keep):
         torch = self._torch
-        a = torch.as_tensor(actions, device=self.device, dtype=torch.float32)
-        if tuple(a.shape) != (self.num_envs, 8):
-            if self.num_envs == 1 and tuple(a.shape) == (8,):
-                a = a[None]
-            else:
-                raise ValueError(f"actions must have shape ({self.num_envs}, 8), got {tuple(a.shape)}")
-        finite = torch.isfinite(a).all(dim=1)
-        if not self._async_nan:
-            if not bool(finite.all()):
-                bad = torch.nonzero(~finite).flatten().tolist()
-                raise ValueError(f"actions contain NaN or inf (envs {bad})")
-            return a.clamp(-1.0, 1.0), None
-        # CUDA: remember the step of each world's first non-finite action on the device and send
-        # that record to pinned host memory; a later call reads it once its event has completed
-        self._raise_late_nan(wait=False)
-        first = (~finite) & (self._bad_step < 0)
-        self._bad_step.copy_(torch.where(first, self._nsteps, self._bad_step))
-        self._bad_host.copy_(self._bad_step, non_blocking=True)
-        self._bad_event.record(torch.cuda.current_stream(self.device))
-        self._bad_pending = True
-        a = torch.where(finite[:, None], a, torch.zeros_like(a)).clamp(-1.0, 1.0)
-        return a, finite
-
-    def _raise_late_nan(self, wait: bool):
-        """CUDA: raise the ``ValueError`` of an earlier step whose actions were not finite, once
-        its check has reached the host (``wait``: wait for it; else only if it already has)."""
-        if not self._async_nan or not self._bad_pending:
-            return
-        if wait:
-            self._bad_event.synchronize()
-        elif not self._bad_event.query():
-            return
-        self._bad_pending = False  # the copy has landed and no later one is queued
-        rec = self._bad_host.numpy()
-        if (rec < 0).all():
-            return
-        step = int(rec[rec >= 0].min())
-        envs = np.flatnonzero(rec == step).tolist()
-        rec[:] = -1
-        self._bad_step.fill_(-1)  # raised once; the env stays usable
-        raise ValueError(
-            f"actions contain NaN or inf (envs {envs}) at step {step} (counting step() calls from 0; "
-            f"this is step {self._nsteps}: on CUDA the check is asynchronous, and those rows were "
-            "ignored: the worlds kept their previous control)"
-        )
-
-    def step(self, actions):
-        torch = self._torch
-        if not self._ever_reset:
-            raise RuntimeError("call reset() before step()")
-        a, finite = self._check_action(actions)
-        self._nsteps += 1
-        n = self.num_envs
-        # worlds whose step is only their reset (NextStep): from the host mirror, no device read
-        if self.autoreset_mode == AutoresetMode.NEXT_STEP:
-            idx = np.flatnonzero(self._needs_reset_host)
-        else:
-            idx = np.zeros(0, dtype=np.int64)
-        resetting_h = np.zeros(n, dtype=bool)
-        resetting_h[idx] = True
-        if len(idx):  # rare: once per episode, all worlds together
-            self._reset_worlds(idx)
-            ti = torch.as_tensor(idx, dtype=torch.long, device=self.device)
-            resetting = torch.zeros(n, dtype=torch.bool, device=self.device)
-            resetting[ti] = True
-        else:
-            resetting = self._no_world
-        keep = ~resetting if finite is None else finite & ~resetting
-        q_target = torch.minimum(torch.maximum(self._home + a[:, :7] * self._scale, self._lo), self._hi)
-        grip = torch.where(a[:, 7] > 0, panda.FINGER_CLOSED, panda.FINGER_OPEN).to(torch.float32)
-        ctrl = torch.cat([q_target, grip[:, None]], dim=1)
+        ctrl = torch.cat([q_target, grip.to(torch.float32)[:, None]], dim=1)
         self._ctrl.copy_(torch.where(keep[:, None], ctrl, self._ctrl))
-        self._last_action.copy_(torch.where(keep[:, None], a, self._last_action))
-        # worlds being reset this step are restored after the shared physics step
-        if len(idx):
-            saved = (self._qpos[ti].clone(), self._qvel[ti].clone())
+        self._last_action.copy_(torch.where(keep[:, None], actions, self._last_action))
+
+    def step(self, skip=None):
+        """Every world steps (one captured graph); the worlds in ``skip`` get their state back
+        after it. Returns the device's blow-up flags, always (reading them would wait).
+
+        The ``forward`` after a restore runs on every world: the other worlds' body and site
+        poses then match their current ``qpos``, where after ``mjw.step`` (and ``mj_step`` on
+        the CPU backend) they lag the last substep's integration, so in a step where only some
+        worlds reset, the others' gripper position can differ from the CPU backend's by one
+        substep of motion (a few mm)."""
+        if skip is not None:
+            saved = (self._qpos[skip].clone(), self._qvel[skip].clone())
         self._physics_all()  # includes the blow-up restore (zeroes those worlds' last action)
-        if len(idx):
-            self._qpos[ti], self._qvel[ti] = saved
+        if skip is not None:
+            self._qpos[skip], self._qvel[skip] = saved
             with self._scoped():
                 self._mjw.forward(self._m, self._d)
+        return self._blown
 
-        self._elapsed += (~resetting).long()
-        self._elapsed_host[~resetting_h] += 1
-        truncated_h = (self._elapsed_host >= self.max_episode_steps) & ~resetting_h
-        obs, success, progress = self._observe()
-        truncated = (self._elapsed >= self.max_episode_steps) & ~resetting
-        terminated = torch.zeros(n, dtype=torch.bool, device=self.device)
-        reward = torch.zeros(n, dtype=torch.float32, device=self.device)
-        blowup = self._blown & ~resetting  # physics blow-ups: back at their episode's start
-        info = {"success": success, "progress": progress,
-                "physics_reset": blowup, "_physics_reset": blowup.clone()}
-        if self.autoreset_mode == AutoresetMode.NEXT_STEP:
-            self._needs_reset = truncated | terminated
-            self._needs_reset_host = truncated_h
-        elif self.autoreset_mode == AutoresetMode.SAME_STEP and truncated_h.any():
-            done = truncated | terminated
-            info["final_obs"] = torch.where(done[:, None], obs, torch.zeros_like(obs))
-            info["_final_obs"] = done.clone()
-            info["final_info"] = {
-                "success": success & done, "_success": done.clone(),
-                "progress": torch.where(done, progress, torch.zeros_like(progress)),
-                "_progress": done.clone(),
-            }
-            info["_final_info"] = done.clone()
-            self._reset_worlds(np.flatnonzero(truncated_h))
-            obs2, success2, progress2 = self._observe()
-            obs = torch.where(done[:, None], obs2, obs)
-            success = torch.where(done, success2, success)
-            progress = torch.where(done, progress2, progress)
-            info["success"], info["progress"] = success, progress
-        return obs, reward, terminated, truncated, info
-
-    def state(self) -> State:
-        return self._state()[0]
-
-    def joint_targets(self, actions):
-        torch = self._torch
-        a = torch.as_tensor(actions, device=self.device, dtype=torch.float32)
-        return torch.minimum(torch.maximum(self._home + a[:, :7] * self._scale, self._lo), self._hi)
+    def batch(self):
+        return self._qpos, self._qvel, self._site_xpos
 
     # ------------------------------------------------------------------------------ render
     def _init_renderer(self):
-        wp, mjw, torch = self._wp, self._mjw, self._torch
+        wp, mjw = self._wp, self._mjw
         cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "task_cam")
         with self._scoped():
             self._rc = mjw.create_render_context(
@@ -596,22 +458,8 @@ class WarpVectorEnv(FrankaVectorEnv):
         self._cam_index = 0
 
     def render(self):
-        """gymnasium's vector convention (see ``FrankaVectorEnv.render``): a tuple of
-        ``num_envs`` numpy frames (height, width, 3) uint8. Here they are views of one host copy
-        of the batch (one device-to-host transfer per call), because gymnasium's wrappers turn
-        frames into numpy arrays; ``render_batch()`` keeps the batch on the device, no copy."""
-        batch = self.render_batch()
-        return None if batch is None else tuple(batch.cpu().numpy())
-
-    def render_batch(self):
-        """Frames of every world, (num_envs, height, width, 3) uint8 torch tensor on the env's
-        device, or None without render_mode. What train/ reads: one ray-tracing call, no copy to
-        the host."""
-        if self.render_mode is None:
-            import gymnasium as gym
-
-            gym.logger.warn("render() called without render_mode='rgb_array'; returning None")
-            return None
+        """MuJoCo Warp's batch ray tracer: the task camera of every world, a (N, height, width, 3)
+        uint8 tensor on the device (one ray-tracing call, no copy to the host)."""
         if getattr(self, "_rc", None) is None:
             self._init_renderer()
         mjw = self._mjw
@@ -621,6 +469,31 @@ class WarpVectorEnv(FrankaVectorEnv):
             mjw.get_rgb(self._rc, self._cam_index, self._rgb_wp)
         return (self._rgb_t.clamp(0.0, 1.0) * 255.0 + 0.5).to(self._torch.uint8)
 
-    def close_extras(self, **kwargs):
+    def close(self):
         self._rc = None
         self._graph = None
+
+
+class WarpVectorEnv(FrankaVectorEnv):
+    """``FrankaVectorEnv`` with the warp physics (``backend="warp"``; the same as
+    ``FrankaVectorEnv(task, num_envs, backend="warp", ...)``). Extra kwargs (``WarpPhysics``):
+    ``device``, ``nconmax``/``njmax``, ``stream_priority``.
+
+    Non-finite actions: on warp's CPU device ``step()`` raises ``ValueError`` at once, as the CPU
+    backend does. On a CUDA device the check is asynchronous, so that ``step()`` never waits for
+    the GPU: the rows with NaN or inf are ignored on the device (those worlds keep their previous
+    control and last action, as a resetting world does, and step on), and the ``ValueError``
+    ("actions contain NaN or inf (envs [...]) at step k") is raised by a later ``step()`` call,
+    the first that finds the check of step k finished, or at the latest by the next ``reset()``,
+    which waits for it. It is raised once; the env stays usable.
+
+    Physics blow-ups (non-finite ``qpos``/``qvel`` after a step) put that world back in the initial
+    state of its current episode, on the device; its episode clock runs on (``info["physics_reset"]``
+    marks it; on this backend the key is always there, a device tensor).
+    """
+
+    metadata = dict(FrankaVectorEnv.metadata, backend="warp", array_namespace="torch", zero_copy=True)
+
+    def __init__(self, task, num_envs=1, **kwargs):
+        kwargs.pop("backend", None)
+        super().__init__(task, num_envs, backend="warp", **kwargs)
