@@ -152,13 +152,13 @@ def build_ensemble(config: dict, state: dict, device):
     checkpoint's weights."""
     from reward_model import RewardEnsemble
 
-    convs = config.get("reward_convs", "auto")
+    import fast
+
+    # the recorded speed fields that shape the model (config.json's "speed" dict, or the flat
+    # flags of runs from before it); nothing is compiled or captured: the audit only scores
     ens = RewardEnsemble(3, IMAGE_SIZE, lr=config.get("reward_lr", 3e-4), device=device,
-                         bf16_inference=bool(config.get("reward_bf16", False)), cuda_graphs=False,
-                         channels_last=bool(config.get("reward_channels_last", False)),
-                         grouped={"grouped": True, "per-member": False}.get(convs), gemm=convs == "gemm",
-                         first_layer_channels=int(config.get("reward_first_layer_channels", 3) or 3),
-                         output=state["reward"].get("output", config.get("reward_output", "tanh")))
+                         output=state["reward"].get("output", config.get("reward_output", "tanh")),
+                         cuda_graphs=False, compile=False, **fast.reward_model_fields(config))
     load_weights(ens.net, state["reward"]["net"])
     ens.rounds_trained = int(state["reward"].get("rounds_trained", 0))
     ens.offset = float(state["reward"].get("offset", 0.0))
@@ -178,7 +178,7 @@ def build_policy(config: dict, state: dict, env, device):
         if config.get(k) is not None:
             setattr(args, k, config[k])
     agent = sac.SAC(env.single_observation_space.shape[0], env.single_action_space.shape[0],
-                    sac.sac_config_from_args(args), device, cuda_graphs=False)
+                    sac.sac_config_from_args(args), device, cuda_graphs=False, compile=False)
     load_weights(agent.actor, state["sac"]["actor"])
     return agent
 

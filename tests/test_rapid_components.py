@@ -358,7 +358,7 @@ pytest.importorskip("franka_pref_envs")
 
 TINY = ["--env", "FrankaOpenDrawer-v0", "--pairs-per-round", "6", "--eval-episodes", "2", "--eval-envs", "2",
         "--batch-size", "16", "--first-updates", "2", "--replay-capacity", "1500", "--reward-epochs", "1",
-        "--reward-batch", "16", "--relabel-batch", "512", "--anchors", "64", "--candidates", "300",
+        "--reward-batch", "16", "--anchors", "64", "--candidates", "300",
         "--pool-size", "10", "--device", "cpu", "--no-progress-bar", "--no-tensorboard", "--labeler", "oracle"]
 PARALLEL = ["--seed-steps", "250", "--query-every", "150", "--total-steps", "700", "--eval-every", "10000"]
 SINGLE = ["--seed-steps", "60", "--query-every", "40", "--total-steps", "140", "--eval-every", "10000"]

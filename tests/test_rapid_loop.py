@@ -234,11 +234,12 @@ def test_labeler_stop_then_resume(tmp_path, monkeypatch):
 
 
 def test_async_labels_same_rounds_less_waiting(tmp_path):
-    """--async-labels: the same rounds, pairs and labels as the synchronous loop, the labeller's
+    """async_labels (SpeedConfig; rapid.py --fast-schedule turns it on): the same rounds, pairs and
+    labels as the synchronous loop, the labeller's
     (simulated) latency overlapped with rollout and SAC instead of stalling them."""
     common = TINY + ["--total-steps", "600", "--max-feedback", "36", "--oracle-latency", "0.4"]
     sync = rapid.main(common + ["--run-dir", str(tmp_path / "sync")])
-    asyn = rapid.main(common + ["--run-dir", str(tmp_path / "async"), "--async-labels"])
+    asyn = rapid.main(common + ["--run-dir", str(tmp_path / "async")], speed={"async_labels": True})
     assert sync["complete"] and asyn["complete"]
     assert asyn["labels"] == sync["labels"] == 36 and asyn["label_rounds"] == sync["label_rounds"] == 5
     rounds = [e for e in _jsonl(tmp_path / "async" / "events.jsonl") if e["event"] == "label_round"]
@@ -255,29 +256,34 @@ def test_async_labels_same_rounds_less_waiting(tmp_path):
 
 
 def test_kill_and_resume_with_async_labels(tmp_path):
-    """kill -9 while rounds are labelled in the background: resume reuses every stored answer."""
+    """kill -9 while rounds are labelled in the background (--fast-schedule: async labels, and the
+    evaluation overlapped, so the first checkpoint lands ~250 env steps after step 300): resume
+    keeps the switch and reuses every stored answer."""
     run = tmp_path / "run"
-    args = TINY + ["--total-steps", "900", "--run-dir", str(run), "--async-labels"]
-    first = _run(args + ["--debug-kill-after-round", "3"])
+    args = TINY + ["--total-steps", "900", "--run-dir", str(run), "--fast-schedule"]
+    first = _run(args + ["--debug-kill-after-round", "5"])
     assert first.returncode == -9, first.stderr[-2000:]
+    assert json.loads((run / "checkpoint.json").read_text())["env_steps"] < 700   # rounds after it are replayed
     before = _jsonl(run / "labels.jsonl")
-    assert sorted({r["round"] for r in before}) == [0, 1, 2, 3] and len(before) == 32
+    assert sorted({r["round"] for r in before}) == [0, 1, 2, 3, 4, 5] and len(before) == 48
     second = _run(["--resume", str(run)])
     assert second.returncode == 0, second.stderr[-3000:]
     labels = _jsonl(run / "labels.jsonl")
     keys = [(r["round"], r["pair"]) for r in labels]
-    assert len(keys) == len(set(keys)) and labels[:32] == before
+    assert len(keys) == len(set(keys)) and labels[:48] == before
+    rounds = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "label_round"]
+    assert rounds[-1]["async"] is True          # the resumed process kept --fast-schedule
     summary = json.loads((run / "summary.json").read_text())
     assert summary["complete"] and summary["labeler_calls"] == len(labels) == summary["labels"]
 
 
 def test_overlapped_evaluation_gives_the_same_run(tmp_path):
-    """--overlap-eval plays each evaluation one env step per loop iteration alongside training
+    """overlap_eval (SpeedConfig; in --fast-schedule) plays each evaluation one env step per loop iteration alongside training
     (a frozen copy of the policy, no random numbers drawn): the same metrics records (under the
     env steps they evaluated) and the same final policy as evaluating on the spot."""
     base = TINY + ["--total-steps", "900", "--max-feedback", "36"]
     rapid.main(base + ["--run-dir", str(tmp_path / "now")])
-    rapid.main(base + ["--run-dir", str(tmp_path / "overlap"), "--overlap-eval"])
+    rapid.main(base + ["--run-dir", str(tmp_path / "overlap")], speed={"overlap_eval": True})
     now, overlap = (_jsonl(tmp_path / d / "metrics.jsonl") for d in ("now", "overlap"))
     assert [r["env_steps"] for r in now] == [300, 600, 900] == [r["env_steps"] for r in overlap]
     for a, b in zip(now, overlap):
@@ -290,15 +296,15 @@ def test_overlapped_evaluation_gives_the_same_run(tmp_path):
 
 
 def test_overlapped_reward_update_lands_later_and_complete(tmp_path):
-    """--overlap-reward: each round's reward update (after the first labelling) is advanced
+    """overlap_reward (SpeedConfig, set from train/bench.py): each round's reward update (after the first labelling) is advanced
     alongside rollout and lands some env steps later; every round gets exactly one update, in
     order; the update budget is untouched; at the end the scoring copy holds the trained weights
     and every stored reward is the final model's reward of its image (the entries stored while
     an update was in flight were scored again)."""
     base = TINY + ["--total-steps", "900", "--max-feedback", "48"]
     plain = rapid.main(base + ["--run-dir", str(tmp_path / "plain")])
-    args = rapid.parse_args(base + ["--run-dir", str(tmp_path / "over"), "--overlap-reward"])
-    trainer = rapid.Trainer(args)
+    args = rapid.parse_args(base + ["--run-dir", str(tmp_path / "over")])
+    trainer = rapid.Trainer(args, speed={"overlap_reward": True})
     over = trainer.train()
     assert over["complete"] and over["sac_updates"] == plain["sac_updates"] > 0
     assert over["label_rounds"] == plain["label_rounds"] == 6
@@ -321,23 +327,29 @@ def test_overlapped_reward_update_lands_later_and_complete(tmp_path):
 
 
 def test_profile_window_writes_tables_and_trace(tmp_path):
-    """--profile-steps START:STOP records torch.profiler over that window of env steps only."""
+    """profile_steps START:STOP (train/bench.py --profile-steps) records torch.profiler over that
+    window of env steps only."""
     import gzip
     run = tmp_path / "prof"
-    rapid.main(TINY + ["--total-steps", "400", "--max-feedback", "16", "--profile-steps", "250:300",
-                       "--run-dir", str(run)])
+    rapid.main(TINY + ["--total-steps", "400", "--max-feedback", "16", "--run-dir", str(run)],
+               speed={"profile_steps": "250:300"})
     text = (run / "profile.txt").read_text()
     assert text.startswith("env steps 250..300") and "aten::" in text
     trace = json.loads(gzip.open(run / "profile.json.gz").read())
     assert trace["traceEvents"] and not (run / "profile.json").exists()
     ev = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "profile"]
     assert ev == [{"event": "profile", "from_steps": 250, "to_steps": 300}]
+    import bench
+
     with pytest.raises(SystemExit):
-        rapid.parse_args(["--profile-steps", "300:200"])
+        bench.main(["--parts", "loop", "--profile-steps", "300:200"])
+    with pytest.raises(SystemExit):             # no longer a flag of rapid.py
+        rapid.parse_args(["--profile-steps", "250:300"])
 
 
 def test_overlapped_updates_see_the_buffer_before_the_step(tmp_path, monkeypatch):
-    """--overlap-updates: each iteration's SAC updates are queued before its env step and sample
+    """overlap_updates (SpeedConfig; in --fast-schedule): each iteration's SAC updates are queued
+    before its env step and sample
     the buffer without that step's transitions; the update budget is the same as without it."""
     import replay
     import sac
@@ -357,7 +369,7 @@ def test_overlapped_updates_see_the_buffer_before_the_step(tmp_path, monkeypatch
     plain = rapid.main(base + ["--run-dir", str(tmp_path / "plain")])
     monkeypatch.setattr(sac.SAC, "queue_updates", queued)
     monkeypatch.setattr(replay.ReplayBuffer, "add", added)
-    over = rapid.main(base + ["--run-dir", str(tmp_path / "over"), "--overlap-updates"])
+    over = rapid.main(base + ["--run-dir", str(tmp_path / "over")], speed={"overlap_updates": True})
     assert over["complete"] and over["sac_updates"] == plain["sac_updates"] > 0
     calls = [i for i, t in enumerate(trace) if t[0] == "updates"]
     assert len(calls) > 100
@@ -371,13 +383,16 @@ def test_overlapped_updates_see_the_buffer_before_the_step(tmp_path, monkeypatch
 
 
 def test_stream_priorities_change_nothing_on_the_cpu(tmp_path):
-    """--stream-priorities is a CUDA scheduling hint: on the CPU no stream is made and the run is
-    the same run (same metrics, same stored rewards) as without it."""
+    """stream_priorities is a CUDA scheduling hint (on by default there): on the CPU no stream is
+    made and the run is the same run (same metrics, same stored rewards) as without it."""
+    import fast
+
     base = TINY + ["--total-steps", "400", "--max-feedback", "16"]
-    assert rapid.parse_args(base).stream_priorities     # on by default
-    plain = rapid.main(base + ["--run-dir", str(tmp_path / "plain"), "--no-stream-priorities"])
-    trainer = rapid.Trainer(rapid.parse_args(base + ["--run-dir", str(tmp_path / "prio"), "--stream-priorities"]))
-    assert trainer._loop_stream is None and trainer.agent.stream_priority == 0
+    assert fast.SpeedConfig.for_device(torch.device("cuda")).stream_priorities     # on by default on CUDA
+    plain = rapid.main(base + ["--run-dir", str(tmp_path / "plain")], speed={"stream_priorities": False})
+    trainer = rapid.Trainer(rapid.parse_args(base + ["--run-dir", str(tmp_path / "prio")]),
+                            speed={"stream_priorities": True})
+    assert trainer.streams.loop is None and trainer.agent.stream_priority == 0
     prio = trainer.train()
     assert prio["sac_updates"] == plain["sac_updates"] and prio["gpu_queue"] is None
     strip = lambda m: {k: v for k, v in m.items() if k != "wall_s"}  # noqa: E731

@@ -105,7 +105,7 @@ def test_state_dict_roundtrip():
     assert torch.allclose(ens.reward(imgs), other.reward(imgs))
 
 
-# CUDA's grouped convolutions, the CPU's per-member ones, and the matrix-product path (--reward-convs gemm)
+# CUDA's grouped convolutions, the CPU's per-member ones, and the matrix-product path (reward_convs="gemm")
 @pytest.mark.parametrize("grouped", [True, False, "gemm"])
 def test_stacked_network_equals_separate_members(grouped):
     """The stacked ensemble computes exactly what three separate RewardCNNs compute: on shared
@@ -198,7 +198,8 @@ def test_cuda_graph_training_matches_eager_on_cuda(gemm):
     for opt in ("sgd", "adam"):
         runs = []
         for graphs in (False, True):
-            ens = RewardEnsemble(3, 128, device="cuda", seed=7, cuda_graphs=graphs, gemm=gemm)
+            ens = RewardEnsemble(3, 128, device="cuda", seed=7, cuda_graphs=graphs, compile=False,
+                                 reward_convs="gemm" if gemm else "auto")
             if opt == "sgd":
                 ens.opt = torch.optim.SGD(ens.net.parameters(), lr=0.05)
             stats = ens.train_round(a, b, y, epochs=3, early_stop_acc=2.0, rng=np.random.default_rng(1))
@@ -215,15 +216,16 @@ def test_cuda_graph_training_matches_eager_on_cuda(gemm):
     not torch.cuda.is_available(), reason="needs CUDA"))])
 @pytest.mark.parametrize("layout", ["grouped", "per-member", "channels-last"])
 def test_fused_inference_computes_the_same_rewards(device, layout):
-    """--reward-fused-inference: scoring and pool features through cuDNN's fused convolution +
+    """SpeedConfig.reward_fused_inference (on by default on CUDA): scoring and pool features through cuDNN's fused convolution +
     bias + ReLU on CUDA give the plain path's numbers (rounding aside); on the CPU the flag
     falls back to the plain path; training (autograd) never takes the fused kernels, so a
     fused ensemble still trains to the same parameters."""
     rng = np.random.default_rng(3)
     imgs = torch.as_tensor(rng.integers(0, 256, (37, 128, 128, 3), dtype=np.uint8), device=device)
-    kw = dict(grouped=False if layout == "per-member" else None, channels_last=layout == "channels-last")
-    plain = RewardEnsemble(3, 128, device=device, seed=2, **kw)
-    fused = RewardEnsemble(3, 128, device=device, seed=2, fused_inference=True, **kw)
+    kw = dict(reward_convs="per-member" if layout == "per-member" else "auto",
+              reward_channels_last=layout == "channels-last")
+    plain = RewardEnsemble(3, 128, device=device, seed=2, reward_fused_inference=False, **kw)
+    fused = RewardEnsemble(3, 128, device=device, seed=2, reward_fused_inference=True, **kw)
     for ens in (plain, fused):   # heads with real weights, so the rewards are not ~0
         with torch.no_grad():
             ens.net.head_w.normal_(0, 0.05, generator=torch.Generator(device=device).manual_seed(0))
@@ -239,7 +241,7 @@ def test_fused_inference_computes_the_same_rewards(device, layout):
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs CUDA"))])
 def test_round_job_polled_alongside_other_work_trains_like_train_round(device, monkeypatch):
-    """RewardEnsemble.start_round (rapid.py --overlap-reward): polled without waiting, one epoch
+    """RewardEnsemble.start_round (SpeedConfig.overlap_reward): polled without waiting, one epoch
     per call (on CUDA on a stream of its own while other work is queued on the current stream),
     it takes the same steps as train_round: the same stats and parameters, early stop
     included; an inference_copy keeps scoring with the weights it was made from."""
@@ -275,12 +277,12 @@ def test_round_job_polled_alongside_other_work_trains_like_train_round(device, m
 
 @pytest.mark.parametrize("gemm", [False, True], ids=["grouped", "gemm"])
 def test_bf16_training_path_learns(gemm):
-    """--reward-bf16-training: the grouped (CUDA) path's convolutions, or the gemm path's
+    """SpeedConfig.reward_bf16_training (rapid.py --fast-numerics): the grouped (CUDA) path's convolutions, or the gemm path's
     products, under bfloat16 autocast, run here on the CPU; it still learns the synthetic
     preference."""
     rng = np.random.default_rng(0)
     a, b, y = _brightness_pairs(128, rng)
-    ens = RewardEnsemble(3, 128, seed=0, bf16_training=True, gemm=gemm)
+    ens = RewardEnsemble(3, 128, seed=0, reward_bf16_training=True, reward_convs="gemm" if gemm else "auto")
     ens.net.grouped = True
     stats = ens.train_round(a, b, y, epochs=4, batch_size=64, rng=rng)
     assert stats["epochs"] >= 1 and np.isfinite(stats["loss"])
@@ -290,7 +292,7 @@ def test_bf16_training_path_learns(gemm):
 
 @pytest.mark.parametrize("channels", [4, 8])
 def test_zero_padded_first_layer_is_the_same_network(channels):
-    """--reward-first-layer-channels: the grouped path with each image's channels zero-padded
+    """SpeedConfig.reward_first_layer_channels: the grouped path with each image's channels zero-padded
     (and zero filter channels) computes the same outputs and gradients, shared and per member,
     in either memory layout."""
     torch.manual_seed(0)
@@ -317,7 +319,7 @@ def test_zero_padded_first_layer_is_the_same_network(channels):
 
 def test_gemm_path_rejects_first_layer_padding():
     with pytest.raises(ValueError, match="gemm"):
-        RewardEnsemble(3, 64, seed=0, gemm=True, first_layer_channels=4)
+        RewardEnsemble(3, 64, seed=0, reward_convs="gemm", reward_first_layer_channels=4)
 
 
 def test_conv_gemm_is_a_grouped_convolution_in_both_layouts():
@@ -338,7 +340,7 @@ def test_conv_gemm_is_a_grouped_convolution_in_both_layouts():
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not torch.cuda.is_available(), reason="needs CUDA"))])
 def test_compiled_adam_step_trains_like_the_plain_one(device, monkeypatch):
-    """compile_optimizer (rapid.py --compile): the Adam step through torch.compile (on the CPU the
+    """compile + compile_optimizer (SpeedConfig; on by default on CUDA): the Adam step through torch.compile (on the CPU the
     aot_eager backend, which traces like the GPU path without generating kernels; on CUDA inductor,
     inside the captured minibatch step) takes the same training round as the plain (fused) step;
     a checkpoint moves between the two keeping each one's Adam."""
@@ -349,8 +351,8 @@ def test_compiled_adam_step_trains_like_the_plain_one(device, monkeypatch):
     rng = np.random.default_rng(5)
     a, b, y = _brightness_pairs(80 if device == "cpu" else 200, rng)
     torch._dynamo.reset()
-    plain = RewardEnsemble(3, 128, seed=3, device=device)
-    compiled = RewardEnsemble(3, 128, seed=3, device=device, compile_optimizer=True,
+    plain = RewardEnsemble(3, 128, seed=3, device=device, compile=False)
+    compiled = RewardEnsemble(3, 128, seed=3, device=device, compile=True, compile_optimizer=True,
                               compile_backend="aot_eager" if device == "cpu" else None)
     assert compiled.compiled_optimizer and not plain.compiled_optimizer
     assert all(g["foreach"] for g in compiled.opt.param_groups)

@@ -95,7 +95,7 @@ def test_state_dict_roundtrip_and_schedule():
     assert s2.updates_for(1) == 1
 
 
-@pytest.mark.parametrize("overlap", [False, True], ids=["updates-after-step", "overlap-updates"])
+@pytest.mark.parametrize("overlap", [False, True], ids=["updates-after-step", "fast-schedule"])
 def test_standalone_script_on_real_env(tmp_path, overlap):
     pytest.importorskip("franka_pref_envs")
     run = tmp_path / "sac_run"
@@ -103,7 +103,7 @@ def test_standalone_script_on_real_env(tmp_path, overlap):
                         "--total-steps", "300", "--seed-steps", "100", "--eval-every", "150",
                         "--eval-episodes", "2", "--batch-size", "32", "--hidden", "32",
                         "--updates-per-step", "0.5", "--device", "cpu", "--run-dir", str(run),
-                        "--no-progress-bar"] + (["--overlap-updates"] if overlap else []))
+                        "--no-progress-bar"] + (["--fast-schedule"] if overlap else []))
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [m["env_steps"] for m in lines] == [150, 300]
     assert all(0.0 <= m["success"] <= 1.0 and m["episodes"] == 2 for m in lines)
@@ -309,7 +309,7 @@ def test_compiled_update_matches_the_eager_update():
     a = float(eager.update(_batch(32, obs_dim=6, act_dim=3, seed=9))["critic_loss"])
     torch.manual_seed(7)
     assert float(compiled.update(_batch(32, obs_dim=6, act_dim=3, seed=9))["critic_loss"]) == pytest.approx(a, rel=1e-5)
-    # --no-compile-optimizer: the losses compiled, the optimiser steps eager
+    # compile_optimizer off: the losses compiled, the optimiser steps eager
     torch.manual_seed(0)
     partial = SAC(6, 3, SACConfig(hidden=32), compile=True, compile_optimizer=False, compile_backend="aot_eager")
     assert partial.compiled and not partial.compiled_optimizer
@@ -319,7 +319,7 @@ def test_compiled_update_matches_the_eager_update():
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_compiled_optimizer_on_cuda_matches_the_fused_adam_path():
     """On CUDA, inductor's kernels for clipping + foreach Adam inside the captured update: the same
-    training as torch's fused Adam kernel (--no-compile-optimizer), to float32 rounding."""
+    training as torch's fused Adam kernel (compile_optimizer off), to float32 rounding."""
     from replay import ReplayBuffer
 
     def trained(compile_optimizer: bool):
@@ -350,11 +350,11 @@ def test_queued_updates_run_on_a_stream_of_the_asked_priority():
     buf = ReplayBuffer(64, 4, 2, image_shape=None, device="cuda")
     b = _batch(40)
     buf.add(b["obs"], b["action"], b["reward"], b["next_obs"], b["terminated"])
-    import common
+    import fast
 
     got = []
-    for prio in (0, common.high_stream_priority()):
-        agent = SAC(4, 2, SACConfig(hidden=32, batch_size=16), device="cuda", stream_priority=prio)
+    for prio in (0, fast.high_stream_priority()):
+        agent = SAC(4, 2, SACConfig(hidden=32, batch_size=16), device="cuda", stream_priority=prio, compile=False)
         agent.queue_updates(buf, 2)
         agent.join_updates()
         got.append(agent._update_stream.priority)
@@ -362,7 +362,7 @@ def test_queued_updates_run_on_a_stream_of_the_asked_priority():
 
 
 def test_compile_mode_is_checked():
-    """--compile-mode names one of torch.compile's modes (compiling itself happens on CUDA only)."""
+    """SpeedConfig.compile_mode names one of torch.compile's modes (compiling itself happens on CUDA only)."""
     agent = SAC(4, 2, SACConfig(hidden=16), compile=True, compile_mode="max-autotune-no-cudagraphs")
     assert not agent.compiled                     # the CPU runs the eager functions
     with pytest.raises(ValueError, match="compile_mode"):

@@ -13,6 +13,7 @@ import torch
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "train"))
 torch.set_num_threads(1)
 import common  # noqa: E402
+import fast  # noqa: E402
 from replay import ReplayBuffer  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
 from sac import SAC, SACConfig, EpisodeClock, random_actions, take_rows  # noqa: E402
@@ -76,7 +77,7 @@ def test_acting_and_storing_stay_in_the_input_type():
 
 @pytest.mark.parametrize("gemm", [False, True], ids=["convolutions", "gemm"])
 def test_bf16_inference_is_close_to_float32(gemm):
-    ens = RewardEnsemble(3, 64, seed=0, gemm=gemm)
+    ens = RewardEnsemble(3, 64, seed=0, reward_convs="gemm" if gemm else "auto")
     imgs = torch.randint(0, 256, (6, 64, 64, 3), dtype=torch.uint8)
     torch.nn.init.normal_(ens.net.head_w, std=1.0)   # heads with real weight, so rewards are not all ~0
     r32 = ens.reward(imgs)
@@ -95,7 +96,7 @@ def test_backend_choice():
 
 
 def test_timers_accumulate():
-    timers = common.Timers(["a"], "cpu", sync=True)
+    timers = fast.Timers(["a"], "cpu", sync=True)
     for _ in range(2):
         with timers("a"):
             sum(range(1000))
@@ -126,14 +127,25 @@ def test_bench_script_reports_every_part(tmp_path):
 
 
 def test_bench_loop_part_runs_each_flag_set(tmp_path):
-    """The loop part: one real rapid.py C5 run per --loop-variants flag set, in one process."""
+    """The loop part: one real rapid.py C5 run per --loop-variants flag set, in one process, with
+    bench's SpeedConfig settings and profiler window."""
+    import json
+
     import bench
 
+    runs = tmp_path / "runs"
     rows = bench.main(["--device", "cpu", "--parts", "loop", "--loop-steps", "500", "--seed-steps", "200",
                        "--num-envs", "2", "--replay-capacity", "2000", "--no-loop-sync",
-                       "--loop-variants", "--batch-size 32;--batch-size 32 --overlap-updates"])
+                       "--loop-variants", "--batch-size 32;--batch-size 32 --fast-schedule",
+                       "--speed", "relabel_batch=128", "--profile-steps", "300:310", "--loop-run-dir", str(runs)])
     loops = [r for r in rows if r["part"] == "loop"]
-    assert [r["flags"] for r in loops] == ["--batch-size 32", "--batch-size 32 --overlap-updates"]
+    # the SpeedConfig fields bench sets (rapid.py has no flag for them) reach each run's config.json
+    for i, r in enumerate(loops):
+        assert r["speed"] == {"relabel_batch": 128, "profile_steps": "300:310"} and r["run_dir"] == str(runs / f"loop_{i}")
+        speed = json.loads((runs / f"loop_{i}" / "config.json").read_text())["speed"]
+        assert speed["relabel_batch"] == 128 and speed["overlap_updates"] == (i == 1)
+        assert (runs / f"loop_{i}" / "profile.txt").read_text().startswith("env steps 300..310")
+    assert [r["flags"] for r in loops] == ["--batch-size 32", "--batch-size 32 --fast-schedule"]
     assert all(r["env_steps"] == 500 and r["backend"] == "mujoco" and not r["sync_timers"] for r in loops)
     assert loops[0]["sac_updates"] == loops[1]["sac_updates"] > 0   # the same update budget
     assert loops[0]["steps_per_s_after_first_labelling"] > 0
@@ -190,7 +202,7 @@ def test_evaluate_matches_a_step_by_step_reference():
 
 
 def test_queue_depth_is_off_on_the_cpu():
-    q = common.QueueDepth("cpu")
+    q = fast.QueueDepth("cpu")
     for _ in range(5):
         q.tick()
     assert q.stats() is None and q.ticks == 0
@@ -201,7 +213,7 @@ def test_queue_depth_sees_the_gpu_behind_and_caught_up():
     """Ticks between big queued matmuls: the GPU is behind the host (depth >= 1); ticks after a
     synchronize each: it has caught up (depth 0)."""
     x = torch.randn(4096, 4096, device="cuda")
-    behind = common.QueueDepth("cuda")
+    behind = fast.QueueDepth("cuda")
     for _ in range(6):
         behind.tick()
         for _ in range(4):
@@ -209,7 +221,7 @@ def test_queue_depth_sees_the_gpu_behind_and_caught_up():
     torch.cuda.synchronize()
     s = behind.stats()
     assert s["ticks"] == 6 and s["max_depth"] >= 2 and s["share_gpu_behind"] >= 0.5
-    idle = common.QueueDepth("cuda")
+    idle = fast.QueueDepth("cuda")
     for _ in range(4):
         idle.tick()
         torch.cuda.synchronize()

@@ -21,8 +21,17 @@ Parts (``--parts``, comma separated):
           ``--candidates`` images; pixel and encoder features).
   loop    the whole loop: ``train/rapid.py --config C5`` with the oracle for ``--loop-steps`` env
           steps (``--num-envs`` envs), env steps/s after the first labelling, once per
-          ``--loop-variants`` flag set; then the first set with ``--sync-timers`` for an honest
-          per-phase breakdown (GPU work charged to the phase that queued it).
+          ``--loop-variants`` flag set; then the first set with synchronised timers for an honest
+          per-phase breakdown (GPU work charged to the phase that queued it). ``--speed
+          FIELD=VALUE`` sets any field of train/fast.py's ``SpeedConfig`` for these runs (the
+          knobs that are no rapid.py flag, e.g. ``compile_mode=max-autotune-no-cudagraphs``);
+          ``--profile-steps START:STOP`` records torch.profiler in that window of each run;
+          ``--loop-run-dir DIR`` keeps the runs' directories.
+
+Profiling lives here, not in rapid.py: ``--sync-timers`` (loop part: summary.json's timers charge
+GPU work to the phase that queued it; ``--loop-sync`` adds such a run of the first variant),
+``--profile-steps`` (loop part) and ``--profile-dir`` (kernel tables of the sac and reward_train
+parts).
 
 Every timing synchronises the device before reading the clock. Numbers depend on the card:
 quote them with the device name the output gives.
@@ -31,6 +40,7 @@ quote them with the device name the output gives.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import pathlib
@@ -44,6 +54,7 @@ import torch
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common  # noqa: E402
+import fast  # noqa: E402
 from replay import ReplayBuffer  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
 from sac import SAC, SACConfig  # noqa: E402
@@ -100,7 +111,7 @@ def bench_sac(args, device) -> list[dict]:
     if device.type == "cuda":
         modes += [("cuda_graphs", True, False), ("compile+cuda_graphs", True, True),
                   ("compile+cuda_graphs+tf32", True, True), ("compile-autotune+cuda_graphs+tf32", True, True)]
-        # the same with torch's fused Adam kernel and eager clipping (--no-compile-optimizer)
+        # the same with torch's fused Adam kernel and eager clipping (SpeedConfig.compile_optimizer=False)
         modes += [(m + "+fused-adam", g, c) for m, g, c in modes if c]
     modes = [m for m in modes if m[0] in args.sac_modes.split(",")]
     for name, graphs, compiled in modes:
@@ -122,6 +133,12 @@ def bench_sac(args, device) -> list[dict]:
                      "setup_s": round(setup_s, 2),
                      "ms_per_update": round(ms, 4), "updates_per_s": round(1000 / ms, 1)})
     return rows
+
+
+def _convs(variant: str) -> str:
+    """The ``reward_convs`` of a variant name: "+gemm", "+per-member", else auto."""
+    parts = variant.split("+")
+    return "gemm" if "gemm" in parts else "per-member" if "per-member" in parts else "auto"
 
 
 def _pad(variant: str) -> int:
@@ -149,10 +166,10 @@ def bench_reward(args, device) -> list[dict]:
         layouts = [x for x in layouts if x in args.reward_layouts.split(",")]
     for layout in layouts:
         torch.backends.cuda.matmul.allow_tf32 = "tf32" in layout.split("+")   # the gemm path's products
-        ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, bf16_inference="bf16" in layout,
-                             channels_last="channels-last" in layout, grouped=False if "per-member" in layout else None,
-                             first_layer_channels=_pad(layout), gemm="gemm" in layout,
-                             fused_inference="fused" in layout)
+        ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, reward_bf16="bf16" in layout,
+                             reward_channels_last="channels-last" in layout, reward_convs=_convs(layout),
+                             reward_first_layer_channels=_pad(layout), reward_fused_inference="fused" in layout,
+                             compile=False)
         ens.reward(frames)
         step = timed(lambda: ens.reward(frames), device, max(args.repeats, 20))
         ens.reward(stored[:batch], batch)
@@ -181,8 +198,8 @@ def bench_reward_train(args, device) -> list[dict]:
     minibatch), "+channels-last" (NHWC convolutions), "+bf16" (bfloat16 autocast), "+per-member"
     (one dense convolution per member instead of grouped ones), "+padN" (the first layer's input
     zero-padded to N channels), "+gemm" (every layer one matrix product on gathered patches),
-    "+tf32" (those products on TF32 tensor cores, rapid.py's ``--tf32``), "+compiled-adam" (the
-    Adam step through torch.compile, as rapid.py's ``--compile`` does). ``--cudnn-benchmark`` lets
+    "+tf32" (those products on TF32 tensor cores, as rapid.py's ``--fast-numerics``), "+compiled-adam" (the
+    Adam step through torch.compile, as rapid.py does on CUDA). ``--cudnn-benchmark`` lets
     cuDNN time its algorithms first."""
     torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)
     gen = torch.Generator(device="cpu").manual_seed(2)
@@ -197,10 +214,10 @@ def bench_reward_train(args, device) -> list[dict]:
     for variant in variants:
         torch.backends.cuda.matmul.allow_tf32 = "tf32" in variant.split("+")
         ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, cuda_graphs="graph" in variant,
-                             channels_last="channels-last" in variant, bf16_training="bf16" in variant,
-                             grouped=False if "per-member" in variant else None,
-                             first_layer_channels=_pad(variant), gemm="gemm" in variant,
-                             compile_optimizer="compiled-adam" in variant.split("+"))
+                             reward_channels_last="channels-last" in variant, reward_bf16_training="bf16" in variant,
+                             reward_convs=_convs(variant), reward_first_layer_channels=_pad(variant),
+                             reward_fused_inference=False, compile="compiled-adam" in variant.split("+"),
+                             compile_optimizer=True)
         rng = np.random.default_rng(0)
         fit = lambda: ens.train_round(a, b, y, epochs=1, batch_size=64, early_stop_acc=2.0, rng=rng)  # noqa: E731
         fit()   # warm-up and capture
@@ -304,6 +321,29 @@ def loop_variants(spec: str) -> list[list[str]]:
     return [v.split() for v in spec.split(";")]
 
 
+def speed_overrides(items) -> dict:
+    """``--speed FIELD=VALUE`` items -> SpeedConfig fields, typed as the dataclass declares them
+    (bool: true/false/1/0/on/off; int; str, or none for an optional one)."""
+    types = {f.name: str(f.type) for f in dataclasses.fields(fast.SpeedConfig)}
+    out = {}
+    for item in items or []:
+        name, sep, text = item.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or name not in types:
+            raise SystemExit(f"--speed {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(types)}")
+        kind, text = types[name], text.strip()
+        if kind == "bool":
+            if text.lower() not in ("true", "false", "1", "0", "on", "off"):
+                raise SystemExit(f"--speed {item!r}: {name} is true or false")
+            out[name] = text.lower() in ("true", "1", "on")
+        elif kind == "int":
+            out[name] = int(text)
+        else:
+            out[name] = None if "None" in kind and text.lower() in ("none", "null", "") else text
+    fast.SpeedConfig(**out).checked()      # names and values valid
+    return out
+
+
 def bench_loop(args, device) -> list[dict]:
     import rapid
 
@@ -311,25 +351,29 @@ def bench_loop(args, device) -> list[dict]:
     runs = [(flags, False) for flags in loop_variants(args.loop_variants)]
     if args.loop_sync:
         runs.append((runs[0][0], True))     # the per-phase profile, of the first variant
-    for flags, sync in runs:
+    speed = speed_overrides(args.speed)
+    if args.profile_steps:
+        speed["profile_steps"] = args.profile_steps
+    for i, (flags, sync) in enumerate(runs):
         with tempfile.TemporaryDirectory() as tmp:
+            run_dir = (pathlib.Path(args.loop_run_dir) / f"loop_{i}{'_sync' if sync else ''}" if args.loop_run_dir
+                       else pathlib.Path(tmp) / "run")
             argv = ["--env", args.env, "--config", "C5", "--num-envs", str(args.num_envs),
                     "--total-steps", str(args.loop_steps), "--seed-steps", str(args.seed_steps),
                     "--eval-every", str(args.loop_eval_every or 10 * args.loop_steps), "--eval-episodes", "10",
-                    "--device", str(device), "--backend", args.backend, "--run-dir", f"{tmp}/run",
+                    "--device", str(device), "--backend", args.backend, "--run-dir", str(run_dir),
                     "--no-progress-bar", "--no-tensorboard", "--replay-capacity", str(args.replay_capacity),
                     "--checkpoint-buffer-gb", "0", *flags]
-            if sync:
-                argv.append("--sync-timers")
             t = time.perf_counter()
-            summary = rapid.main(argv)
+            summary = rapid.main(argv, speed=dict(speed, sync_timers=True) if sync or args.sync_timers else speed)
             wall = time.perf_counter() - t
-        rows.append({"part": "loop", "flags": " ".join(flags), "sync_timers": sync, "env": args.env,
+        rows.append({"part": "loop", "flags": " ".join(flags), "speed": speed,
+                     "sync_timers": bool(sync or args.sync_timers), "env": args.env,
                      "num_envs": args.num_envs, "env_steps": summary["env_steps"], "backend": summary["backend"],
                      "steps_per_s_after_first_labelling": summary["env_steps_per_s_after_first_labelling"],
                      "wall_s": summary["wall_s"], "process_wall_s": round(wall, 1), "timers_s": summary["timers_s"],
                      "sac_updates": summary["sac_updates"], "labeler_calls": summary["labeler_calls"],
-                     "gpu_queue": summary.get("gpu_queue")})
+                     "gpu_queue": summary.get("gpu_queue"), "run_dir": str(run_dir) if args.loop_run_dir else None})
     return rows
 
 
@@ -357,8 +401,9 @@ def table(rows: list[dict]) -> str:
         elif p == "pool":
             lines.append(f"representative pool ({r['features']}, {r['candidates']} candidates): {r['build_s']:.3f} s")
         elif p == "loop":
-            what = "with --sync-timers" if r["sync_timers"] else "free-running"
+            what = "with synchronised timers" if r["sync_timers"] else "free-running"
             flags = f" {r['flags']}" if r.get("flags") else ""
+            flags += "".join(f" {k}={v}" for k, v in (r.get("speed") or {}).items())
             lines.append(f"loop C5{flags} {r['env']} x{r['num_envs']} ({r['backend']}, {what}): "
                          f"{r['steps_per_s_after_first_labelling']} env steps/s after the first labelling; "
                          f"timers {r['timers_s']}")
@@ -372,8 +417,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--batch-size", type=int, default=512)
     p.add_argument("--sac-modes", default="eager,cuda_graphs,compile+cuda_graphs+tf32+fused-adam,compile+cuda_graphs+tf32",
                    help="sac part: which update paths to time (the CUDA ones only on CUDA; also "
-                        "compile-autotune+cuda_graphs+tf32: --compile-mode max-autotune-no-cudagraphs, minutes to tune; "
-                        "a compile mode + '+fused-adam': --no-compile-optimizer, torch's fused Adam kernel)")
+                        "compile-autotune+cuda_graphs+tf32: compile_mode max-autotune-no-cudagraphs, minutes to tune; "
+                        "a compile mode + '+fused-adam': compile_optimizer off, torch's fused Adam kernel)")
     p.add_argument("--updates", type=int, default=250, help="SAC updates per timed block")
     p.add_argument("--profile-dir", default=None,
                    help="sac and reward_train parts: after timing, one more block of each mode/variant under "
@@ -397,9 +442,23 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--seed-steps", type=int, default=10_000)
     p.add_argument("--loop-variants", default="",
                    help="loop part: ';'-separated sets of extra rapid.py flags, one run each, in one process "
-                        "(e.g. '--compile --tf32;--compile --tf32 --overlap-updates')")
+                        "(e.g. ';--fast-numerics;--fast-numerics --fast-schedule')")
+    p.add_argument("--speed", action="append", default=[], metavar="FIELD=VALUE",
+                   help="loop part: set a field of train/fast.py's SpeedConfig in every run (repeatable; e.g. "
+                        "compile_mode=max-autotune-no-cudagraphs, overlap_reward=true, stream_priorities=false)")
+    p.add_argument("--profile-steps", default=None, metavar="START:STOP", type=fast.step_window,
+                   help="loop part: record torch.profiler (CPU and, on CUDA, every stream's kernels, MuJoCo Warp's "
+                        "included) from env step START to STOP of each run; profile.txt (operators and kernels by "
+                        "device time) and profile.json.gz (a Chrome/Perfetto trace) in its run directory "
+                        "(keep it with --loop-run-dir)")
+    p.add_argument("--sync-timers", action="store_true",
+                   help="loop part: every run with synchronised timers (the GPU is synchronised at every phase "
+                        "boundary, so summary.json's timers_s charge GPU work to the phase that queued it; slower)")
+    p.add_argument("--loop-run-dir", default=None, metavar="DIR",
+                   help="loop part: keep each run's directory as DIR/loop_<i> (DIR/loop_0_sync for --loop-sync's run)")
     p.add_argument("--loop-sync", action=argparse.BooleanOptionalAction, default=True,
-                   help="loop part: also run the first variant with --sync-timers (a per-phase profile)")
+                   help="loop part: also run the first variant with synchronised timers (SpeedConfig.sync_timers: "
+                        "summary.json's timers_s charge GPU work to the phase that queued it; a per-phase profile)")
     p.add_argument("--loop-eval-every", type=int, default=None,
                    help="loop part: env steps between evaluations (default: none before the end)")
     p.add_argument("--replay-capacity", type=int, default=100_000)

@@ -10,20 +10,17 @@ Everything here is about the plumbing around learning, not learning itself:
 * ``available_memory`` -- free RAM (or free GPU memory) in bytes, for the replay memory check.
 * ``ScalarLogger``     -- TensorBoard scalars when tensorboard is installed, a no-op otherwise.
 * ``make_progress``    -- a tqdm progress bar (env steps/s and ETA), quiet when not on a terminal.
-* ``QueueDepth``       -- how far the host runs ahead of the GPU (is the loop GPU- or host-bound?).
-* ``CudaGraphs``       -- capture a training step once in a CUDA graph and replay it (SAC's
-                          update, the reward ensemble's minibatch step).
 * ``StopRequests``     -- SIGTERM / Ctrl-C become a clean stop at the loop's next step.
 * ``pearson``          -- Pearson's r of two tensors, on their device.
 * ``EXIT_*``, ``exit_status`` -- the exit codes of a run that stopped before its last step.
+
+Speed (CUDA graphs, torch.compile, streams, timers, the profiler) lives in train/fast.py.
 
 The scripts in train/ are flat and import each other by putting train/ on ``sys.path``.
 """
 
 from __future__ import annotations
 
-import collections
-import contextlib
 import datetime as _dt
 import json
 import os
@@ -32,7 +29,6 @@ import random
 import signal
 import subprocess
 import threading
-import time
 import sys
 from typing import Any, Iterable
 
@@ -174,182 +170,14 @@ def seed_everything(seed: int) -> np.random.Generator:
     return np.random.default_rng(seed)
 
 
-class Timers:
-    """Wall seconds spent per phase of a loop, accumulated: ``with timers("env"): ...``.
-
-    On a GPU most work is queued asynchronously, so a phase's host time says little about its
-    GPU time. With ``sync=True`` the device is synchronised at every phase boundary, which
-    charges GPU work to the phase that queued it (for profiling: it removes the overlap of host
-    and device work, so the whole loop runs slower)."""
-
-    def __init__(self, names, device: torch.device | str = "cpu", sync: bool = False):
-        self.totals = {k: 0.0 for k in names}
-        self.device, self.sync = torch.device(device), bool(sync)
-
-    @contextlib.contextmanager
-    def __call__(self, name: str):
-        if self.sync:
-            synchronize(self.device)
-        t = time.perf_counter()
-        try:
-            yield
-        finally:
-            if self.sync:
-                synchronize(self.device)
-            self.totals[name] = self.totals.get(name, 0.0) + time.perf_counter() - t
-
-    def rounded(self, digits: int = 2) -> dict:
-        return {k: round(v, digits) for k, v in self.totals.items()}
-
-
-def adam(params, lr: float, device: torch.device | str, compiled_step: bool = False) -> torch.optim.Adam:
-    """Adam as the training scripts use it. On CUDA capturable (the step count lives on the
-    device, so a CUDA graph can replay the step) and fused (one kernel for all parameters); when
-    the caller compiles the step (``compiled_step``), the foreach implementation instead, which
-    torch.compile turns into a few kernels spread over the whole GPU. (The fused kernel gives
-    each 64k-element chunk of the parameters one thread block: ~10 blocks for a SAC net or the
-    reward ensemble, ~70 us per step on an H100.) On the CPU torch's default."""
-    cuda = torch.device(device).type == "cuda"
-    if compiled_step:
-        return torch.optim.Adam(params, lr=lr, foreach=True, capturable=cuda)
-    if cuda:
-        return torch.optim.Adam(params, lr=lr, fused=True, capturable=True)
-    return torch.optim.Adam(params, lr=lr)
-
-
 def load_optimizer_state(opt: torch.optim.Optimizer, state: dict) -> None:
     """``opt.load_state_dict(state)`` keeping ``opt``'s own implementation flags (foreach, fused,
     capturable): a state dict carries those of the optimiser it came from, which may differ
-    (a checkpoint of a compiled run loaded without ``--compile``, or the reverse)."""
+    (a checkpoint of a compiled run loaded into an uncompiled agent, or the reverse)."""
     impl = [{k: g[k] for k in ("foreach", "fused", "capturable") if k in g} for g in opt.param_groups]
     opt.load_state_dict(state)
     for g, flags in zip(opt.param_groups, impl):
         g.update(flags)
-
-
-def high_stream_priority() -> int:
-    """A CUDA stream priority that torch maps to the highest one it offers (priorities count
-    down: 0 is the default and lowest; a value beyond the range is clamped to its end)."""
-    return -(1 << 20)
-
-
-class QueueDepth:
-    """How far the host runs ahead of the GPU, sampled once per loop iteration (``tick()``): an
-    event is recorded on the current stream at every tick, and each tick counts the earlier
-    events that the GPU has not reached yet. A depth of one or more at most ticks means the GPU
-    is the limit (the host is queueing work for later iterations while it computes); a depth of
-    zero means the GPU had caught up and was waiting for the host. Non-blocking (event queries);
-    nothing on the CPU, where ``stats()`` is None."""
-
-    def __init__(self, device: torch.device | str, cap: int = 64):
-        self.enabled = torch.device(device).type == "cuda"
-        self.cap = int(cap)
-        self._events: collections.deque = collections.deque()
-        self.ticks = self.depth_sum = self.behind = 0
-        self.max_depth = 0
-
-    def tick(self) -> None:
-        if not self.enabled:
-            return
-        ev = self._events
-        while ev and ev[0].query():
-            ev.popleft()
-        depth = len(ev)
-        self.ticks += 1
-        self.depth_sum += depth
-        self.behind += depth > 0
-        self.max_depth = max(self.max_depth, depth)
-        if len(ev) >= self.cap:      # far behind: forget the oldest (the depth stays at the cap)
-            ev.popleft()
-        e = torch.cuda.Event()
-        e.record()
-        ev.append(e)
-
-    def stats(self) -> dict | None:
-        if not self.enabled or not self.ticks:
-            return None
-        return {"ticks": self.ticks, "mean_depth": round(self.depth_sum / self.ticks, 3),
-                "share_gpu_behind": round(self.behind / self.ticks, 4), "max_depth": self.max_depth}
-
-
-class CudaGraphs:
-    """Training steps captured once in CUDA graphs and replayed, one graph per key.
-
-    ``graphs(key, fn)`` runs ``fn()`` (a whole training step: forward, backward, optimiser step,
-    on tensors whose addresses do not change between calls) and returns its outputs. The first
-    ``warmup`` calls (over all keys) run it eagerly on the capture stream: they are real steps,
-    and they let autograd, cuBLAS/cuDNN and the optimisers allocate their state before a capture.
-    After that a key's first call records ``fn`` into a graph (its own memory pool) and every
-    call replays it: one launch instead of hundreds, no host synchronisation. ``fn`` returns
-    None, a tensor, or a dict of tensors; a graph's outputs are copied inside it (a dict of
-    same-dtype scalars as one stacked tensor, the values views of it), so they hold the
-    values of the latest replay.
-
-    Optimisers in ``fn`` must be ``capturable`` (their step counts on the device), random numbers
-    come from torch's CUDA generator (graph-safe), and nothing in ``fn`` may read the device on
-    the host. ``drop()`` forgets the graphs (after tensors they captured were replaced, e.g. on
-    loading optimiser state); the next calls warm up and capture again."""
-
-    def __init__(self, device: torch.device | str, warmup: int = 3):
-        self.device = torch.device(device)
-        if self.device.type != "cuda":
-            raise ValueError("CUDA graphs need a CUDA device")
-        self.warmup = int(warmup)
-        self._stream = None
-        self.drop()
-
-    def drop(self) -> None:
-        self._graphs: dict = {}
-        self._warm = 0
-
-    def __contains__(self, key) -> bool:
-        return key in self._graphs
-
-    def __len__(self) -> int:
-        return len(self._graphs)
-
-    def on_side_stream(self, fn):
-        """``fn()`` on the capture stream, ordered after the current stream's queued work and
-        before its later work (eager warm-up must run on the stream that is later captured)."""
-        if self._stream is None:
-            self._stream = torch.cuda.Stream(self.device)
-        current = torch.cuda.current_stream(self.device)
-        self._stream.wait_stream(current)
-        with torch.cuda.stream(self._stream):
-            out = fn()
-        current.wait_stream(self._stream)
-        return out
-
-    def __call__(self, key, fn):
-        if key in self._graphs:
-            graph, out = self._graphs[key]
-            graph.replay()
-            return out
-        if self._warm < self.warmup:
-            self._warm += 1
-            return self.on_side_stream(fn)
-        graph = torch.cuda.CUDAGraph()
-
-        def record():
-            with torch.cuda.graph(graph, stream=self._stream):
-                out = fn()
-                if torch.is_tensor(out):
-                    out = out.clone()
-                elif out:
-                    vals = list(out.values())
-                    if all(v.dim() == 0 and v.dtype == vals[0].dtype for v in vals):
-                        # scalars (SAC's diagnostics): one stacked copy, the outputs views of it
-                        packed = torch.stack(vals)
-                        out = {k: packed[i] for i, k in enumerate(out)}
-                    else:
-                        out = {k: v.clone() for k, v in out.items()}
-            return out
-
-        torch.cuda.synchronize(self.device)
-        out = self.on_side_stream(record)   # recording runs nothing: replay once for this call
-        self._graphs[key] = (graph, out)
-        graph.replay()
-        return out
 
 
 # --------------------------------------------------------------------------------------------

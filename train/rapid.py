@@ -29,8 +29,8 @@ The components plug into three seams of the ``Trainer``:
 * ``self.stability`` -- ``None`` without ``--stability``; else a ``StabilityMonitor`` called after
                         each reward update; when it says so the run freezes: no more queries,
                         reward training or relabelling (SAC goes on; new transitions are scored
-                        once by the frozen model as they are stored; ``--drop-images-after-freeze``
-                        frees the buffer's images).
+                        once by the frozen model as they are stored; the buffer's images are freed,
+                        ``SpeedConfig.drop_images_after_freeze``).
 * ``self.pool``      -- where query pairs come from (``build(buffer, ensemble)`` before each round,
                         then ``sample_pairs(n, rng)`` returning replay slots): ``FifoPool``
                         (``--sampling fifo``) or ``RepresentativePool`` (``--sampling representative``).
@@ -52,7 +52,8 @@ Algorithm (env steps count stored transitions over all envs):
 Run directory (read by analysis/):
   config.json    every resolved flag (top level: config = preset name or baseline/custom, env, seed,
                  num_envs, prompt, stability, sampling, sample_features, feature_res,
-                 updates_per_step, update_cap, ...), preset_overrides, the code version, never a secret
+                 updates_per_step, update_cap, fast_numerics, fast_schedule, ...), speed (the resolved
+                 SpeedConfig of train/fast.py), preset_overrides, the code version, never a secret
   metrics.jsonl  one line per evaluation: env_steps, wall_s, success, success_final,
                  final_progress, labeler_calls, labels, labels_valid, frozen, sac_updates, ...
   events.jsonl   start/resume, label rounds (counts, source, calls, timings, SAC updates so far),
@@ -80,13 +81,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import gzip
 import hashlib
 import json
 import math
 import os
 import pathlib
-import shutil
 import signal
 import sys
 import time
@@ -97,11 +96,13 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common  # noqa: E402
+import fast  # noqa: E402
 import labelers  # noqa: E402
 from replay import VIEW_FIELDS, ReplayBuffer  # noqa: E402
+from fast import SpeedConfig  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
 from sac import (SAC, EpisodeClock, Evaluation, UpdatesPerTransition, add_sac_args, add_scene_args,  # noqa: E402
-                 apply_tf32, make_vec_env, random_actions, sac_config_from_args, scene_from_args, scene_record,
+                 make_vec_env, random_actions, sac_config_from_args, scene_from_args, scene_record,
                  take_rows)
 
 IMAGE_SIZE = 128
@@ -111,17 +112,6 @@ SCHEDULE_EVENTS = 5   # the first scheduled SAC iterations each get a line in ev
 # --------------------------------------------------------------------------------------------
 # flags
 # --------------------------------------------------------------------------------------------
-def _step_window(text: str) -> str:
-    """``START:STOP`` env steps, 0 <= START < STOP."""
-    try:
-        start, stop = (int(x) for x in text.split(":"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected START:STOP (two integers), not {text!r}") from None
-    if not 0 <= start < stop:
-        raise argparse.ArgumentTypeError(f"need 0 <= START < STOP, not {text!r}")
-    return text
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     g = p.add_argument_group("run")
@@ -137,13 +127,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="env backend of the training and evaluation envs: auto = MuJoCo Warp on a CUDA device "
                         "(when installed; then envs, replay, SAC and reward model all stay on the GPU), else MuJoCo on the CPU")
     g.add_argument("--threads", type=int, default=1, help="torch CPU threads")
-    g.add_argument("--sync-timers", action="store_true",
-                   help="profiling: synchronise the GPU at every timer boundary, so summary.json's timers_s charge GPU "
-                        "work to the phase that queued it (slower: host and GPU work no longer overlap)")
-    g.add_argument("--profile-steps", default=None, metavar="START:STOP", type=_step_window,
-                   help="profiling: record torch.profiler (CPU and, on CUDA, every stream's kernels, MuJoCo Warp's "
-                        "included) from env step START to STOP; writes profile.txt (operators and kernels by device "
-                        "time) and profile.json.gz (a Chrome/Perfetto trace) into the run directory")
     g.add_argument("--run-dir", default=None, help="default runs/<env>-<config>-s<seed>-<time>")
     g.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
     g.add_argument("--progress-bar", action=argparse.BooleanOptionalAction, default=None,
@@ -167,6 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--checkpoint-buffer-gb", type=float, default=2.0,
                    help="save the replay buffer with each checkpoint when it holds at most this many GB")
     add_sac_args(p)
+    fast.add_speed_args(p)
 
     add_scene_args(p)
 
@@ -192,53 +176,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--query-every", type=int, default=4000, help="env steps between label rounds (paper 4000)")
     g.add_argument("--pairs-per-round", type=int, default=40, help="pairs labelled per round (paper 40)")
     g.add_argument("--max-feedback", type=int, default=20_000, help="stop querying after this many pairs")
-    g.add_argument("--async-labels", action=argparse.BooleanOptionalAction, default=False,
-                   help="beyond the paper: a round's pairs go to the labeller in a background thread while rollout and "
-                        "SAC go on with the current reward; the reward trains and relabels when the answers are in "
-                        "(the first labelling stays synchronous; at most one round in flight)")
-    g.add_argument("--overlap-reward", action=argparse.BooleanOptionalAction, default=False,
-                   help="beyond the paper: after a round's answers, train the reward model and relabel the buffer on a "
-                        "CUDA stream of their own while rollout and SAC go on (with the previous reward, scored by a "
-                        "copy of the previous model); the new rewards land when both are done, entries stored "
-                        "meanwhile scored again by the new model (the first labelling stays synchronous; at most one "
-                        "update in flight; its lag is in the reward_update events)")
-    g.add_argument("--stream-priorities", action=argparse.BooleanOptionalAction, default=True,
-                   help="on CUDA (on by default; nothing on the CPU): the loop's own work, its SAC updates and the "
-                        "training env's physics on high-priority CUDA streams, the evaluation's and --overlap-reward's "
-                        "work on default-priority ones, so that the GPU schedules the loop's latency-bound kernels "
-                        "first and fills the gaps with the rest (the same work and order; only the GPU's choice of "
-                        "what to run next changes; 1.45x the loop's env steps/s on an H100)")
     g.add_argument("--query-pool", type=int, default=4000,
                    help="FIFO pool: the most recent stored images that query pairs are drawn from")
     g.add_argument("--reward-epochs", type=int, default=5, help="max passes over all labels per round")
     g.add_argument("--reward-batch", type=int, default=64)
     g.add_argument("--reward-lr", type=float, default=3e-4)
     g.add_argument("--reward-early-stop", type=float, default=0.97, help="stop a round above this train accuracy")
-    g.add_argument("--reward-bf16", action=argparse.BooleanOptionalAction, default=False,
-                   help="reward-model inference (scoring new frames, relabelling, encoder features) under bfloat16 "
-                        "autocast; training stays float32")
-    g.add_argument("--reward-bf16-training", action=argparse.BooleanOptionalAction, default=False,
-                   help="reward model: training convolutions under bfloat16 autocast (mixed precision; weights, "
-                        "optimiser and loss stay float32)")
-    g.add_argument("--cudnn-benchmark", action=argparse.BooleanOptionalAction, default=True,
-                   help="on CUDA: let cuDNN time its convolution algorithms once per input shape (the reward model's "
-                        "shapes are fixed: minibatches of 64 pairs, relabel batches of --relabel-batch)")
-    g.add_argument("--reward-convs", choices=["auto", "grouped", "per-member", "gemm"], default="auto",
-                   help="reward model: the three members' convolutions as grouped ones (one kernel per layer), one "
-                        "dense convolution per member on its slice of the weights, or gemm: each layer as one matrix "
-                        "product on gathered patches (block-diagonal over the members; no cuDNN); auto = grouped on "
-                        "CUDA, per member on the CPU")
-    g.add_argument("--reward-fused-inference", action=argparse.BooleanOptionalAction, default=False,
-                   help="reward model on CUDA, float32 scoring, relabelling and pool features with cuDNN convolutions: "
-                        "cuDNN's fused convolution + bias + ReLU kernels (same function, one pass over each layer's "
-                        "output instead of three)")
-    g.add_argument("--reward-first-layer-channels", type=int, default=3,
-                   help="reward model, grouped convolutions: zero-pad each image's RGB to this many channels before the "
-                        "first layer (same numbers; 4 or 8 suit cuDNN's tensor-core kernels; not yet measured)")
-    g.add_argument("--reward-channels-last", action=argparse.BooleanOptionalAction, default=False,
-                   help="reward model: NHWC (channels-last) convolutions, training and inference")
-    g.add_argument("--relabel-batch", type=int, default=None,
-                   help="images per reward-model batch when relabelling and scoring (default 256 on the CPU, 4096 on CUDA)")
 
     g = p.add_argument_group("stability stopping (component 3)")
     g.add_argument("--stability", action=argparse.BooleanOptionalAction, default=False,
@@ -255,8 +198,6 @@ def build_parser() -> argparse.ArgumentParser:
                         "labels go (e.g. an object the seed phase never moved) is not taken for stable; "
                         "anchors+labels+round also compares the round's new frames with their reward before the "
                         "update (the round's own delta must pass too)")
-    g.add_argument("--drop-images-after-freeze", action=argparse.BooleanOptionalAction, default=True,
-                   help="free the replay buffer's images at the freeze (nothing reads them afterwards)")
 
     g = p.add_argument_group("query sampling (component 4)")
     g.add_argument("--sampling", choices=["fifo", "representative"], default="fifo",
@@ -284,10 +225,6 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--eval-every", type=int, default=10_000, help="env steps between evaluations (paper 10k)")
     g.add_argument("--eval-episodes", type=int, default=10)
     g.add_argument("--eval-envs", type=int, default=10, help="parallel eval envs (at most --eval-episodes)")
-    g.add_argument("--overlap-eval", action=argparse.BooleanOptionalAction, default=False,
-                   help="play each evaluation one env step per loop iteration alongside training, with a frozen copy "
-                        "of the policy (on CUDA on a stream of its own); its metrics record is written when it is "
-                        "done, under the env step it evaluated. Training takes the same steps either way")
     labelers.add_labeler_args(p)
     return p
 
@@ -305,6 +242,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     explicit = _explicit_flags(parser, argv)
     merged = vars(parser.parse_args([]))          # defaults (for flags newer than the run)
     merged.update({k: v for k, v in stored.items() if k in merged})
+    merged.update(fast.recorded_switches(stored))   # runs before SpeedConfig: from the flags they replace
     merged.update({k: getattr(args, k) for k in explicit})
     merged["resume"] = args.resume
     merged["debug_kill_after_round"] = args.debug_kill_after_round   # never inherited
@@ -984,12 +922,15 @@ class LabelStore:
 # the trainer
 # --------------------------------------------------------------------------------------------
 class Trainer:
-    def __init__(self, args: argparse.Namespace):
+    def __init__(self, args: argparse.Namespace, speed: dict | None = None):
+        """``speed``: SpeedConfig fields to set beyond ``--fast-numerics`` / ``--fast-schedule``
+        (train/bench.py's ``--speed``, ``--sync-timers``, ``--profile-steps``)."""
         self.args = args
         self.device = common.resolve_device(args.device)
         self.backend = common.resolve_backend(args.backend, self.device)
         common.set_threads(args.threads)
-        apply_tf32(args)
+        self.speed = SpeedConfig.for_device(self.device, args.fast_numerics, args.fast_schedule, **(speed or {}))
+        fast.apply_process_settings(self.speed, self.device)
         self.rng = common.seed_everything(args.seed)
         self.resuming = args.resume is not None
         run_path = args.run_dir or common.default_run_dir(args.env, args.config, args.seed)
@@ -1003,22 +944,18 @@ class Trainer:
                 raise SystemExit(f"{self.run.path} already holds a run: use --resume {self.run.path}")
             config = dict(vars(args), device_resolved=str(self.device), backend_resolved=self.backend,
                           reward_source="privileged progress" if self.privileged else f"learned from {args.labeler} preferences",
-                          scene=scene_record(args),
+                          scene=scene_record(args), speed=self.speed.record(),
                           script="train/rapid.py",
                           pool=args.sampling, **common.code_version())
             key = os.environ.get(getattr(args, "api_key_env", "") or "", "")
             self.run.write_json("config.json", common.strip_secrets(config, (key,)))
 
         # envs: training envs render the next-state images; eval envs need no camera
-        if args.relabel_batch is None:
-            args.relabel_batch = 4096 if self.device.type == "cuda" else 256
-        # --stream-priorities: the loop's latency-bound chains first (see train())
-        prioritise = bool(args.stream_priorities) and self.device.type == "cuda"
-        high = common.high_stream_priority() if prioritise else 0
-        self._loop_stream = torch.cuda.Stream(self.device, priority=high) if prioritise else None
+        # stream priorities (CUDA): the loop's latency-bound chains first (see train())
+        self.streams = fast.Streams(self.device, self.speed)
         scene = scene_from_args(args)
         self.env = make_vec_env(args.env, args.num_envs, render=True, image_size=IMAGE_SIZE,
-                                backend=self.backend, device=self.device, stream_priority=-1 if prioritise else 0,
+                                backend=self.backend, device=self.device, stream_priority=self.streams.env_priority,
                                 scene=scene)
         self.eval_env = make_vec_env(args.env, max(1, min(args.eval_envs, args.eval_episodes)),
                                      backend=self.backend, device=self.device, scene=scene)
@@ -1027,30 +964,17 @@ class Trainer:
         act_dim = self.env.single_action_space.shape[0]
         self.act_dim = act_dim
 
-        self.agent = SAC(obs_dim, act_dim, sac_config_from_args(args), self.device, cuda_graphs=args.cuda_graphs,
-                         compile=args.compile, compile_mode=args.compile_mode,
-                         compile_optimizer=args.compile_optimizer, stream_priority=high)
-        self.ensemble = RewardEnsemble(3, IMAGE_SIZE, lr=args.reward_lr, device=self.device,
-                                       bf16_inference=args.reward_bf16, cuda_graphs=args.cuda_graphs,
-                                       channels_last=args.reward_channels_last,
-                                       bf16_training=args.reward_bf16_training,
-                                       grouped={"grouped": True, "per-member": False}.get(args.reward_convs),
-                                       gemm=args.reward_convs == "gemm",
-                                       fused_inference=args.reward_fused_inference,
-                                       first_layer_channels=args.reward_first_layer_channels,
-                                       compile_optimizer=args.compile and args.compile_optimizer,
-                                       output=args.reward_output)
-        if self.device.type == "cuda":
-            torch.backends.cudnn.benchmark = bool(args.cudnn_benchmark)
+        self.agent = SAC(obs_dim, act_dim, sac_config_from_args(args), self.device, speed=self.speed,
+                         stream_priority=self.streams.high)
+        self.ensemble = RewardEnsemble(3, IMAGE_SIZE, lr=args.reward_lr, device=self.device, output=args.reward_output,
+                                       speed=self.speed)
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,
                                    image_shape=(IMAGE_SIZE, IMAGE_SIZE, 3), device=self.device)
         self.labels = LabelStore(self.run, self.device)
-        # --overlap-reward: new frames are scored by a copy of the model while it trains
-        self.scorer = self.ensemble.inference_copy() if args.overlap_reward else self.ensemble
+        # overlap_reward: new frames are scored by a copy of the model while it trains
+        self.scorer = self.ensemble.inference_copy() if self.speed.overlap_reward else self.ensemble
         self.bonus = check_explore_bonus(args)    # beyond the paper: --explore-bonus
-        self.reward_job = None        # --overlap-reward: the reward update in flight
-        self._reward_stream = (torch.cuda.Stream(self.device)
-                               if args.overlap_reward and self.device.type == "cuda" else None)
+        self.reward_job = None        # overlap_reward: the reward update in flight
         self.labeler = labelers.make_labeler(args, self.goal_phrase, self.run.path)
         # the three seams of the RAPID components
         self.schedule = make_schedule(args)        # component 1
@@ -1076,20 +1000,21 @@ class Trainer:
         self.wall_before = 0.0        # wall seconds of earlier processes of this run
         self.calls_before = 0         # labeller calls of earlier processes of this run
         self.vlm_calls_before = 0     # ... and the VLM API calls they made (or an oracle stands in for)
-        self.timers = common.Timers(("env", "render", "reward_infer", "store", "update", "label",
-                                     "label_wait", "reward_train", "relabel", "eval", "checkpoint"), self.device, args.sync_timers)
+        self.timers = fast.Timers(("env", "render", "reward_infer", "store", "update", "label",
+                                   "label_wait", "reward_train", "relabel", "eval", "checkpoint"), self.device,
+                                  self.speed.sync_timers)
         self.clock = EpisodeClock(args.num_envs, self.env.unwrapped.max_episode_steps)
         self.last_done = None         # (terminated, truncated) of the latest step, for clock.check
         self.labelled_at = None       # (env_steps, wall_s) when the first labelling finished
-        self.gpu_queue = common.QueueDepth(self.device)
+        self.gpu_queue = fast.QueueDepth(self.device)
         self.stopped_reason = None
         self.exit_code = common.EXIT_COMPLETE   # non-zero once the run stops before its last step
         self.stops = None             # a common.StopRequests (main() installs SIGTERM / Ctrl-C)
         self.train_info: dict = {}
-        self.in_flight = None         # --async-labels: (job, future) of the round being labelled
-        self.pending_eval = None      # --overlap-eval: the evaluation being played alongside training
+        self.in_flight = None         # async_labels: (job, future) of the round being labelled
+        self.pending_eval = None      # overlap_eval: the evaluation being played alongside training
         self._label_thread = None
-        self._profiler, self._profiled, self._profile_from = None, False, None   # --profile-steps
+        self.profiler = fast.StepProfiler(self.speed.profile_steps, self.device, self.run)
 
     # -- accounting helpers
     def wall_s(self) -> float:
@@ -1151,7 +1076,7 @@ class Trainer:
             setattr(self, k, v)
         if self.champions is not None:               # a function of the stored rounds
             self.champions.rebuild(self.labels, self.rounds_done)
-        if self.frozen and self.args.drop_images_after_freeze:
+        if self.frozen and self.speed.drop_images_after_freeze:
             drop_replay_images(self.buffer)        # the saved buffer has no images either
         self.wall_before = float(state["wall_s"])
         if self.labeled_once:
@@ -1225,7 +1150,7 @@ class Trainer:
 
     def run_labeler(self, job: dict) -> dict:
         """The labeller's half: answers for the job's missing pairs. Touches nothing of the
-        trainer, so it may run in a background thread (``--async-labels``)."""
+        trainer, so it may run in a background thread (``--fast-schedule``: ``async_labels``)."""
         pairs, missing = job["pairs"], job["missing"]
         t, calls_before, vlm_before = time.time(), self.labeler.calls, self.labeler.vlm_calls
         got, done, reason = np.zeros(0, np.int64), np.zeros(0, bool), None
@@ -1244,7 +1169,8 @@ class Trainer:
                 "new_calls": self.labeler.calls - calls_before, "new_vlm_calls": self.labeler.vlm_calls - vlm_before}
 
     def start_round(self) -> None:
-        """``--async-labels``: ask for a round in the background (its pairs are on disk first)."""
+        """``async_labels`` (``--fast-schedule``): ask for a round in the background (its pairs
+        are on disk first)."""
         from concurrent.futures import ThreadPoolExecutor
 
         if self._label_thread is None:
@@ -1253,8 +1179,9 @@ class Trainer:
         self.in_flight = (job, self._label_thread.submit(self.run_labeler, job))
 
     def collect_round(self, wait: bool) -> None:
-        """``--async-labels``: finish the round in flight once its answers are in (``wait``:
-        block until they are; the time spent blocked is the ``label_wait`` timer)."""
+        """``async_labels`` (``--fast-schedule``): finish the round in flight once its answers
+        are in (``wait``: block until they are; the time spent blocked is the ``label_wait``
+        timer)."""
         if self.in_flight is None:
             return
         job, future = self.in_flight
@@ -1302,7 +1229,7 @@ class Trainer:
             self.run.append_jsonl("events.jsonl", {"event": "champions", "round": r, "env_steps": self.env_steps,
                                                    "pairs": int(pairs.get("champion_pairs", 0)),
                                                    **self.champions.update(pairs, round_labels)})
-        if a.overlap_reward and self.labeled_once:
+        if self.speed.overlap_reward and self.labeled_once:
             self.prime_stability()
             self.start_reward_update(r)
             return
@@ -1319,7 +1246,8 @@ class Trainer:
             train = {"trained": False, "reason": "first round: its labels are trained on from the next round on"}
         train_s = time.time() - t
         t = time.time()
-        relabelled = self.buffer.relabel(lambda im: self.ensemble.reward(im, a.relabel_batch, bonus=self.bonus), a.relabel_batch)
+        batch = self.speed.relabel_batch
+        relabelled = self.buffer.relabel(lambda im: self.ensemble.reward(im, batch, bonus=self.bonus), batch)
         common.synchronize(self.device)     # the relabel timer covers the GPU work
         relabel_s = time.time() - t
         self.timers.totals["reward_train"] += train_s
@@ -1355,14 +1283,14 @@ class Trainer:
                 self.centre_images = self.stability.anchor_images
             else:
                 self.centre_images = evenly_spaced(self.buffer, self.args.anchors)[1]
-        train["centre_offset"] = round(self.ensemble.centre_on(self.centre_images, self.args.relabel_batch), 6)
+        train["centre_offset"] = round(self.ensemble.centre_on(self.centre_images, self.speed.relabel_batch), 6)
         if self.args.reward_scale == "unit":
             ia, ib, _ = self.labels.dataset(range(self.rounds_done))
             labelled = torch.cat([ia, ib])
             if len(labelled) > SCALE_FRAMES:     # bounded cost: evenly spaced over the labelled images
                 labelled = labelled[torch.linspace(0, len(labelled) - 1, SCALE_FRAMES).long()]
             frames = torch.cat([self.centre_images, labelled.to(self.centre_images.device)])
-            train["reward_scale"] = round(self.ensemble.scale_on(frames, self.args.relabel_batch), 6)
+            train["reward_scale"] = round(self.ensemble.scale_on(frames, self.speed.relabel_batch), 6)
 
     def reward_updated(self, r: int, train: dict, relabelled: int, train_s: float, relabel_s: float,
                        **extra) -> None:
@@ -1387,7 +1315,7 @@ class Trainer:
             if freeze:
                 self.freeze()
 
-    # -- --overlap-reward: the reward update alongside training
+    # -- overlap_reward: the reward update alongside training
     def start_reward_update(self, r: int) -> None:
         """Queue round ``r``'s reward training (every label so far) on the reward stream; the
         loop advances it (``advance_reward``) and the per-step scoring keeps the previous model."""
@@ -1395,7 +1323,7 @@ class Trainer:
         t = time.time()
         ia, ib, y = self.labels.dataset(range(self.rounds_done))
         job = self.ensemble.start_round(ia, ib, y, epochs=a.reward_epochs, batch_size=a.reward_batch,
-                                        early_stop_acc=a.reward_early_stop, rng=self.rng, stream=self._reward_stream)
+                                        early_stop_acc=a.reward_early_stop, rng=self.rng, stream=self.streams.reward)
         self.reward_job = {"round": r, "train": job, "phase": "train", "t0": t, "started_at_steps": self.env_steps}
         self.timers.totals["reward_train"] += time.time() - t
         self.advance_reward()
@@ -1420,12 +1348,13 @@ class Trainer:
                        t1=time.time(), total_then=self.buffer.total_added, event=None)
             self.centre_reward(job["train"].stats)
             t = time.time()
-            stream = self._reward_stream
+            stream = self.streams.reward
             if stream is not None:
                 stream.wait_stream(torch.cuda.current_stream(self.device))   # the images stored so far
             with torch.cuda.stream(stream) if stream is not None else contextlib.nullcontext():
-                job["values"] = self.buffer.relabel_values(lambda im: self.ensemble.reward(im, a.relabel_batch, bonus=self.bonus),
-                                                           a.relabel_batch)
+                batch = self.speed.relabel_batch
+                job["values"] = self.buffer.relabel_values(lambda im: self.ensemble.reward(im, batch, bonus=self.bonus),
+                                                           batch)
                 if stream is not None:
                     job["event"] = torch.cuda.Event()
                     job["event"].record()
@@ -1441,7 +1370,8 @@ class Trainer:
             torch.cuda.current_stream(self.device).wait_event(event)
             job["values"].record_stream(torch.cuda.current_stream(self.device))
         rescored = self.buffer.apply_relabel(job["values"], job["total_then"],
-                                             lambda im: self.ensemble.reward(im, a.relabel_batch, bonus=self.bonus), a.relabel_batch)
+                                             lambda im: self.ensemble.reward(im, self.speed.relabel_batch, bonus=self.bonus),
+                                             self.speed.relabel_batch)
         self.scorer.copy_weights_from(self.ensemble)
         self.reward_job = None
         self.timers.totals["relabel"] += time.time() - t
@@ -1452,14 +1382,14 @@ class Trainer:
                                      "applied_at_steps": self.env_steps, "rescored": rescored})
 
     def join_reward(self) -> None:
-        """Finish the reward update in flight (``--overlap-reward``), waiting for the GPU."""
+        """Finish the reward update in flight (``overlap_reward``), waiting for the GPU."""
         if self.reward_job is not None:
             self.advance_reward(wait=True)
 
     def freeze(self) -> None:
         """Component 3 acts: no more queries, reward training or relabelling from now on."""
         self.frozen, self.freeze_step = True, self.env_steps
-        freed = drop_replay_images(self.buffer) if self.args.drop_images_after_freeze else 0
+        freed = drop_replay_images(self.buffer) if self.speed.drop_images_after_freeze else 0
         self.run.append_jsonl("events.jsonl", {"event": "freeze", "env_steps": self.env_steps,
                                                "labels": self.pairs_asked, "labeler_calls": self.labeler_calls(),
                                                "vlm_calls": self.vlm_calls(),
@@ -1486,14 +1416,14 @@ class Trainer:
     # -- evaluation
     def start_eval(self) -> dict:
         """An evaluation of the current policy (a frozen copy): what is known now goes in its
-        metrics record; the episodes are played by ``finish_eval`` or, with ``--overlap-eval``,
-        one env step per loop iteration (``advance_eval``) alongside training."""
+        metrics record; the episodes are played by ``finish_eval`` or, with ``overlap_eval``
+        (``--fast-schedule``), one env step per loop iteration (``advance_eval``) alongside training."""
         a = self.args
         if self.last_done is not None:
             self.clock.check(*self.last_done)    # the host's episode count still matches the env
         with self.timers("eval"):
             ev = Evaluation(self.agent, self.eval_env, a.eval_episodes, seed=a.seed + 1_000_003 * (self.evals + 1),
-                            own_stream=a.overlap_eval)
+                            own_stream=self.speed.overlap_eval)
         self.evals += 1
         self.last_eval_step = self.env_steps
         pairs_total, valid_total = self.labels.count(range(self.rounds_done))
@@ -1538,17 +1468,10 @@ class Trainer:
 
     # -- the loop
     def train(self) -> dict:
-        """The loop (``_train``); with ``--stream-priorities`` on a high-priority CUDA stream of its
-        own, ordered after and before the work of the stream current when it is called."""
-        if self._loop_stream is None:
+        """The loop (``_train``); with stream priorities (CUDA) on a high-priority CUDA stream of
+        its own, ordered after and before the work of the stream current when it is called."""
+        with self.streams.on_loop():
             return self._train()
-        current = torch.cuda.current_stream(self.device)
-        self._loop_stream.wait_stream(current)
-        try:
-            with torch.cuda.stream(self._loop_stream):
-                return self._train()
-        finally:
-            current.wait_stream(self._loop_stream)
 
     def _train(self) -> dict:
         a = self.args
@@ -1567,7 +1490,7 @@ class Trainer:
             while self.env_steps < a.total_steps and self.stopped_reason is None:
                 if self.stop_requested():
                     break
-                self.profile_window()
+                self.profiler.at(self.env_steps)
                 if self.labelled_at is not None:
                     self.gpu_queue.tick()     # the steady loop: is the GPU or the host the limit?
                 obs, autoreset = self.step(obs, autoreset, bar)
@@ -1577,7 +1500,7 @@ class Trainer:
                         self.first_labelling()
                     elif self.privileged:
                         pass                                   # the upper bound asks no one
-                    elif a.async_labels:
+                    elif self.speed.async_labels:
                         self.collect_round(wait=True)          # at most one round in flight
                         if not self.frozen and self.pairs_asked < a.max_feedback and self.stopped_reason is None:
                             self.start_round()
@@ -1587,13 +1510,13 @@ class Trainer:
                     if self.stopped_reason is not None:
                         break
                 self.collect_round(wait=False)                 # answers in? train and relabel now
-                self.advance_reward()                          # --overlap-reward: the update in flight
+                self.advance_reward()                          # overlap_reward: the update in flight
                 if self.stopped_reason is not None:
                     break
                 rec = self.advance_eval()
                 if self.env_steps >= self.next_eval:
                     self.next_eval += a.eval_every
-                    if a.overlap_eval:
+                    if self.speed.overlap_eval:
                         rec = self.finish_eval() or rec         # at most one in flight
                         self.pending_eval = self.start_eval()
                     else:
@@ -1610,7 +1533,7 @@ class Trainer:
             elif self.last_eval_step != self.env_steps:
                 self.evaluate()                # final evaluation
         finally:
-            self.profile_window(end=True)
+            self.profiler.at(self.env_steps, end=True)
             if self._label_thread is not None:
                 self._label_thread.shutdown(wait=True)
             bar.close()
@@ -1639,40 +1562,9 @@ class Trainer:
             self.stop(f"--max-wall-s {a.max_wall_s} reached", common.EXIT_WALL_CLOCK)
         return self.stopped_reason is not None
 
-    def profile_window(self, end: bool = False) -> None:
-        """``--profile-steps START:STOP``: start torch.profiler at env step START, stop and write
-        its tables at STOP (or at the end of the run)."""
-        spec = self.args.profile_steps
-        if not spec:
-            return
-        start, stop = (int(x) for x in spec.split(":"))
-        prof = self._profiler
-        if prof is None and not end and start <= self.env_steps < stop and not self._profiled:
-            acts = [torch.profiler.ProfilerActivity.CPU]
-            if self.device.type == "cuda":
-                acts.append(torch.profiler.ProfilerActivity.CUDA)
-            self._profiler = torch.profiler.profile(activities=acts)
-            self._profiler.__enter__()
-            self._profile_from = self.env_steps
-        elif prof is not None and (end or self.env_steps >= stop):
-            common.synchronize(self.device)
-            prof.__exit__(None, None, None)
-            self._profiler, self._profiled = None, True
-            key = "self_device_time_total" if self.device.type == "cuda" else "self_cpu_time_total"
-            table = prof.key_averages().table(sort_by=key, row_limit=60, max_name_column_width=90)
-            (self.run.path / "profile.txt").write_text(
-                f"env steps {self._profile_from}..{self.env_steps}, device {self.device}\n{table}\n")
-            trace = self.run.path / "profile.json"
-            prof.export_chrome_trace(str(trace))
-            with open(trace, "rb") as src, gzip.open(str(trace) + ".gz", "wb") as dst:
-                shutil.copyfileobj(src, dst)
-            trace.unlink()
-            self.run.append_jsonl("events.jsonl", {"event": "profile", "from_steps": self._profile_from,
-                                                   "to_steps": self.env_steps})
-
     def step(self, obs, autoreset, bar):
         """One vector step: act, step, render, score and store, and the scheduled SAC updates
-        (with ``--overlap-updates`` queued before the step, on the buffer without its transitions,
+        (with ``overlap_updates`` queued before the step, on the buffer without its transitions,
         so that the GPU runs them alongside the step's physics, rendering and scoring).
 
         Nothing here reads a device array on the host: on the warp backend observations,
@@ -1686,7 +1578,7 @@ class Trainer:
                 action = random_actions(a.num_envs, self.act_dim, obs, self.rng)
             else:
                 action = self.agent.act(obs)
-        if a.overlap_updates:
+        if self.speed.overlap_updates:
             self.pending_transitions += n_new
             self.sac_updates(self.agent.queue_updates, self.env_steps + n_new)
         with self.timers("env"):
@@ -1701,7 +1593,7 @@ class Trainer:
                                                             info["progress"], info["success"], view)
             with self.timers("reward_infer"):
                 reward = (torch.as_tensor(prog, dtype=torch.float32, device=self.device) if self.privileged
-                          else self.scorer.reward(im, a.relabel_batch, bonus=self.bonus))
+                          else self.scorer.reward(im, self.speed.relabel_batch, bonus=self.bonus))
         with self.timers("update"):
             self.agent.join_updates()   # the buffer is written from here on
         if n_new:
@@ -1710,7 +1602,7 @@ class Trainer:
         self.last_done = (term, trunc)
         self.env_steps += n_new
         bar.update(n_new)
-        if not a.overlap_updates:
+        if not self.speed.overlap_updates:
             self.pending_transitions += n_new
             self.sac_updates(self.agent.update_from, self.env_steps)
         return next_obs, self.clock.step(info)
@@ -1757,7 +1649,7 @@ class Trainer:
             "label_rounds": self.rounds_done, "freeze_step": self.freeze_step,
             "sac_updates": self.agent.num_updates, "evaluations": len(metrics),
             "timers_s": self.timers.rounded(),
-            "sync_timers": bool(self.args.sync_timers),
+            "sync_timers": bool(self.speed.sync_timers),
             "backend": self.backend, "device": str(self.device),
             "env_steps_per_s_after_first_labelling": self.rate_after_labelling(),
             # CUDA: loop iterations the GPU was behind the host at (null on the CPU; see QueueDepth)
@@ -1766,11 +1658,12 @@ class Trainer:
         }
 
 
-def main(argv=None) -> dict:
+def main(argv=None, speed: dict | None = None) -> dict:
     """Run (or resume) one run and return its summary. As a script, the exit code is the
-    summary's ``exit_code``: 0 only when the run reached its last step (README, "Exit codes")."""
+    summary's ``exit_code``: 0 only when the run reached its last step (README, "Exit codes").
+    ``speed``: SpeedConfig fields to set (train/bench.py; see ``Trainer``)."""
     args = parse_args(argv)
-    trainer = Trainer(args)
+    trainer = Trainer(args, speed)
     with common.StopRequests() as stops:
         trainer.stops = stops
         summary = trainer.train()

@@ -14,8 +14,9 @@ the heads are one batched product. When every member sees the same images (scori
 features) the first layer is a plain convolution with all members' filters; in training each
 member sees its own minibatch, stacked along the channels, and the first layer is grouped too.
 Same weights, same arithmetic as three separate networks: a fraction of the kernel launches.
-With ``gemm`` (rapid.py ``--reward-convs gemm``) each layer is instead one matrix product on the
-explicitly gathered patches (``conv_gemm``), block-diagonal over the members: no cuDNN.
+With ``gemm`` (``SpeedConfig.reward_convs = "gemm"``) each layer is instead one matrix product on
+the explicitly gathered patches (``fast.conv_gemm``), block-diagonal over the members: no cuDNN.
+The alternative kernels live in train/fast.py; which one runs is the ``SpeedConfig``'s choice.
 
 Bradley-Terry: P(first preferred) = exp(r_a) / (exp(r_a) + exp(r_b)), i.e. a 2-way softmax over
 the two predicted rewards; the loss is the cross-entropy with the label (0 = first preferred,
@@ -40,6 +41,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import common
+import fast
+from fast import SpeedConfig, conv_gemm  # noqa: F401  (conv_gemm: the gemm path's kernel, train/fast.py)
 
 
 def feature_dim(image_size: int) -> int:
@@ -140,22 +143,11 @@ class StackedRewardCNN(nn.Module):
             for i, (w, b) in enumerate(zip(self.conv_w, self.conv_b)):
                 groups = 1 if (i == 0 and shared) else self.n
                 if i == 0 and self.first_layer_channels > 3:
-                    x, w = self._pad_first(x, w, groups)
+                    x, w = fast.pad_first_layer(x, w, groups, self.first_layer_channels)
                 x = self._conv_relu(x, w, b, CONV_STRIDES[i], groups)
             return x.reshape(x.shape[0], self.n, -1)
         return torch.stack([self.member_features(k, x if shared else x[:, 3 * k:3 * k + 3].contiguous())
                             for k in range(self.n)], dim=1)
-
-    def _pad_first(self, x: torch.Tensor, w: torch.Tensor, groups: int):
-        """x (B, 3g, H, W) -> (B, cg, H, W) and w (o, 3, k, k) -> (o, c, k, k), the added
-        channels zero (c = ``first_layer_channels``), in x's memory layout."""
-        c, (b, _, h, wd) = self.first_layer_channels, x.shape
-        nhwc = x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
-        fmt = torch.channels_last if nhwc else torch.contiguous_format
-        xp = x.new_zeros((b, groups, c, h, wd))
-        xp[:, :, :3] = x.unflatten(1, (groups, 3))
-        wp_ = F.pad(w, (0, 0, 0, 0, 0, c - 3))
-        return xp.view(b, groups * c, h, wd).contiguous(memory_format=fmt), wp_.contiguous(memory_format=fmt)
 
     def member_features(self, k: int, x: torch.Tensor) -> torch.Tensor:
         """Member ``k``'s conv features (B, F) of x (B, 3, H, W), on its slice of the weights."""
@@ -165,13 +157,8 @@ class StackedRewardCNN(nn.Module):
         return x.flatten(1)
 
     def _conv_relu(self, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, stride: int, groups: int) -> torch.Tensor:
-        """ReLU(conv2d(x, w, b)). With ``fused_inference``, outside autograd and autocast on CUDA
-        in float32: cuDNN's fused convolution + bias + ReLU (one kernel where the plain path runs
-        three passes over the output); the same function, rounding aside."""
-        if (self.fused_inference and x.is_cuda and x.dtype == torch.float32 and not torch.is_grad_enabled()
-                and not torch.is_autocast_enabled(x.device.type)):
-            return torch.cudnn_convolution_relu(x, w, b, (stride, stride), (0, 0), (1, 1), groups)
-        return F.relu(F.conv2d(x, w, b, stride=stride, groups=groups))
+        """ReLU(conv2d(x, w, b)); with ``fused_inference`` cuDNN's fused kernel (``fast.conv_relu``)."""
+        return fast.conv_relu(x, w, b, stride, groups, self.fused_inference)
 
     def member_reward(self, k: int, x: torch.Tensor) -> torch.Tensor:
         """Member ``k``'s rewards (B,) of x (B, 3, H, W)."""
@@ -202,29 +189,6 @@ class StackedRewardCNN(nn.Module):
         return net
 
 
-def conv_gemm(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, stride: int, groups: int) -> torch.Tensor:
-    """ReLU(convolution) without padding as one matrix product: x (B, H, W, groups*C) NHWC (any
-    strides), w (groups*O, C, k, k), b (groups*O,) -> (B, Ho, Wo, groups*O) NHWC, contiguous.
-
-    The patches are gathered once into a (B*Ho*Wo, groups*C*k*k) matrix whose column order,
-    (channel, row, column) of the patch, is the filters' own; group g's columns are the g-th
-    block, so with groups > 1 the product is with the block-diagonal matrix of the groups'
-    filters (its zero blocks cost multiplications, not kernels: one dense product that the
-    tensor cores run, where cuDNN's grouped kernels for these small channel counts are slow).
-    Bias add and ReLU follow in place."""
-    if torch.is_autocast_enabled(x.device.type):   # gather the patches in the product's dtype
-        x = x.to(torch.get_autocast_dtype(x.device.type))
-    bsz, _, _, ch = x.shape
-    o, c, k, _ = w.shape
-    patches = x.unfold(1, k, stride).unfold(2, k, stride)     # (B, Ho, Wo, groups*C, k, k), a view
-    ho, wo = patches.shape[1], patches.shape[2]
-    cols = patches.reshape(bsz * ho * wo, ch * k * k)
-    wg = w.reshape(groups, o // groups, c * k * k).transpose(1, 2)   # (groups, C*k*k, O)
-    wt = wg[0] if groups == 1 else torch.block_diag(*wg.unbind(0))
-    out = torch.addmm(b, cols, wt)
-    return out.relu_().view(bsz, ho, wo, o)
-
-
 def member_input(images: torch.Tensor) -> torch.Tensor:
     """uint8 (..., n, H, W, 3), one image per member in the n axis (any strides) -> float
     (B, 3n, H, W) in [0, 1], B the product of the leading axes: the input of
@@ -239,20 +203,26 @@ class RewardEnsemble:
     """Three ``RewardCNN`` members (one ``StackedRewardCNN``), one Adam over all of them."""
 
     def __init__(self, n_members: int = 3, image_size: int = 128, lr: float = 3e-4,
-                 device: torch.device | str = "cpu", seed: int | None = None, bf16_inference: bool = False,
-                 cuda_graphs: bool = True, channels_last: bool = False, bf16_training: bool = False,
-                 grouped: bool | None = None, first_layer_channels: int = 3, gemm: bool = False,
-                 fused_inference: bool = False, compile_optimizer: bool = False, compile_backend: str | None = None,
-                 output: str = "tanh"):
+                 device: torch.device | str = "cpu", seed: int | None = None, output: str = "tanh",
+                 speed: SpeedConfig | None = None, **speed_fields):
+        """``speed``: how the model runs (train/fast.py; default the device's measured best),
+        ``speed_fields`` overriding its fields (``cuda_graphs``, ``reward_convs``, ``reward_bf16``,
+        ``reward_bf16_training``, ``reward_channels_last``, ``reward_fused_inference``,
+        ``reward_first_layer_channels``, ``compile``, ``compile_optimizer``, ``compile_backend``)."""
         self.device = torch.device(device)
         if output not in ("tanh", "linear"):
             raise ValueError(f"output must be 'tanh' (bounded, the paper's) or 'linear', got {output!r}")
+        self.speed = speed = fast.resolve(self.device, speed, speed_fields)
+        grouped = {"grouped": True, "per-member": False}.get(speed.reward_convs)
+        gemm = speed.reward_convs == "gemm"
+        first_layer_channels = speed.reward_first_layer_channels
+        channels_last = speed.reward_channels_last
         # inference only (scoring, relabelling, pool features): the convolutions under bfloat16
         # autocast, the linear head and tanh in float32; training always runs in float32
-        self.bf16_inference = bool(bf16_inference)
+        self.bf16_inference = bool(speed.reward_bf16)
         # training's forward and backward convolutions under bfloat16 autocast (float32 weights,
         # optimiser and loss): mixed precision, off by default
-        self.bf16_training = bool(bf16_training)
+        self.bf16_training = bool(speed.reward_bf16_training)
         if seed is not None:
             torch.manual_seed(seed)
         self.n_members = int(n_members)
@@ -261,9 +231,7 @@ class RewardEnsemble:
         self.net.grouped = grouped   # None: grouped convolutions on CUDA, per member on the CPU
         self.net.gemm = bool(gemm)    # or every layer as one matrix product (conv_gemm)
         # scoring, relabelling and features on CUDA in float32: fused convolution + bias + ReLU
-        self.net.fused_inference = bool(fused_inference)
-        if first_layer_channels < 3:
-            raise ValueError("first_layer_channels must be >= 3 (the RGB channels)")
+        self.net.fused_inference = bool(speed.reward_fused_inference)
         if gemm and first_layer_channels != 3:
             raise ValueError("first_layer_channels pads the input of cuDNN's grouped convolutions; the matrix-product "
                              "path (gemm) has no use for it")
@@ -279,15 +247,15 @@ class RewardEnsemble:
             for w in self.net.conv_w:
                 w.data = w.data.contiguous(memory_format=torch.channels_last)
         # on CUDA: capturable Adam (a CUDA graph replays the whole minibatch step), fused, or with
-        # ``compile_optimizer`` its foreach form with the step through torch.compile (on CUDA, or on
-        # any device where ``compile_backend`` is named: tests use "aot_eager")
-        self.cuda_graphs = bool(cuda_graphs) and self.device.type == "cuda"
-        self.compiled_optimizer = bool(compile_optimizer) and (self.device.type == "cuda" or compile_backend is not None)
-        self.opt = common.adam(self.net.parameters(), lr, self.device, compiled_step=self.compiled_optimizer)
+        # ``compile`` and ``compile_optimizer`` its foreach form with the step through torch.compile
+        # (on CUDA, or on any device where ``compile_backend`` is named: tests use "aot_eager")
+        self.cuda_graphs = bool(speed.cuda_graphs) and self.device.type == "cuda"
+        self.compiled_optimizer = bool(speed.compile_optimizer) and fast.compiles(speed, self.device)
+        self.opt = fast.adam(self.net.parameters(), lr, self.device, compiled_step=self.compiled_optimizer)
         self._opt_step = self._adam_step
         if self.compiled_optimizer:
-            self._opt_step = torch.compile(self._adam_step, dynamic=False, backend=compile_backend or "inductor")
-        self._graphs = common.CudaGraphs(self.device) if self.cuda_graphs else None
+            self._opt_step = fast.compile_fn(self._adam_step, speed, elementwise=True)
+        self._graphs = fast.CudaGraphs(self.device) if self.cuda_graphs else None
         self._static: dict = {}        # per minibatch size: the graph's input buffers
         self._loss_sum = torch.zeros((), device=self.device)
         self._correct = torch.zeros((), dtype=torch.long, device=self.device)

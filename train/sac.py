@@ -36,6 +36,8 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import common  # noqa: E402
+import fast  # noqa: E402
+from fast import SpeedConfig  # noqa: E402
 
 
 # --------------------------------------------------------------------------------------------
@@ -175,9 +177,6 @@ class SACConfig:
     critic_norm: str = "none"     # "layer": LayerNorm in the critics' hidden layers (beyond the paper)
 
 
-COMPILE_MODES = {"default": None, "max-autotune-no-cudagraphs": "max-autotune-no-cudagraphs"}
-
-
 def add_sac_args(parser: argparse.ArgumentParser) -> None:
     """SAC flags shared by sac.py and rapid.py (defaults: RL-VLM-F / the paper)."""
     d = SACConfig()
@@ -196,32 +195,6 @@ def add_sac_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--critic-norm", choices=["none", "layer"], default=d.critic_norm,
                    help="beyond the paper: 'layer' normalises the critics' hidden layers (LayerNorm with a learned "
                         "gain and shift before each ReLU), a known remedy for Q diverging past the reward's bound")
-    g.add_argument("--cuda-graphs", action=argparse.BooleanOptionalAction, default=True,
-                   help="on CUDA: capture the SAC update in CUDA graphs and replay them (no effect on the CPU)")
-    g.add_argument("--compile", action=argparse.BooleanOptionalAction, default=False,
-                   help="on CUDA: torch.compile the SAC loss functions and optimiser steps, and in rapid.py the reward "
-                        "model's optimiser step (fused kernels; compiling takes a minute once)")
-    g.add_argument("--compile-mode", choices=list(COMPILE_MODES), default="default",
-                   help="with --compile: torch.compile's mode; max-autotune-no-cudagraphs times Triton matmul kernels "
-                        "with the bias and ReLU fused in (minutes of tuning once, cached on disk; our own CUDA graphs "
-                        "still replay the update)")
-    g.add_argument("--compile-optimizer", action=argparse.BooleanOptionalAction, default=True,
-                   help="with --compile: compile the gradient clipping and the Adam steps too (foreach Adam fused by "
-                        "inductor; without it, torch's fused Adam kernel, which uses few thread blocks on nets this "
-                        "small); in rapid.py the reward model's Adam step as well")
-    g.add_argument("--overlap-updates", action=argparse.BooleanOptionalAction, default=False,
-                   help="beyond the paper: an iteration's SAC updates run before its transitions are stored (they "
-                        "sample the buffer as it was before this env step) and, on CUDA, on a stream of their own, "
-                        "so the GPU runs them alongside the env step's physics, rendering and reward scoring; the "
-                        "update budget and the policy that acts are unchanged")
-    g.add_argument("--tf32", action=argparse.BooleanOptionalAction, default=False,
-                   help="on CUDA: float32 matrix products on TF32 tensor cores (10-bit mantissa inputs, float32 "
-                        "accumulation; PyTorch's default already does this for convolutions)")
-
-
-def apply_tf32(args: argparse.Namespace) -> None:
-    """``--tf32``: TF32 tensor-core matmuls (a process-wide torch setting)."""
-    torch.backends.cuda.matmul.allow_tf32 = bool(getattr(args, "tf32", False))
 
 
 def sac_config_from_args(args: argparse.Namespace) -> SACConfig:
@@ -255,34 +228,34 @@ class SAC:
     """
 
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig | None = None,
-                 device: torch.device | str = "cpu", cuda_graphs: bool = True, compile: bool = False,
-                 compile_mode: str = "default", compile_optimizer: bool = True, compile_backend: str | None = None,
-                 stream_priority: int = 0):
+                 device: torch.device | str = "cpu", speed: SpeedConfig | None = None, stream_priority: int = 0,
+                 **speed_fields):
+        """``speed``: how the update runs (train/fast.py; default the device's measured best),
+        ``speed_fields`` overriding its fields (``cuda_graphs``, ``compile``, ``compile_mode``,
+        ``compile_optimizer``, ``compile_backend``). ``stream_priority``: of ``queue_updates``'
+        CUDA stream (0 default, negative higher)."""
         self.cfg = config or SACConfig()
         self.device = torch.device(device)
+        self.speed = speed = fast.resolve(self.device, speed, speed_fields)
         self.obs_dim, self.act_dim = obs_dim, act_dim
-        self.cuda_graphs = bool(cuda_graphs) and self.device.type == "cuda"
+        self.cuda_graphs = bool(speed.cuda_graphs) and self.device.type == "cuda"
         # torch.compile on CUDA (inductor); on any device where a backend is named (tests use
         # "aot_eager": Dynamo and AOTAutograd trace the functions, no kernels are generated)
-        self.compiled = bool(compile) and (self.device.type == "cuda" or compile_backend is not None)
+        self.compiled = fast.compiles(speed, self.device)
         # with compile: the gradient clipping and the optimiser steps compiled too (foreach Adam that
         # inductor fuses, instead of the fused kernel, whose few thread blocks leave the GPU idle)
-        self.compiled_optimizer = self.compiled and bool(compile_optimizer)
+        self.compiled_optimizer = self.compiled and bool(speed.compile_optimizer)
+        # the one site where the pure update functions are wrapped (LeanRL's way)
         self._critic_fn, self._actor_fn = self._critic_loss, self._actor_losses
         self._critic_step_fn, self._actor_step_fn, self._target_fn = \
             self._critic_opt_step, self._actor_opt_step, self._target_step
-        if compile_mode not in COMPILE_MODES:
-            raise ValueError(f"compile_mode must be one of {', '.join(COMPILE_MODES)}, not {compile_mode!r}")
         if self.compiled:
-            mode, backend = COMPILE_MODES[compile_mode], compile_backend or "inductor"
-            kw = dict(dynamic=False, backend=backend, **({"mode": mode} if backend == "inductor" else {}))
-            self._critic_fn = torch.compile(self._critic_loss, **kw)
-            self._actor_fn = torch.compile(self._actor_losses, **kw)
+            self._critic_fn = fast.compile_fn(self._critic_loss, speed)
+            self._actor_fn = fast.compile_fn(self._actor_losses, speed)
             if self.compiled_optimizer:     # elementwise work only: the default mode
-                kw = dict(dynamic=False, backend=backend)
-                self._critic_step_fn = torch.compile(self._critic_opt_step, **kw)
-                self._actor_step_fn = torch.compile(self._actor_opt_step, **kw)
-                self._target_fn = torch.compile(self._target_step, **kw)
+                self._critic_step_fn = fast.compile_fn(self._critic_opt_step, speed, elementwise=True)
+                self._actor_step_fn = fast.compile_fn(self._actor_opt_step, speed, elementwise=True)
+                self._target_fn = fast.compile_fn(self._target_step, speed, elementwise=True)
         c = self.cfg
         self.actor = Actor(obs_dim, act_dim, c.hidden, c.depth, (c.log_std_min, c.log_std_max)).to(self.device)
         self.actor_opt = self._adam(self.actor.parameters(), c.actor_lr)
@@ -291,14 +264,14 @@ class SAC:
         self.target_entropy = -float(act_dim)
         self.num_updates = 0
         self.info: dict = {}
-        self._graphs = common.CudaGraphs(self.device, GRAPH_WARMUP) if self.cuda_graphs else None
+        self._graphs = fast.CudaGraphs(self.device, GRAPH_WARMUP) if self.cuda_graphs else None
         self._update_stream = None   # queue_updates: the CUDA stream the updates run on
         self.stream_priority = int(stream_priority)   # its priority: 0 default, negative higher
         self.critic = None
         self.reset_critic()
 
     def _adam(self, params, lr: float) -> torch.optim.Adam:
-        return common.adam(params, lr, self.device, compiled_step=self.compiled_optimizer)
+        return fast.adam(params, lr, self.device, compiled_step=self.compiled_optimizer)
 
     # -- critic reset (used after the first labelling: the critic learned from an untrained reward)
     def reset_critic(self) -> None:
@@ -566,7 +539,7 @@ class Evaluation:
     once every episode is done; ``result()`` then gives the scores.
 
     Played to the end at once (``evaluate``), it is an ordinary evaluation. Advanced one step per
-    training iteration (``rapid.py --overlap-eval``), it runs alongside training: the copy keeps
+    training iteration (rapid.py ``--fast-schedule``, ``SpeedConfig.overlap_eval``), it runs alongside training: the copy keeps
     training's later updates out of it, acting draws no random numbers (the mean action), so
     training takes exactly the steps it would take without it, and on CUDA (``own_stream``) its
     work is queued on a CUDA stream of its own, where the GPU can run it in the gaps that the
@@ -713,7 +686,7 @@ def scene_from_args(args) -> dict:
 # --------------------------------------------------------------------------------------------
 # standalone training on the privileged progress reward
 # --------------------------------------------------------------------------------------------
-def parse_args(argv=None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="FrankaOpenDrawer-v0")
     p.add_argument("--num-envs", type=int, default=8)
@@ -736,7 +709,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--progress-bar", action=argparse.BooleanOptionalAction, default=None)
     add_scene_args(p)
     add_sac_args(p)
-    return p.parse_args(argv)
+    fast.add_speed_args(p, schedule_help="beyond the paper's order: each step's SAC updates queued before the env "
+                                         "step, on the buffer without its transitions (on CUDA on a stream of their "
+                                         "own); recorded in config.json")
+    return p
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def main(argv=None) -> dict:
@@ -745,10 +725,11 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     device = common.resolve_device(args.device)
     common.set_threads(args.threads)
-    apply_tf32(args)
+    speed = SpeedConfig.for_device(device, args.fast_numerics, args.fast_schedule)
+    fast.apply_process_settings(speed, device)
     rng = common.seed_everything(args.seed)
     run = common.RunDir(args.run_dir or common.default_run_dir(args.env, f"sac-{args.reward}", args.seed))
-    config = dict(vars(args), device=str(device), script="train/sac.py", **common.code_version())
+    config = dict(vars(args), device=str(device), speed=speed.record(), script="train/sac.py", **common.code_version())
 
     backend = common.resolve_backend(args.backend, device)
     config["backend_resolved"] = backend
@@ -758,8 +739,7 @@ def main(argv=None) -> dict:
                             scene=scene_from_args(args))
     obs_dim = env.single_observation_space.shape[0]
     act_dim = env.single_action_space.shape[0]
-    agent = SAC(obs_dim, act_dim, sac_config_from_args(args), device, cuda_graphs=args.cuda_graphs,
-                compile=args.compile, compile_mode=args.compile_mode, compile_optimizer=args.compile_optimizer)
+    agent = SAC(obs_dim, act_dim, sac_config_from_args(args), device, speed=speed)
     buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim, image_shape=None, device=device)
     schedule = UpdatesPerTransition(args.updates_per_step)
     logger = common.ScalarLogger(run.path)
@@ -780,7 +760,7 @@ def main(argv=None) -> dict:
             else:
                 action = agent.act(obs)
             n_new = int(keep.sum())
-            if args.overlap_updates and env_steps + n_new >= args.seed_steps and len(buffer) >= args.batch_size:
+            if speed.overlap_updates and env_steps + n_new >= args.seed_steps and len(buffer) >= args.batch_size:
                 # this step's updates, on the buffer as it is before the step's transitions
                 train_info = agent.queue_updates(buffer, schedule.updates_for(n_new))
             next_obs, _, term, trunc, info = env.step(action)
@@ -793,7 +773,7 @@ def main(argv=None) -> dict:
             env_steps += n_new
             bar.update(n_new)
 
-            if not args.overlap_updates and env_steps >= args.seed_steps and len(buffer) >= args.batch_size:
+            if not speed.overlap_updates and env_steps >= args.seed_steps and len(buffer) >= args.batch_size:
                 train_info = agent.update_from(buffer, schedule.updates_for(n_new))
 
             if stops.reason is not None:
