@@ -169,7 +169,9 @@ def test_cpu_rollouts_match_the_reference(case):
     args, kw, digest, rows = REFERENCE[case]
     got_digest, got = summarize(*args, **kw)
     assert [r[2] for r in got] == [r[2] for r in rows]
-    np.testing.assert_allclose(np.array([r[:2] for r in got]), np.array([r[:2] for r in rows]), rtol=1e-9, atol=1e-9)
+    # loose enough for another CPU's or build's rounding over 30 contact-rich steps, tight enough
+    # for any change of what a step computes (those move the sums by 1e-3 or more)
+    np.testing.assert_allclose(np.array([r[:2] for r in got]), np.array([r[:2] for r in rows]), rtol=1e-6, atol=1e-6)
     if SAME_BUILD:
         assert got_digest == digest, "not bit for bit the observations recorded before the refactor"
 
