@@ -60,10 +60,10 @@ def test_bradley_terry_gradient_raises_preferred_reward(label):
         assert after < before
 
 
-def _brightness_pairs(n, rng):
+def _brightness_pairs(n, rng, size=128):
     """Textured images whose mean brightness is the 'progress'; brighter is better."""
     level = rng.uniform(20, 235, size=(2, n))
-    noise = rng.normal(0, 15, size=(2, n, 128, 128, 1))
+    noise = rng.normal(0, 15, size=(2, n, size, size, 1))
     imgs = np.clip(level[..., None, None, None] + noise, 0, 255).repeat(3, -1).astype(np.uint8)
     labels = (level[1] > level[0]).astype(np.int64)  # 1 = second image brighter = preferred
     return imgs[0], imgs[1], labels
@@ -279,14 +279,14 @@ def test_round_job_polled_alongside_other_work_trains_like_train_round(device, m
 def test_bf16_training_path_learns(gemm):
     """SpeedConfig.reward_bf16_training (rapid.py --fast-numerics): the grouped (CUDA) path's convolutions, or the gemm path's
     products, under bfloat16 autocast, run here on the CPU; it still learns the synthetic
-    preference."""
+    preference. 64 x 64 images: the same kernels at a quarter of the CPU time."""
     rng = np.random.default_rng(0)
-    a, b, y = _brightness_pairs(128, rng)
-    ens = RewardEnsemble(3, 128, seed=0, reward_bf16_training=True, reward_convs="gemm" if gemm else "auto")
+    a, b, y = _brightness_pairs(128, rng, size=64)
+    ens = RewardEnsemble(3, 64, seed=0, reward_bf16_training=True, reward_convs="gemm" if gemm else "auto")
     ens.net.grouped = True
     stats = ens.train_round(a, b, y, epochs=4, batch_size=64, rng=rng)
     assert stats["epochs"] >= 1 and np.isfinite(stats["loss"])
-    ta, tb, ty = _brightness_pairs(100, np.random.default_rng(7))
+    ta, tb, ty = _brightness_pairs(100, np.random.default_rng(7), size=64)
     assert ens.accuracy(ta, tb, ty) > 0.8
 
 
