@@ -275,6 +275,65 @@ def test_reward_scale_unit_through_the_loop(tmp_path):
         _trainer(TINY + ["--reward-scale", "unit", "--run-dir", str(tmp_path / "bad")])
 
 
+def test_clip_on_bounds_the_reward_to_its_frames_range_and_survives_copies_and_checkpoints():
+    from reward_model import RewardEnsemble
+    ens = RewardEnsemble(3, 128, seed=0, output="linear")
+    rng = np.random.default_rng(2)
+    ref = rng.integers(0, 256, (8, 128, 128, 3), dtype=np.uint8)
+    ens.centre_on(ref)
+    ens.scale_on(ref)
+    unclipped = ens.reward(ref)
+    # frames far outside the reference: an all-white and an all-black image, and the references themselves
+    out = np.concatenate([np.full((1, 128, 128, 3), 255, np.uint8), np.zeros((1, 128, 128, 3), np.uint8), ref])
+    raw = ens.reward(out)
+    lo, hi = ens.clip_on(ref)
+    assert (lo, hi) == (pytest.approx(float(unclipped.min()), abs=1e-6), pytest.approx(float(unclipped.max()), abs=1e-6))
+    clipped = ens.reward(out)
+    torch.testing.assert_close(clipped, raw.clamp(lo, hi))
+    torch.testing.assert_close(ens.reward(ref), unclipped)             # the frames it was taken on are unchanged
+    assert bool(((raw < lo) | (raw > hi))[:2].any())                   # the test's outliers did lie outside
+    torch.testing.assert_close(ens.reward(out, centred=False), ens.member_rewards(out).mean(0))   # raw path unclipped
+    copy = ens.inference_copy()
+    torch.testing.assert_close(copy.reward(out), clipped)
+    copy.clip = None
+    copy.copy_weights_from(ens)
+    assert copy.clip == (lo, hi)
+    fresh = RewardEnsemble(3, 128, seed=1, output="linear")
+    fresh.load_state_dict(ens.state_dict())
+    assert fresh.clip == (lo, hi)
+    assert ens.clip_on(ref[:0]) is None and ens.clip is None              # no frames: unbounded again
+
+
+def test_reward_clip_labelled_through_the_loop(tmp_path):
+    run = tmp_path / "run"
+    trainer = _trainer(TINY + ["--total-steps", "600", "--reward-output", "linear", "--reward-centre", "anchors",
+                               "--reward-scale", "unit", "--reward-clip", "labelled", "--no-stability",
+                               "--run-dir", str(run)])
+    trainer.train()
+    updates = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "reward_update"]
+    clips = [u["reward_train"]["reward_clip"] for u in updates[1:]]
+    assert len(clips) == 4 and all(lo < hi for lo, hi in clips)
+    lo, hi = trainer.ensemble.clip
+    assert [lo, hi] == pytest.approx(clips[-1], abs=1e-5)
+    ia, ib, _ = trainer.labels.dataset(range(trainer.rounds_done))
+    frames = torch.cat([trainer.centre_images, ia, ib])
+    trainer.ensemble.clip = None
+    free = trainer.ensemble.reward(frames)
+    assert (float(free.min()), float(free.max())) == (pytest.approx(lo, abs=1e-5), pytest.approx(hi, abs=1e-5))
+    trainer.ensemble.clip = (lo, hi)
+    stored = trainer.buffer.reward[trainer.buffer.stored_indices()]
+    assert float(stored.min()) >= lo - 1e-5 and float(stored.max()) <= hi + 1e-5     # SAC's rewards lie in the range
+    metrics = _jsonl(run / "metrics.jsonl")
+    assert all(m["reward_recent_max"] <= hi + 1e-4 and m["reward_recent_mean"] <= m["reward_recent_max"] for m in metrics)
+    assert json.loads((run / "config.json").read_text())["reward_clip"] == "labelled"
+    resumed = _trainer(["--resume", str(run)])
+    resumed.load_checkpoint()
+    assert resumed.ensemble.clip == trainer.ensemble.clip
+    trainer.env.close(), trainer.eval_env.close()
+    with pytest.raises(SystemExit, match="--reward-centre anchors"):
+        _trainer(TINY + ["--reward-clip", "labelled", "--run-dir", str(tmp_path / "bad")])
+
+
 @pytest.mark.parametrize("stability", [True, False])
 def test_reward_centre_keeps_the_anchor_frames_at_zero(tmp_path, stability):
     run = tmp_path / "run"

@@ -55,7 +55,8 @@ Run directory (read by analysis/):
                  updates_per_step, update_cap, fast_numerics, fast_schedule, ...), speed (the resolved
                  SpeedConfig of train/fast.py), preset_overrides, the code version, never a secret
   metrics.jsonl  one line per evaluation: env_steps, wall_s, success, success_final,
-                 final_progress, labeler_calls, labels, labels_valid, frozen, sac_updates, ...
+                 final_progress, labeler_calls, labels, labels_valid, frozen, sac_updates, SAC's
+                 losses, reward_recent_mean / _max (the rewards stored since the last one), ...
   events.jsonl   start/resume, label rounds (counts, source, calls, timings, SAC updates so far),
                  pool (how the query pool was built), sac_updates (the first scheduled iterations:
                  transitions, updates, credit), stability (rho, delta, streak), freeze,
@@ -170,6 +171,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="beyond the paper, on in every preset (needs --reward-centre anchors): after each centring, scale SAC's reward to "
                         "unit std over the centre frames and the labelled images (a positive factor: no preference "
                         "changes; keeps an unbounded reward's Q targets in the range the tanh head gave)")
+    g.add_argument("--reward-clip", choices=["none", "labelled"], default="none",
+                   help="beyond the paper (needs --reward-centre anchors): after each centring, clamp SAC's reward to "
+                        "the range it gives the centre frames and the labelled images, so that frames unlike any "
+                        "of them cannot score above the best labelled one (the bound a tanh head has built in)")
     g.add_argument("--train-first-round", action=argparse.BooleanOptionalAction, default=False,
                    help="train the reward model on the first round's labels at once (the paper's code does not: "
                         "its first labels are trained on from the second round on, with the next round's)")
@@ -812,6 +817,8 @@ def check_explore_bonus(args: argparse.Namespace) -> float:
         raise SystemExit("--explore-bonus needs --reward learned: the privileged progress has no ensemble to disagree")
     if getattr(args, "reward_scale", "none") != "none" and args.reward_centre != "anchors":
         raise SystemExit("--reward-scale unit needs --reward-centre anchors: the scale is taken after the centring")
+    if getattr(args, "reward_clip", "none") != "none" and args.reward_centre != "anchors":
+        raise SystemExit("--reward-clip labelled needs --reward-centre anchors: the range is taken after the centring")
     return beta
 
 
@@ -1283,14 +1290,19 @@ class Trainer:
                 self.centre_images = self.stability.anchor_images
             else:
                 self.centre_images = evenly_spaced(self.buffer, self.args.anchors)[1]
+        self.ensemble.clip = None      # the range below is taken on the new weights' own output
         train["centre_offset"] = round(self.ensemble.centre_on(self.centre_images, self.speed.relabel_batch), 6)
-        if self.args.reward_scale == "unit":
+        clip = getattr(self.args, "reward_clip", "none") == "labelled"
+        if self.args.reward_scale == "unit" or clip:
             ia, ib, _ = self.labels.dataset(range(self.rounds_done))
             labelled = torch.cat([ia, ib])
             if len(labelled) > SCALE_FRAMES:     # bounded cost: evenly spaced over the labelled images
                 labelled = labelled[torch.linspace(0, len(labelled) - 1, SCALE_FRAMES).long()]
             frames = torch.cat([self.centre_images, labelled.to(self.centre_images.device)])
-            train["reward_scale"] = round(self.ensemble.scale_on(frames, self.speed.relabel_batch), 6)
+            if self.args.reward_scale == "unit":
+                train["reward_scale"] = round(self.ensemble.scale_on(frames, self.speed.relabel_batch), 6)
+            if clip:
+                train["reward_clip"] = [round(v, 6) for v in self.ensemble.clip_on(frames, self.speed.relabel_batch)]
 
     def reward_updated(self, r: int, train: dict, relabelled: int, train_s: float, relabel_s: float,
                        **extra) -> None:
@@ -1432,7 +1444,11 @@ class Trainer:
                "labels": pairs_total, "labels_valid": valid_total,
                "label_rounds": self.rounds_done, "frozen": self.frozen, "sac_updates": self.agent.num_updates}
         sac_info = {k: v.detach().clone() if torch.is_tensor(v) else v for k, v in self.train_info.items()}
-        return {"eval": ev, "record": rec, "sac_info": sac_info}
+        # the rewards SAC was given since the last evaluation (the frozen model's too): a reward the
+        # policy drives far above the labelled frames' range shows here first
+        recent = self.buffer.reward[self.buffer.recent_indices(min(a.eval_every, len(self.buffer)))]
+        reward_info = {} if not len(recent) else {"reward_recent_mean": recent.mean(), "reward_recent_max": recent.max()}
+        return {"eval": ev, "record": rec, "sac_info": sac_info, "reward_info": reward_info}
 
     def advance_eval(self) -> dict | None:
         """One env step of the evaluation in flight; its record once it is done."""
@@ -1451,7 +1467,8 @@ class Trainer:
         with self.timers("eval"):
             ev = job["eval"].run()
         sac_info = {k: round(float(v), 5) for k, v in job["sac_info"].items()}   # reads the device: here only
-        rec = dict(job["record"], **ev, **sac_info)
+        reward_info = {k: round(float(v), 5) for k, v in job.get("reward_info", {}).items()}
+        rec = dict(job["record"], **ev, **sac_info, **reward_info)
         step = rec["env_steps"]
         self.run.append_jsonl("metrics.jsonl", rec)
         self.logger.scalars(step, {f"eval/{k}": v for k, v in ev.items()})

@@ -267,6 +267,8 @@ class RewardEnsemble:
         # multiplies the centred reward that ``reward`` returns (``scale_on``): a positive factor,
         # so it changes no preference either; 1.0 leaves the reward as the head gives it
         self.scale = 1.0
+        # (low, high): the centred reward is clamped to it (``clip_on``); None = unbounded
+        self.clip: tuple[float, float] | None = None
 
     def _adam_step(self) -> None:
         self.opt.step()
@@ -293,17 +295,21 @@ class RewardEnsemble:
 
     def reward(self, images, batch_size: int = 256, centred: bool = True, bonus: float = 0.0) -> torch.Tensor:
         """Ensemble-mean reward (B,) for uint8 images (B, H, W, 3), less ``offset`` and times
-        ``scale`` (unless not ``centred``: the head's raw mean); with ``bonus`` > 0 plus ``bonus``
-        x ``spread`` (an exploration bonus where the members disagree)."""
+        ``scale``, clamped to ``clip`` (unless not ``centred``: the head's raw mean); with ``bonus``
+        > 0 plus ``bonus`` x ``spread`` (an exploration bonus where the members disagree) first."""
         m = self.member_rewards(images, batch_size)
         r = m.mean(0)
         if bonus:
             r = r + bonus * self.spread(m)
-        if not centred:
-            return r
+        return self._centred(r) if centred else r
+
+    def _centred(self, r: torch.Tensor) -> torch.Tensor:
+        """The head's ensemble mean less ``offset``, times ``scale``, clamped to ``clip``."""
         if self.offset:
             r = r - self.offset
-        return r * self.scale if self.scale != 1.0 else r
+        if self.scale != 1.0:
+            r = r * self.scale
+        return r.clamp(*self.clip) if self.clip is not None else r
 
     def spread(self, member_rewards: torch.Tensor) -> torch.Tensor:
         """Per image, the std over members of their rewards, each member less its own mean on the
@@ -337,6 +343,18 @@ class RewardEnsemble:
         std = float(r.std(unbiased=False))
         self.scale = 1.0 / std if std > 1e-6 else 1.0
         return self.scale
+
+    def clip_on(self, images, batch_size: int = 256) -> tuple[float, float] | None:
+        """Set ``clip`` to the range of the centred (and scaled) reward over ``images``, the
+        frames the model was trained and centred on, so that frames unlike any of them (which an
+        unbounded head may score far above every labelled frame) score no higher than the best
+        and no lower than the worst of them; returns it (None, unbounded, for no frames)."""
+        self.clip = None
+        if not len(images):
+            return None
+        r = self._centred(self.member_rewards(images, batch_size).mean(0))
+        self.clip = (float(r.min()), float(r.max()))
+        return self.clip
 
     @torch.no_grad()
     def features(self, images, batch_size: int = 256) -> torch.Tensor:
@@ -424,7 +442,7 @@ class RewardEnsemble:
         and ``features`` work; it cannot train). ``copy_weights_from`` refreshes it."""
         c = object.__new__(RewardEnsemble)
         for k in ("device", "bf16_inference", "bf16_training", "n_members", "image_size", "channels_last", "offset",
-                  "member_offsets", "scale"):
+                  "member_offsets", "scale", "clip"):
             setattr(c, k, getattr(self, k))
         c.net = copy.deepcopy(self.net).eval()
         for p_ in c.net.parameters():
@@ -438,6 +456,7 @@ class RewardEnsemble:
         self.offset = other.offset
         self.member_offsets = other.member_offsets
         self.scale = other.scale
+        self.clip = other.clip
 
     @torch.no_grad()
     def accuracy(self, images_a, images_b, labels) -> float:
@@ -455,7 +474,7 @@ class RewardEnsemble:
         return {"net": self.net.state_dict(), "opt": self.opt.state_dict(),
                 "rounds_trained": self.rounds_trained, "output": self.net.output, "offset": self.offset,
                 "member_offsets": None if self.member_offsets is None else self.member_offsets.cpu(),
-                "scale": self.scale}
+                "scale": self.scale, "clip": self.clip}
 
     def load_state_dict(self, state: dict) -> None:
         if "members" in state:
@@ -469,6 +488,8 @@ class RewardEnsemble:
         self.rounds_trained = int(state["rounds_trained"])
         self.offset = float(state.get("offset", 0.0))
         self.scale = float(state.get("scale", 1.0))
+        clip = state.get("clip")
+        self.clip = None if clip is None else (float(clip[0]), float(clip[1]))
         mo = state.get("member_offsets")
         self.member_offsets = None if mo is None else mo.to(self.device)
         if self._graphs is not None:
