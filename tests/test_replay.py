@@ -149,3 +149,35 @@ def test_reward_summary_correlates_rewards_with_progress():
     assert buf.reward_summary()["pearson_progress"] == pytest.approx(ref, abs=1e-4) and ref < -0.3
     buf.reward[:40] = 0.25
     assert buf.reward_summary()["pearson_progress"] is None
+
+
+@pytest.mark.parametrize("chunk", [7, 16, 100])
+def test_chunked_images_grow_as_written_and_read_like_one_tensor(chunk):
+    one = ReplayBuffer(40, OBS, ACT, IMG)                     # CPU default: one chunk of the whole capacity
+    parts = ReplayBuffer(40, OBS, ACT, IMG, image_chunk=chunk)
+    assert one.images.chunk == 40 and parts.images.allocated() == 0 and parts.images.numel() == 0
+    _add(one, range(10)), _add(parts, range(10))
+    assert parts.images.allocated() == min(40, -(-10 // min(chunk, 40)) * min(chunk, 40))   # only what was written
+    for ids in (range(10, 33), range(33, 61)):                  # the second batch wraps the ring
+        _add(one, ids), _add(parts, ids)
+    assert parts.images.allocated() == 40 and parts.images.numel() == 40 * int(np.prod(IMG))
+    idx = torch.tensor([0, 6, 7, 15, 16, 39, 20, 3])
+    assert torch.equal(parts.images[idx], one.images[idx])                           # a gather across chunks
+    assert torch.equal(parts.images[5:35], one.images[5:35])                          # a slice across chunks
+    assert torch.equal(parts.images[3], one.images[3]) and parts.images[3].shape == IMG
+    assert torch.equal(parts.images[0:len(parts)], one.images[0:40])
+    fn = lambda im: im.float().mean(dim=(1, 2, 3))   # noqa: E731
+    torch.testing.assert_close(parts.relabel_values(fn, batch_size=9), one.relabel_values(fn, batch_size=9))
+    stored = one.stored_indices()
+    assert (one.images[stored][:, 0, 0, 0].long() == torch.arange(21, 61) % 256).all()   # oldest first, after the wrap
+    with pytest.raises(IndexError):
+        parts.images[0:10:2] = one.images[0:10:2]
+
+
+def test_cuda_buffers_chunk_their_images_by_default():
+    assert replay.IMAGE_CHUNK * int(np.prod((128, 128, 3))) < 4 * 2 ** 30     # a chunk stays a few GB
+    buf = ReplayBuffer(10, OBS, ACT, IMG)
+    assert buf.images.chunk == 10                                  # CPU: pages are allocated as written anyway
+    if torch.cuda.is_available():
+        big = ReplayBuffer(500_000, OBS, ACT, (128, 128, 3), device="cuda")
+        assert big.images.chunk == replay.IMAGE_CHUNK and big.images.numel() == 0   # nothing until written

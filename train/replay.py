@@ -9,6 +9,12 @@ allocation is lazy at the OS level, a too-large buffer would only fail much late
 constructor first compares ``capacity x bytes_per_entry`` with the free memory of that device and
 stops with a ``ReplayMemoryError`` that says how much is needed and how much is there.
 
+The images (49 KB an entry at 128x128, 98% of it) live in an ``ImageStore``: on a GPU, where an
+allocation is real at once, in chunks of ``IMAGE_CHUNK`` entries allocated as the buffer first
+fills them. A C5 run drops its images at the freeze (60-115k env steps on the GPU runs), so a
+500k buffer (the paper's) holds 3-6 GB of images there instead of 24.5 GB, and several runs fit
+one card. On the CPU the OS already allocates pages as they are written: one chunk.
+
 SAC's fields (obs, next_obs, action, reward and terminated as 0/1) share one float32 row per
 entry, each a column view of it: a minibatch is one gather of 512 rows, not five (on the GPU five
 small gathers were ~5% of a SAC update's kernel time).
@@ -68,12 +74,87 @@ def check_memory(capacity: int, obs_dim: int, act_dim: int, image_shape: tuple |
     return needed
 
 
+IMAGE_CHUNK = 65_536   # images per chunk of an ImageStore on CUDA (3.2 GB at 128x128x3)
+
+
+class ImageStore:
+    """uint8 images (capacity, H, W, C) in chunks of ``chunk`` entries, each allocated when a slot
+    of it is first written. Indexing as a tensor's first dimension: an int, a slice (a view when
+    it lies in one chunk) or an index tensor (a gather); writes take contiguous slices. Slots never
+    written cannot be read before they are (readers read stored slots only)."""
+
+    def __init__(self, capacity: int, shape: tuple, device: torch.device, chunk: int | None = None):
+        self.capacity, self.image_shape, self.device = int(capacity), tuple(shape), torch.device(device)
+        self.chunk = max(1, min(int(chunk or self.capacity), self.capacity))
+        self.dtype = torch.uint8
+        self._chunks: list[torch.Tensor] = []
+
+    @property
+    def shape(self) -> tuple:
+        return (self.capacity, *self.image_shape)
+
+    def __len__(self) -> int:
+        return self.capacity
+
+    def allocated(self) -> int:
+        """Entries allocated so far."""
+        return sum(len(c) for c in self._chunks)
+
+    def numel(self) -> int:
+        """Bytes (uint8 elements) allocated so far."""
+        return sum(c.numel() for c in self._chunks)
+
+    def _ensure(self, stop: int) -> None:
+        while self.allocated() < stop:
+            rows = min(self.chunk, self.capacity - self.allocated())
+            try:
+                self._chunks.append(torch.empty((rows, *self.image_shape), dtype=self.dtype, device=self.device))
+            except torch.OutOfMemoryError as e:
+                raise ReplayMemoryError(
+                    f"the replay buffer's images could not grow past {self.allocated():,} of {self.capacity:,} "
+                    f"entries ({common.format_bytes(rows * int(np.prod(self.image_shape)))} more were needed on "
+                    f"{self.device}; another process may hold the memory): lower --replay-capacity") from e
+
+    def __setitem__(self, key: slice, value: torch.Tensor) -> None:
+        start, stop, step = key.indices(self.capacity)
+        if step != 1:
+            raise IndexError("ImageStore writes take contiguous slices")
+        self._ensure(stop)
+        while start < stop:
+            c, off = divmod(start, self.chunk)
+            n = min(stop - start, self.chunk - off)
+            self._chunks[c][off:off + n] = value[:n]
+            value, start = value[n:], start + n
+
+    def __getitem__(self, key):
+        if isinstance(key, (int, np.integer)):
+            c, off = divmod(int(key) % self.capacity, self.chunk)
+            return self._chunks[c][off]
+        if isinstance(key, slice):
+            start, stop, step = key.indices(self.capacity)
+            if step == 1 and stop > start and start // self.chunk == (stop - 1) // self.chunk:
+                c = start // self.chunk
+                return self._chunks[c][start - c * self.chunk:stop - c * self.chunk]
+            key = torch.arange(start, stop, step, device=self.device)
+        idx = torch.as_tensor(key, device=self.device).long()
+        if len(self._chunks) == 1:
+            return self._chunks[0][idx]
+        out = torch.empty((*idx.shape, *self.image_shape), dtype=self.dtype, device=self.device)
+        which = torch.div(idx, self.chunk, rounding_mode="floor")
+        for c, t in enumerate(self._chunks):
+            m = which == c
+            out[m] = t[idx[m] - c * self.chunk]
+        return out
+
+
 class ReplayBuffer:
-    """Ring buffer of transitions (plus next-state images when ``image_shape`` is given)."""
+    """Ring buffer of transitions (plus next-state images when ``image_shape`` is given).
+    ``image_chunk``: images per chunk of the ``ImageStore`` (default ``IMAGE_CHUNK`` on CUDA, the
+    whole capacity on the CPU)."""
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int,
                  image_shape: tuple | None = (128, 128, 3), device: torch.device | str = "cpu",
-                 check: bool = True):
+                 check: bool = True, image_chunk: int | None = None):
         if capacity <= 0:
             raise ValueError("replay capacity must be positive")
         self.device = torch.device(device)
@@ -94,7 +175,9 @@ class ReplayBuffer:
         self.progress = torch.zeros((capacity,), **f32)
         self.view = torch.zeros((capacity, len(VIEW_FIELDS)), **f32)   # columns: VIEW_FIELDS
         self.success = torch.zeros((capacity,), dtype=torch.bool, device=self.device)
-        self.images = (torch.empty((capacity, *self.image_shape), dtype=torch.uint8, device=self.device)
+        if image_chunk is None and self.device.type == "cuda":
+            image_chunk = IMAGE_CHUNK
+        self.images = (ImageStore(capacity, self.image_shape, self.device, image_chunk)
                        if self.image_shape is not None else None)
         self.pos = 0          # next slot to write
         self.size = 0         # entries stored (<= capacity)
