@@ -250,29 +250,41 @@ def test_scale_on_gives_unit_std_and_survives_copies_and_checkpoints():
     assert ens.scale_on(ref[:1]) == 1.0 and ens.scale == 1.0                          # too few frames: no scale
 
 
-def test_reward_scale_unit_through_the_loop(tmp_path):
+def test_reward_scale_unit_and_clip_labelled_through_the_loop(tmp_path):
     run = tmp_path / "run"
     trainer = _trainer(TINY + ["--total-steps", "600", "--reward-output", "linear", "--reward-centre", "anchors",
-                               "--reward-scale", "unit", "--no-stability", "--run-dir", str(run)])
+                               "--reward-scale", "unit", "--reward-clip", "labelled", "--no-stability",
+                               "--run-dir", str(run)])
     trainer.train()
     updates = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "reward_update"]
     scales = [u["reward_train"]["reward_scale"] for u in updates[1:]]
+    clips = [u["reward_train"]["reward_clip"] for u in updates[1:]]
     assert len(scales) == 4 and all(x > 0 for x in scales)
+    assert len(clips) == 4 and all(lo < hi for lo, hi in clips)
     assert trainer.ensemble.scale == pytest.approx(scales[-1], rel=1e-5)
+    lo, hi = trainer.ensemble.clip
+    assert [lo, hi] == pytest.approx(clips[-1], abs=1e-5)
     ia, ib, _ = trainer.labels.dataset(range(trainer.rounds_done))
-    assert 2 * len(ia) < rapid.SCALE_FRAMES          # all labelled images enter the scale here
+    assert 2 * len(ia) < rapid.SCALE_FRAMES          # all labelled images enter the scale and the range here
     frames = torch.cat([trainer.centre_images, ia, ib])
-    assert float(trainer.ensemble.reward(frames).double().std(unbiased=False)) == pytest.approx(1.0, rel=1e-3)
-    idx = trainer.buffer.stored_indices()     # SAC's rewards are the scaled ones
+    scaled = trainer.ensemble.reward(frames)           # the range is these frames' own: clamping changes none of them
+    assert float(scaled.double().std(unbiased=False)) == pytest.approx(1.0, rel=1e-3)
+    assert (float(scaled.min()), float(scaled.max())) == (pytest.approx(lo, abs=1e-5), pytest.approx(hi, abs=1e-5))
+    idx = trainer.buffer.stored_indices()     # SAC's rewards are the scaled and clamped ones
     torch.testing.assert_close(trainer.buffer.reward[idx], trainer.ensemble.reward(trainer.buffer.images[idx]),
                                atol=1e-5, rtol=1e-5)
-    assert json.loads((run / "config.json").read_text())["reward_scale"] == "unit"
+    assert float(trainer.buffer.reward[idx].min()) >= lo - 1e-5 and float(trainer.buffer.reward[idx].max()) <= hi + 1e-5
+    metrics = _jsonl(run / "metrics.jsonl")
+    assert all(m["reward_recent_max"] <= hi + 1e-4 and m["reward_recent_mean"] <= m["reward_recent_max"] for m in metrics)
+    config = json.loads((run / "config.json").read_text())
+    assert (config["reward_scale"], config["reward_clip"]) == ("unit", "labelled")
     resumed = _trainer(["--resume", str(run)])
     resumed.load_checkpoint()
-    assert resumed.ensemble.scale == trainer.ensemble.scale
+    assert (resumed.ensemble.scale, resumed.ensemble.clip) == (trainer.ensemble.scale, trainer.ensemble.clip)
     trainer.env.close(), trainer.eval_env.close()
-    with pytest.raises(SystemExit, match="--reward-centre anchors"):
-        _trainer(TINY + ["--reward-scale", "unit", "--run-dir", str(tmp_path / "bad")])
+    for flag, value in (("--reward-scale", "unit"), ("--reward-clip", "labelled")):
+        with pytest.raises(SystemExit, match="--reward-centre anchors"):
+            _trainer(TINY + [flag, value, "--run-dir", str(tmp_path / "bad")])
 
 
 def test_clip_on_bounds_the_reward_to_its_frames_range_and_survives_copies_and_checkpoints():
@@ -302,36 +314,6 @@ def test_clip_on_bounds_the_reward_to_its_frames_range_and_survives_copies_and_c
     fresh.load_state_dict(ens.state_dict())
     assert fresh.clip == (lo, hi)
     assert ens.clip_on(ref[:0]) is None and ens.clip is None              # no frames: unbounded again
-
-
-def test_reward_clip_labelled_through_the_loop(tmp_path):
-    run = tmp_path / "run"
-    trainer = _trainer(TINY + ["--total-steps", "600", "--reward-output", "linear", "--reward-centre", "anchors",
-                               "--reward-scale", "unit", "--reward-clip", "labelled", "--no-stability",
-                               "--run-dir", str(run)])
-    trainer.train()
-    updates = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "reward_update"]
-    clips = [u["reward_train"]["reward_clip"] for u in updates[1:]]
-    assert len(clips) == 4 and all(lo < hi for lo, hi in clips)
-    lo, hi = trainer.ensemble.clip
-    assert [lo, hi] == pytest.approx(clips[-1], abs=1e-5)
-    ia, ib, _ = trainer.labels.dataset(range(trainer.rounds_done))
-    frames = torch.cat([trainer.centre_images, ia, ib])
-    trainer.ensemble.clip = None
-    free = trainer.ensemble.reward(frames)
-    assert (float(free.min()), float(free.max())) == (pytest.approx(lo, abs=1e-5), pytest.approx(hi, abs=1e-5))
-    trainer.ensemble.clip = (lo, hi)
-    stored = trainer.buffer.reward[trainer.buffer.stored_indices()]
-    assert float(stored.min()) >= lo - 1e-5 and float(stored.max()) <= hi + 1e-5     # SAC's rewards lie in the range
-    metrics = _jsonl(run / "metrics.jsonl")
-    assert all(m["reward_recent_max"] <= hi + 1e-4 and m["reward_recent_mean"] <= m["reward_recent_max"] for m in metrics)
-    assert json.loads((run / "config.json").read_text())["reward_clip"] == "labelled"
-    resumed = _trainer(["--resume", str(run)])
-    resumed.load_checkpoint()
-    assert resumed.ensemble.clip == trainer.ensemble.clip
-    trainer.env.close(), trainer.eval_env.close()
-    with pytest.raises(SystemExit, match="--reward-centre anchors"):
-        _trainer(TINY + ["--reward-clip", "labelled", "--run-dir", str(tmp_path / "bad")])
 
 
 @pytest.mark.parametrize("stability", [True, False])
