@@ -567,12 +567,15 @@ def make_stability(args: argparse.Namespace) -> StabilityMonitor | None:
 def drop_replay_images(buffer: ReplayBuffer) -> int:
     """After the freeze nothing reads the stored images (no pool, no relabelling, the reward of a
     new transition is computed once before it is stored): free them. Later ``add`` calls ignore
-    images, and checkpoints save the buffer without them. Returns the bytes freed."""
+    images, and checkpoints save the buffer without them. Returns the bytes freed. On CUDA the
+    freed blocks go back to the device (not only to torch's cache), for other runs on the card."""
     if buffer.images is None:
         return 0
     freed = buffer.images.numel()
     buffer.images = None
     buffer.image_shape = None
+    if buffer.device.type == "cuda":
+        torch.cuda.empty_cache()
     return int(freed)
 
 
