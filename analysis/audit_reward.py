@@ -90,8 +90,7 @@ sys.path.insert(0, str(ROOT / "train"))
 sys.path.insert(0, str(ROOT / "analysis"))
 import common  # noqa: E402
 import rundata  # noqa: E402
-import rapid  # noqa: E402
-from rapid import IMAGE_SIZE  # noqa: E402  (the frames rapid.py stores and scores)
+from components import IMAGE_SIZE  # noqa: E402  (the frames rapid.py stores and scores)
 
 HOVER_EPS = 0.002      # done may rise this much above its reset value before the hover holds
 REACHED_MIN = 0.5      # "reached": reach at least this (tolerance(d, 0.15) = 0.5 at d = 5 cm)

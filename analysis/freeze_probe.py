@@ -49,7 +49,7 @@ ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 sys.path.insert(0, os.path.join(ROOT, "train"))
 
 from labelers import OracleLabeler, oracle_like_mistake  # noqa: E402
-from rapid import StabilityMonitor, farthest_point_sample, pixel_features  # noqa: E402
+from components import StabilityMonitor, farthest_point_sample, pixel_features  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
 from vlm_benchmark import collect_frames  # noqa: E402
 

@@ -47,10 +47,10 @@ sys.path.insert(0, str(ROOT / "train"))
 sys.path.insert(0, str(ROOT / "analysis"))
 import common  # noqa: E402
 import rundata  # noqa: E402
-import rapid  # noqa: E402
-from rapid import IMAGE_SIZE  # noqa: E402
+import components  # noqa: E402
+from components import IMAGE_SIZE  # noqa: E402
 
-MODES = rapid.STABILITY_FRAMES
+MODES = components.STABILITY_FRAMES
 
 
 class ReplayError(RuntimeError):
@@ -103,7 +103,7 @@ def replay(run_dir, seed: int = 0, modes=MODES, out=None, quiet: bool = False) -
     if unknown:
         raise ReplayError(f"unknown stability modes {unknown}; choose from {list(MODES)}")
     stats = round_stats(run_dir)
-    store = rapid.LabelStore(common.RunDir(run_dir))
+    store = components.LabelStore(common.RunDir(run_dir))
     rounds = sorted(r for r in stats if store.has_round(r))
     if len(rounds) < 2:
         raise ReplayError(f"{run_dir} has {len(rounds)} label round(s) on disk; a replay needs at least 2")
@@ -112,7 +112,7 @@ def replay(run_dir, seed: int = 0, modes=MODES, out=None, quiet: bool = False) -
                          output=config.get("reward_output", "tanh"))
     monitors = {}
     for m in modes:
-        mon = rapid.StabilityMonitor(int(config.get("anchors", 512)), config.get("stability_rho", 0.99),
+        mon = components.StabilityMonitor(int(config.get("anchors", 512)), config.get("stability_rho", 0.99),
                                      config.get("stability_delta", 0.025), int(config.get("stability_patience", 2)),
                                      scale_free=config.get("reward_output", "tanh") == "linear")
         mon.anchor_images = anchors

@@ -14,6 +14,7 @@ TRAIN = pathlib.Path(__file__).resolve().parents[1] / "train"
 sys.path.insert(0, str(TRAIN))
 torch.set_num_threads(1)
 pytest.importorskip("franka_pref_envs")
+import components  # noqa: E402
 import rapid  # noqa: E402
 from replay import ReplayBuffer  # noqa: E402
 
@@ -128,7 +129,7 @@ def test_skip_leaves_streak_and_reference():
     buf = ReplayBuffer(64, 3, 8, image_shape=(8, 8, 3))
     buf.add(np.zeros((10, 3)), np.zeros((10, 8)), np.zeros(10), np.zeros((10, 3)), np.zeros(10, bool),
             images=np.random.default_rng(0).integers(0, 255, (10, 8, 8, 3), dtype=np.uint8))
-    mon = rapid.StabilityMonitor(n_anchors=5, patience=2)
+    mon = components.StabilityMonitor(n_anchors=5, patience=2)
     mon.skip(buf, "not trained on (first round)")
     assert mon.anchor_images is not None and mon.previous is None and mon.checks == 0
     x = torch.linspace(0, 1, 5)
@@ -140,8 +141,8 @@ def test_skip_leaves_streak_and_reference():
 
 def test_scale_free_stability_ignores_shifts_and_measures_in_half_ranges():
     x = torch.linspace(-40.0, -30.0, 512, dtype=torch.float64)     # a linear head's rewards: range 10
-    raw = rapid.StabilityMonitor(patience=1)
-    free = rapid.StabilityMonitor(patience=1, scale_free=True)
+    raw = components.StabilityMonitor(patience=1)
+    free = components.StabilityMonitor(patience=1, scale_free=True)
     # a shift by 3 changes no preference: stable when scale-free, a change of 3 in raw units
     assert raw.delta(x + 3.0, x) == pytest.approx(3.0)
     assert free.delta(x + 3.0, x) == pytest.approx(0.0, abs=1e-12)
@@ -155,15 +156,15 @@ def test_scale_free_stability_ignores_shifts_and_measures_in_half_ranges():
     assert not free.observe(x) and free.observe(x + 100.0)         # shifted only: stable, freezes
     assert not raw.observe(x) and not raw.observe(x + 100.0)
     assert raw.last["delta"] == pytest.approx(100.0)
-    flat = rapid.StabilityMonitor(patience=1, scale_free=True)
+    flat = components.StabilityMonitor(patience=1, scale_free=True)
     flat.observe(torch.zeros(512)), flat.observe(torch.zeros(512))
     assert flat.last["delta"] is None and flat.last["stable"] is False   # no inf in events.jsonl
 
 
 def test_linear_head_makes_the_stability_check_scale_free():
     args = rapid.parse_args(["--config", "C5", "--reward-output", "linear"])
-    assert rapid.make_stability(args).scale_free
-    assert not rapid.make_stability(rapid.parse_args(["--config", "C5", "--reward-output", "tanh"])).scale_free
+    assert components.make_stability(args).scale_free
+    assert not components.make_stability(rapid.parse_args(["--config", "C5", "--reward-output", "tanh"])).scale_free
 
 
 def test_scene_flags_reach_the_envs_and_the_config(tmp_path):
@@ -265,7 +266,7 @@ def test_reward_scale_unit_and_clip_labelled_through_the_loop(tmp_path):
     lo, hi = trainer.ensemble.clip
     assert [lo, hi] == pytest.approx(clips[-1], abs=1e-5)
     ia, ib, _ = trainer.labels.dataset(range(trainer.rounds_done))
-    assert 2 * len(ia) < rapid.SCALE_FRAMES          # all labelled images enter the scale and the range here
+    assert 2 * len(ia) < components.SCALE_FRAMES          # all labelled images enter the scale and the range here
     frames = torch.cat([trainer.centre_images, ia, ib])
     scaled = trainer.ensemble.reward(frames)           # the range is these frames' own: clamping changes none of them
     assert float(scaled.double().std(unbiased=False)) == pytest.approx(1.0, rel=1e-3)
@@ -345,7 +346,7 @@ def test_reward_centre_keeps_the_anchor_frames_at_zero(tmp_path, stability):
 
 
 def test_stability_on_growing_frames_compares_what_both_checks_scored():
-    mon = rapid.StabilityMonitor(patience=1)
+    mon = components.StabilityMonitor(patience=1)
     base = torch.linspace(-1, 1, 10, dtype=torch.float64)
     assert not mon.observe(base) and mon.last["frames"] == 10
     # four new frames, the old ten unchanged: stable however the new ones score
@@ -389,7 +390,7 @@ class _TableReward:
 
 
 def test_stability_round_frames_must_not_move_either():
-    mon = rapid.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
+    mon = components.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
     frames = torch.zeros(20, 2, 2, 3, dtype=torch.uint8)
     frames[:, 0, 0, 0] = torch.arange(20, dtype=torch.uint8)       # frame i scores table[i]
     mon.anchor_images, extra = frames[:2], frames[2:]
@@ -405,21 +406,21 @@ def test_stability_round_frames_must_not_move_either():
     assert mon.last["delta_round"] > 0.025 and mon.last["round_frames"] == 10 and mon.last["frames"] == 20
     assert mon.primed_from is None
     # without the prime (anchors+labels) the same update compares only the ten old frames: stable
-    plain = rapid.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
+    plain = components.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
     plain.observe(table[:10])
     assert plain.observe(moved) and "delta_round" not in plain.last
     # a round that leaves its own frames where the old model put them is stable under the prime too
-    mon2 = rapid.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
+    mon2 = components.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
     mon2.anchor_images = frames[:2]
     mon2.observe(table[:10])
     mon2.prime(_TableReward(table), extra)
     assert mon2.observe(table) and mon2.last["delta_round"] == pytest.approx(0.0)
     # the prime survives a checkpoint
-    mon3 = rapid.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
+    mon3 = components.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
     mon3.anchor_images = frames[:2]
     mon3.observe(table[:10])
     mon3.prime(_TableReward(table), extra)
-    restored = rapid.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
+    restored = components.StabilityMonitor(n_anchors=2, patience=1, scale_free=True)
     restored.load_state_dict(mon3.state_dict())
     assert restored.primed_from == 10 and not restored.observe(moved)
 
@@ -474,81 +475,9 @@ def test_stability_replay_of_a_run(tmp_path):
     assert stability_replay.main([str(tmp_path / "nothing")]) == 2
 
 
-def _pairs(images_a, images_b, top_count, success_a=None, success_b=None):
-    n = len(images_a)
-    return {"images_a": np.stack(images_a), "images_b": np.stack(images_b),
-            "progress_a": np.linspace(0, 1, n, dtype=np.float32), "progress_b": np.zeros(n, np.float32),
-            "success_a": np.array(success_a or [False] * n), "success_b": np.array(success_b or [False] * n),
-            "view_a": np.zeros((n, 2), np.float32), "view_b": np.ones((n, 2), np.float32),
-            "slots": np.arange(n), "slots_b": np.arange(n) + 100, "top_count": np.array(top_count)}
-
-
-def test_champion_archive_keeps_the_undefeated_winners_of_top_pairs():
-    img = [np.full((4, 4, 3), v, np.uint8) for v in range(12)]
-    arch = rapid.ChampionArchive(2, capacity=3)
-    # pairs 0-1 are top pairs: their winners (img 0 on a, img 3 on b) enter; pair 2 (a uniform pair) adds nothing
-    info = arch.update(_pairs([img[0], img[2], img[4]], [img[1], img[3], img[5]], 2, success_a=[True, False, False]),
-                       [0, 1, 0])
-    assert info == {"added": 2, "removed": 0, "size": 2, "successes": 1}
-    assert set(arch.entries) == {arch.key(img[0]), arch.key(img[3])}
-    e0 = arch.entries[arch.key(img[0])]
-    assert e0["success"] and e0["progress"] == 0.0 and np.array_equal(e0["view"], [0, 0])
-    # an entry that loses any pair leaves, and a defeated image never comes back; ties change nothing
-    info = arch.update(_pairs([img[3], img[1], img[6]], [img[7], img[8], img[9]], 3), [1, 0, -1])
-    assert arch.key(img[3]) not in arch.entries and info["removed"] == 1
-    assert arch.key(img[1]) not in arch.entries           # it lost in the first round
-    assert arch.key(img[7]) in arch.entries and arch.key(img[9]) not in arch.entries
-    arch.update(_pairs([img[10], img[11]], [img[3], img[2]], 2), [0, 0])
-    assert len(arch.entries) == 3 and arch.key(img[0]) not in arch.entries   # full: the oldest went
-    assert list(arch.entries) == [arch.key(img[7]), arch.key(img[10]), arch.key(img[11])]
-
-    # challenge: the first top pairs get the lowest-scored entries on their pool side, lowest first
-    pairs = _pairs([img[4], img[5], img[6]], [img[8], img[9], img[2]], 3)
-    scores = {7: 5.0, 10: -1.0, 11: 2.0}
-    c = arch.challenge(pairs, (3, np.array([True, False, True])), lambda ims: [scores[int(i[0, 0, 0])] for i in ims])
-    assert c == 2                                        # N = 2 champion pairs of the 3 top pairs
-    assert int(pairs["images_a"][0][0, 0, 0]) == 10 and pairs["slots"][0] == -1       # top on b: entry on a
-    assert int(pairs["images_b"][1][0, 0, 0]) == 11 and pairs["slots_b"][1] == -1     # top on a: entry on b
-    assert int(pairs["images_a"][2][0, 0, 0]) == 6                                      # the third: unchanged
-    assert pairs["progress_b"][1] == arch.entries[arch.key(img[11])]["progress"]
-    assert arch.challenge(_pairs([img[4]], [img[5]], 0), (0, np.zeros(0, bool)), lambda ims: [0.0] * len(ims)) == 0
-    with pytest.raises(ValueError, match="champion-pairs"):
-        rapid.ChampionArchive(-1)
-
-
-def test_champion_pairs_through_the_loop_and_resume(tmp_path):
-    run = tmp_path / "run"
-    argv = TINY + ["--total-steps", "500", "--top-pairs", "4", "--champion-pairs", "2", "--run-dir", str(run)]
-    with pytest.raises(SystemExit, match="top-pairs >= 3"):
-        _trainer(TINY + ["--top-pairs", "2", "--champion-pairs", "3", "--run-dir", str(tmp_path / "bad")])
-    trainer = _trainer(argv)
-    trainer.train()
-    assert json.loads((run / "config.json").read_text())["champion_pairs"] == 2
-    events = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "champions"]
-    assert len(events) == trainer.rounds_done >= 4 and events[0]["pairs"] == 0 and events[0]["size"] > 0
-    assert any(e["pairs"] == 2 for e in events[1:])
-    labels = _jsonl(run / "labels.jsonl")
-    asked = 0
-    for r, e in enumerate(events):
-        pairs = trainer.labels.load_round(r)
-        assert int(pairs["top_count"]) == 4 and int(pairs["champion_pairs"]) == e["pairs"]
-        rows = [i for i in range(e["pairs"])]
-        slots = np.where(pairs["slots"][rows] == -1, pairs["slots"][rows], pairs["slots_b"][rows])
-        assert np.all(slots == -1) if rows else True     # each champion pair has one side from the archive
-        for i in rows:                                   # the oracle read the archived frame's own progress
-            rec = next(x for x in labels if x["round"] == r and x["pair"] == i)
-            assert (rec["progress_a"], rec["progress_b"]) == (float(pairs["progress_a"][i]), float(pairs["progress_b"][i]))
-        asked += e["pairs"]
-    assert asked > 0
-    # the archive is a function of the stored rounds: a resumed trainer rebuilds the same one
-    resumed = _trainer(["--resume", str(run)])
-    resumed.load_checkpoint()
-    rebuilt = rapid.ChampionArchive(2)
-    rebuilt.rebuild(trainer.labels, trainer.rounds_done)
-    assert list(resumed.champions.entries) == list(rebuilt.entries) == list(trainer.champions.entries)
-
-
-def test_explore_bonus_is_the_centred_member_spread():
+def test_member_spread_is_centred_per_member():
+    """The members' disagreement (the audit's ``disagreement`` section): each member less its own
+    mean on the centre frames, so that their free Bradley-Terry constants are not read as spread."""
     from reward_model import RewardEnsemble
     ens = RewardEnsemble(device="cpu", seed=0, output="linear")
     rng = np.random.default_rng(0)
@@ -564,32 +493,8 @@ def test_explore_bonus_is_the_centred_member_spread():
     want = (m - m_ref.mean(1, keepdim=True)).std(0, unbiased=False)
     assert torch.allclose(ens.spread(ens.member_rewards(other)).double(), want, atol=1e-5)
     assert float(m.std(0, unbiased=False).mean()) > float(want.mean())   # the constants are not disagreement
-    plain, bonused = ens.reward(other), ens.reward(other, bonus=2.5)
-    assert torch.allclose((bonused - plain).double(), 2.5 * want, atol=1e-4)
     # the scorer's copy and a checkpoint carry the member offsets
     assert torch.equal(ens.inference_copy().member_offsets, ens.member_offsets)
     again = RewardEnsemble(device="cpu", seed=1, output="linear")
     again.load_state_dict(ens.state_dict())
-    assert torch.allclose(again.reward(other, bonus=2.5), bonused, atol=1e-5)
-
-
-def test_explore_bonus_through_the_loop(tmp_path):
-    with pytest.raises(SystemExit, match="reward-centre anchors"):
-        _trainer(TINY + ["--explore-bonus", "1", "--run-dir", str(tmp_path / "bad")])
-    with pytest.raises(SystemExit, match=">= 0"):
-        _trainer(TINY + ["--explore-bonus", "-1", "--reward-centre", "anchors", "--run-dir", str(tmp_path / "bad2")])
-    run = tmp_path / "run"
-    trainer = _trainer(TINY + ["--total-steps", "500", "--reward-output", "linear", "--reward-centre", "anchors",
-                               "--explore-bonus", "3", "--run-dir", str(run)])
-    trainer.train()
-    assert json.loads((run / "config.json").read_text())["explore_bonus"] == 3.0
-    assert trainer.ensemble.member_offsets is not None
-    buf, ens = trainer.buffer, trainer.ensemble
-    idx = buf.stored_indices()
-    images = buf.images[idx]
-    stored = buf.reward[idx]
-    # every stored reward is what the last reward model says, plus 3 x its centred member spread
-    assert torch.allclose(stored, ens.reward(images, bonus=3.0), atol=1e-4)
-    spread = ens.spread(ens.member_rewards(images))
-    assert float(spread.min()) > 0
-    assert torch.allclose(stored - ens.reward(images), 3.0 * spread, atol=1e-4)
+    assert torch.allclose(again.spread(again.member_rewards(other)), ens.spread(ens.member_rewards(other)), atol=1e-5)

@@ -14,7 +14,9 @@ TRAIN = pathlib.Path(__file__).resolve().parents[1] / "train"
 sys.path.insert(0, str(TRAIN))
 torch.set_num_threads(1)
 import common  # noqa: E402
+import components  # noqa: E402
 import rapid  # noqa: E402
+import rapid_config  # noqa: E402
 from replay import ReplayBuffer  # noqa: E402
 from sac import UpdatesPerTransition  # noqa: E402
 
@@ -28,7 +30,7 @@ def _jsonl(path):
 # --------------------------------------------------------------------------------------------
 def test_budget_with_the_papers_numbers():
     """50 envs, 10k seed steps, alpha 0.5, u_max 50: 50 updates (1 credit kept), then 26, then 25."""
-    budget = rapid.UpdateBudget(alpha=0.5, u_max=50)
+    budget = components.UpdateBudget(alpha=0.5, u_max=50)
     assert budget.counts_seed_transitions
     assert budget.updates_for(10_000 + 50) == 50 and budget.credit == pytest.approx(1.0)
     assert budget.updates_for(50) == 26 and budget.credit == pytest.approx(0.0)
@@ -37,29 +39,29 @@ def test_budget_with_the_papers_numbers():
 
 
 def test_budget_caps_and_carries_at_most_one_credit():
-    budget = rapid.UpdateBudget(alpha=0.5, u_max=50)
+    budget = components.UpdateBudget(alpha=0.5, u_max=50)
     for dn in (10_000, 500, 101, 1_000_000):
         assert budget.updates_for(dn) == 50 and budget.credit == pytest.approx(1.0)
     # one env, alpha 0.5: the fractional credit accumulates, an update every other step
-    one = rapid.UpdateBudget(alpha=0.5, u_max=50)
+    one = components.UpdateBudget(alpha=0.5, u_max=50)
     assert [one.updates_for(1) for _ in range(6)] == [0, 1, 0, 1, 0, 1]
     # alpha 0.3 with 7 new transitions per iteration: 2.1 -> 2 (0.1 kept) ... credit stays < 1
-    frac = rapid.UpdateBudget(alpha=0.3, u_max=50)
+    frac = components.UpdateBudget(alpha=0.3, u_max=50)
     got = [frac.updates_for(7) for _ in range(10)]
     assert sum(got) == 21 and set(got) <= {2, 3} and 0 <= frac.credit < 1
     state = frac.state_dict()
-    again = rapid.UpdateBudget(alpha=0.3, u_max=50)
+    again = components.UpdateBudget(alpha=0.3, u_max=50)
     again.load_state_dict(state)
     assert again.updates_for(7) == frac.updates_for(7)
     with pytest.raises(ValueError):
-        rapid.UpdateBudget(alpha=0.5, u_max=0)
+        components.UpdateBudget(alpha=0.5, u_max=0)
 
 
 def test_make_schedule_picks_budget_only_with_a_cap():
     args = rapid.parse_args(["--updates-per-step", "0.5", "--update-cap", "50"])
-    assert isinstance(rapid.make_schedule(args), rapid.UpdateBudget)
+    assert isinstance(components.make_schedule(args), components.UpdateBudget)
     args = rapid.parse_args([])
-    sched = rapid.make_schedule(args)
+    sched = components.make_schedule(args)
     assert isinstance(sched, UpdatesPerTransition) and not getattr(sched, "counts_seed_transitions", False)
 
 
@@ -74,7 +76,7 @@ def _stable_sequence(n, seed=0, noise=1e-4):
 
 @pytest.mark.parametrize("patience", [1, 2, 3])
 def test_monitor_freezes_after_exactly_patience_stable_checks(patience):
-    mon = rapid.StabilityMonitor(512, 0.99, 0.025, patience)
+    mon = components.StabilityMonitor(512, 0.99, 0.025, patience)
     seq = _stable_sequence(patience + 3)
     out = [mon.observe(p) for p in seq]
     # check 1 only records; checks 2 .. patience+1 are stable; the freeze comes at check patience+1
@@ -84,7 +86,7 @@ def test_monitor_freezes_after_exactly_patience_stable_checks(patience):
 
 
 def test_monitor_a_single_unstable_check_resets_the_count():
-    mon = rapid.StabilityMonitor(512, 0.99, 0.025, 2)
+    mon = components.StabilityMonitor(512, 0.99, 0.025, 2)
     a, b, c, d, e = _stable_sequence(5)
     shifted = b + 0.2                              # rho 1 but delta 0.2 > 0.025: unstable
     assert not mon.observe(a)
@@ -96,11 +98,11 @@ def test_monitor_a_single_unstable_check_resets_the_count():
 
 def test_monitor_never_freezes_on_anticorrelation_or_constants():
     x = torch.tensor(np.random.default_rng(1).normal(0, 1e-3, 512))   # tiny values: delta always small
-    mon = rapid.StabilityMonitor(512, 0.99, 0.025, 2)
+    mon = components.StabilityMonitor(512, 0.99, 0.025, 2)
     for i in range(20):
         assert not mon.observe(x if i % 2 == 0 else -x)
     assert mon.last["rho"] == pytest.approx(-1.0) and mon.last["delta"] < 0.025
-    flat = rapid.StabilityMonitor(512, 0.99, 0.025, 1)
+    flat = components.StabilityMonitor(512, 0.99, 0.025, 1)
     for _ in range(5):
         assert not flat.observe(torch.zeros(512))   # constant: no correlation (NaN), never stable
     assert flat.last["rho"] is None
@@ -120,7 +122,7 @@ def _buffer(n, capacity, shape=(4, 4, 3)):
 
 def test_monitor_anchors_spread_evenly_and_stay_fixed():
     buf = _buffer(150, capacity=100)                # wrapped: holds insertions 50..149
-    mon = rapid.StabilityMonitor(n_anchors=5)
+    mon = components.StabilityMonitor(n_anchors=5)
     mon.set_anchors(buf)
     values = mon.anchor_images[:, 0, 0, 0].tolist()
     assert values == [50, 75, 100, 124, 149]        # oldest .. newest, evenly spaced
@@ -132,27 +134,27 @@ def test_monitor_anchors_spread_evenly_and_stay_fixed():
     class FakeEnsemble:   # reward = mean pixel value: a function of the image only
         def reward(self, images, centred=True):
             return torch.as_tensor(images).float().mean(dim=(1, 2, 3)) / 255.0
-    fixed = rapid.StabilityMonitor(n_anchors=5, patience=1)
+    fixed = components.StabilityMonitor(n_anchors=5, patience=1)
     small = _buffer(3, capacity=10)
     assert not fixed.update(FakeEnsemble(), small)          # first check: records only
     assert len(fixed.anchor_images) == 3                    # fewer stored than asked: all of them
     assert fixed.update(FakeEnsemble(), small)              # same model again: rho 1, delta 0
     state = fixed.state_dict()
-    restored = rapid.StabilityMonitor(n_anchors=5, patience=1)
+    restored = components.StabilityMonitor(n_anchors=5, patience=1)
     restored.load_state_dict(state)
     assert torch.equal(restored.anchor_images, fixed.anchor_images) and restored.streak == 1
 
 
 def test_drop_replay_images_keeps_the_buffer_working(tmp_path):
     buf = _buffer(10, capacity=20)
-    assert rapid.drop_replay_images(buf) == 20 * 4 * 4 * 3   # the whole preallocated image store
+    assert components.drop_replay_images(buf) == 20 * 4 * 4 * 3   # the whole preallocated image store
     buf.add(np.zeros((2, 2)), np.zeros((2, 1)), np.zeros(2), np.zeros((2, 2)), np.zeros(2, bool),
             images=np.zeros((2, 4, 4, 3), np.uint8))     # images ignored from now on
     assert len(buf) == 12 and buf.sample(4)["obs"].shape == (4, 2)
     buf.save(tmp_path / "r.npz")
     with np.load(tmp_path / "r.npz") as z:
         assert "images" not in z.files
-    assert rapid.drop_replay_images(buf) == 0
+    assert components.drop_replay_images(buf) == 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -174,50 +176,50 @@ def _naive_fps(points, k):
 
 def test_fps_starts_at_the_middle_and_picks_the_extremes():
     line = torch.tensor([0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 20.0]).unsqueeze(1)
-    assert rapid.farthest_point_sample(line, 3).tolist() == [5, 10, 0]
+    assert components.farthest_point_sample(line, 3).tolist() == [5, 10, 0]
     # a square's four corners among interior points: the four picks after the start are the corners
     rng = np.random.default_rng(0)
     inner = rng.uniform(0.3, 0.7, (40, 2))
     corners = np.array([[0, 0], [0, 1], [1, 0], [1, 1.0]])
     pts = np.concatenate([corners, inner])        # the middle candidate (22) is an interior point
-    got = rapid.farthest_point_sample(torch.tensor(pts), 5).tolist()
+    got = components.farthest_point_sample(torch.tensor(pts), 5).tolist()
     assert got[0] == len(pts) // 2 and set(got[1:]) == {0, 1, 2, 3}
 
 
 def test_fps_matches_a_naive_reference_and_has_no_duplicates():
     rng = np.random.default_rng(3)
     pts = rng.normal(size=(60, 8))
-    assert rapid.farthest_point_sample(torch.tensor(pts), 12).tolist() == _naive_fps(pts, 12)
+    assert components.farthest_point_sample(torch.tensor(pts), 12).tolist() == _naive_fps(pts, 12)
     same = torch.ones(10, 4)                      # all distances 0: still 10 distinct rows
-    got = rapid.farthest_point_sample(same, 10).tolist()
+    got = components.farthest_point_sample(same, 10).tolist()
     assert sorted(got) == list(range(10)) and got[0] == 5
     dup = torch.tensor([[0.0], [0.0], [1.0], [1.0]])
-    assert len(set(rapid.farthest_point_sample(dup, 4).tolist())) == 4
+    assert len(set(components.farthest_point_sample(dup, 4).tolist())) == 4
 
 
 def test_fps_k_larger_than_m_and_empty():
     pts = torch.randn(7, 3)
-    got = rapid.farthest_point_sample(pts, 50)
+    got = components.farthest_point_sample(pts, 50)
     assert got.dtype == torch.long and sorted(got.tolist()) == list(range(7))
-    assert rapid.farthest_point_sample(pts, 0).numel() == 0
-    assert rapid.farthest_point_sample(torch.zeros(0, 3), 5).numel() == 0
+    assert components.farthest_point_sample(pts, 0).numel() == 0
+    assert components.farthest_point_sample(torch.zeros(0, 3), 5).numel() == 0
 
 
 def test_pixel_features_grayscale_thumbnail_unit_norm():
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (6, 128, 128, 3), dtype=np.uint8)
     for res in (16, 32, 64):
-        f = rapid.pixel_features(images, res)
+        f = components.pixel_features(images, res)
         assert f.shape == (6, res * res) and f.dtype == torch.float32
         assert torch.allclose(f.norm(dim=1), torch.ones(6), atol=1e-5)
     # colour only matters through its luminance: two images of equal gray level match
     gray = np.full((1, 128, 128, 3), 100, np.uint8)
     half = np.concatenate([gray, gray], 0)
     half[1, :64] = 200                           # a brighter top half
-    f = rapid.pixel_features(half, 16)
+    f = components.pixel_features(half, 16)
     assert not torch.allclose(f[0], f[1])
-    assert torch.allclose(rapid.pixel_features(np.full((1, 8, 8, 3), 50, np.uint8), 4),
-                          rapid.pixel_features(np.full((1, 8, 8, 3), 200, np.uint8), 4))   # scale-free
+    assert torch.allclose(components.pixel_features(np.full((1, 8, 8, 3), 50, np.uint8), 4),
+                          components.pixel_features(np.full((1, 8, 8, 3), 200, np.uint8), 4))   # scale-free
 
 
 def _cluster_buffer():
@@ -235,7 +237,7 @@ def _cluster_buffer():
 
 def test_representative_pool_covers_every_cluster():
     buf = _cluster_buffer()
-    pool = rapid.RepresentativePool(candidates=120, pool_size=4, features="pixels", res=8, batch=50)
+    pool = components.RepresentativePool(candidates=120, pool_size=4, features="pixels", res=8, batch=50)
     pool.build(buf)
     slots = pool.candidates.tolist()
     assert len(set(slots)) == 4 and all(80 <= s < 200 for s in slots)   # the 120 most recent only
@@ -248,57 +250,20 @@ def test_representative_pool_covers_every_cluster():
     class FakeEncoder:   # 'features' as the reward ensemble exposes them
         def features(self, images):
             return torch.as_tensor(images).float().flatten(1)
-    enc = rapid.RepresentativePool(candidates=120, pool_size=4, features="encoder")
+    enc = components.RepresentativePool(candidates=120, pool_size=4, features="encoder")
     enc.build(buf, FakeEncoder())
     assert {s % 4 for s in enc.candidates.tolist()} == {0, 1, 2, 3} and enc.info["features"] == "encoder"
 
 
-@pytest.mark.parametrize("kind", ["fifo", "representative"])
-def test_top_pairs_ask_about_the_rewards_maximum(kind):
-    buf = _cluster_buffer()
-    buf.reward[:200] = -torch.arange(200, dtype=torch.float32)
-    buf.reward[[20, 101, 102, 103, 104, 105, 106, 107, 108, 109, 110]] = 5.0   # slot 20: too old to count
-    if kind == "fifo":
-        pool, plain = rapid.FifoPool(50, top_pairs=10), rapid.FifoPool(50)
-    else:
-        pool = rapid.RepresentativePool(candidates=120, pool_size=4, features="pixels", res=8, batch=50, top_pairs=10)
-        plain = rapid.RepresentativePool(candidates=120, pool_size=4, features="pixels", res=8, batch=50)
-    pool.build(buf)
-    plain.build(buf)
-    considered = set(range(150, 200)) if kind == "fifo" else set(range(80, 200))
-    top = set(pool.top.tolist())
-    if kind == "fifo":   # the 50 most recent: slots 150.. score -150 and less
-        assert top == set(range(150, 160)) and pool.info["top_reward_max"] == -150.0
-    else:
-        assert top == set(range(101, 111)) and pool.info["top_reward_min"] == pool.info["top_reward_max"] == 5.0
-    assert top <= considered and pool.info["top_pairs"] == 10
-    assert pool.candidates.tolist() == plain.candidates.tolist()          # the pool itself is unchanged
-    a, b = pool.sample_pairs(40, np.random.default_rng(0))
-    assert len(a) == 40 and np.all(a != b)
-    first = [(int(x), int(y)) for x, y in zip(a[:10], b[:10])]
-    assert {x if x in top else y for x, y in first} == top               # each top image once
-    assert all((x in top and y in set(pool.candidates.tolist())) or (y in top and x in set(pool.candidates.tolist()))
-               for x, y in first)
-    assert 0 < sum(x in top for x, _ in first) < 10                      # the top image on both sides
-    assert set(a[10:]) | set(b[10:]) <= set(pool.candidates.tolist())     # the rest: uniform pool pairs
-    # 0 top pairs: exactly the paper's draws
-    pa, pb = plain.sample_pairs(40, np.random.default_rng(0))
-    assert "top_pairs" not in plain.info and len(plain.top) == 0
-    # a round smaller than top_pairs is all top pairs
-    a, b = pool.sample_pairs(4, np.random.default_rng(1))
-    assert all((x in top) or (y in top) for x, y in zip(a, b))
-    with pytest.raises(ValueError, match="top-pairs"):
-        rapid.FifoPool(50, top_pairs=-1)
-
-
-def test_top_pairs_flag_reaches_the_pool():
-    args = rapid.build_parser().parse_args(["--config", "C5", "--top-pairs", "12"])
-    rapid.apply_preset(args, {"top_pairs"})
-    pool = rapid.make_pool(args)
-    assert isinstance(pool, rapid.RepresentativePool) and pool.top_pairs == 12
-    args = rapid.build_parser().parse_args(["--config", "C3"])
-    rapid.apply_preset(args, set())
-    assert rapid.make_pool(args).top_pairs == 0
+def test_make_pool_follows_the_sampling_flag():
+    args = rapid.build_parser().parse_args(["--config", "C5", "--candidates", "300"])
+    rapid_config.apply_preset(args, {"candidates"})
+    pool = components.make_pool(args)
+    assert isinstance(pool, components.RepresentativePool) and (pool.n_candidates, pool.size) == (300, 50)
+    args = rapid.build_parser().parse_args(["--config", "C3", "--query-pool", "123"])
+    rapid_config.apply_preset(args, {"query_pool"})
+    pool = components.make_pool(args)
+    assert type(pool) is components.FifoPool and pool.size == 123
 
 
 # --------------------------------------------------------------------------------------------
@@ -336,6 +301,50 @@ def test_hide_arm_replaces_the_presets_robot_free_camera():
     assert a.hide_arm and not a.hide_robot and "hide_robot" in a.preset_overrides
     a = rapid.parse_args(["--config", "C5", "--no-hide-robot"])
     assert not a.hide_robot and a.preset_overrides == ["hide_robot"]
+
+
+def _help(argv) -> str:
+    import contextlib
+    import io
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit):
+        rapid.build_parser().parse_args(argv)
+    return out.getvalue()
+
+
+def _help_entries(text: str) -> dict[str, str]:
+    """flag -> its help text, from argparse's help output."""
+    entries, flag = {}, None
+    for line in text.split("options:", 1)[1].splitlines():
+        if line.startswith("  -"):
+            head, _, rest = line.strip().partition("  ")
+            flag = head.split()[0].rstrip(",")
+            entries[flag] = rest.strip()
+        elif line.startswith("    ") and flag is not None:
+            entries[flag] = (entries[flag] + " " + line.strip()).strip()
+        else:
+            flag = None
+    return entries
+
+
+def test_help_lists_the_common_flags_in_groups_and_help_all_every_flag():
+    shown, every = _help_entries(_help(["--help"])), _help_entries(_help(["--help-all"]))
+    print(f"rapid.py --help: {len(shown)} flags; --help-all: {len(every)}")
+    assert len(shown) < 60
+    assert all(text for text in shown.values()), [f for f, t in shown.items() if not t]   # each has its help
+    parser = rapid.build_parser()
+    options = {s for a in parser._actions for s in a.option_strings if s.startswith("--") and not s.startswith("--no-")}
+    assert set(every) - {"-h"} == options - {"--help", "--debug-kill-after-round"}
+    hidden = set(every) - set(shown)
+    assert {"--discount", "--vlm-timeout", "--oracle-mistake", "--stability-rho"} <= hidden
+    assert len(hidden) == len(rapid_config.ADVANCED)
+    assert {"--config", "--env", "--labeler", "--fast-schedule", "--reward-clip", "--help-all"} <= set(shown)
+    # a hidden flag still works
+    args = rapid.parse_args(["--config", "C5", "--discount", "0.9", "--stability-rho", "0.5"])
+    assert (args.discount, args.stability_rho) == (0.9, 0.5)
+    with pytest.raises(ValueError, match="no such flags"):
+        import common
+        common.hide_advanced(rapid.build_parser(), {"not_a_flag"}, "x")
 
 
 def test_explicit_flags_override_a_preset_and_names_without_one():
@@ -434,7 +443,7 @@ def test_tiny_run_per_preset(name, tmp_path):
 def test_label_store_dataset_grows_on_the_device(tmp_path):
     """dataset(range(k)) holds every answered pair of rounds 0..k-1, in round and pair order,
     appended round by round (one copy per round) and rebuilt for a range that is no extension."""
-    store = rapid.LabelStore(common.RunDir(tmp_path / "run"))
+    store = components.LabelStore(common.RunDir(tmp_path / "run"))
     rng = np.random.default_rng(0)
     expect_a, expect_y = [], []
     for r in range(5):

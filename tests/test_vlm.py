@@ -1,4 +1,4 @@
-"""The VLM labeller (train/labelers.py) against a real chat-completions server on 127.0.0.1.
+"""The VLM labeller (train/vlm_labeler.py) against a real chat-completions server on 127.0.0.1.
 
 No real VLM is ever called: train/vlm_benchmark.py's LocalChatServer answers with scripted replies
 and injected faults.
@@ -19,7 +19,9 @@ import pytest
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "train"))
 
 import labelers  # noqa: E402
-from labelers import LabelingStopped, VLMLabeler, parse_label, parse_retry_after  # noqa: E402
+import vlm_labeler  # noqa: E402
+from labelers import LabelingStopped  # noqa: E402
+from vlm_labeler import VLMLabeler, parse_label, parse_retry_after  # noqa: E402
 from vlm_benchmark import LocalChatServer, Reply, chat_body, request_images, request_text  # noqa: E402
 
 GOAL = "open the drawer"
@@ -419,7 +421,7 @@ def test_torn_cache_line_is_ignored(tmp_path):
     d = tmp_path / "label_cache"
     d.mkdir()
     (d / "labels.jsonl").write_text('{"key": "abc", "label": 1}\n{"key": "de')
-    cache = labelers.LabelCache(d)
+    cache = vlm_labeler.LabelCache(d)
     assert len(cache) == 1 and cache.get("abc")["label"] == 1
     cache.close()
 

@@ -274,11 +274,11 @@ def bench_labels(args, device) -> list[dict]:
     """The labelled-pair store: ``--label-rounds`` rounds of 40 pairs written to a run
     directory; after each, ``LabelStore.dataset`` gathers every label so far onto the device
     (what each reward-training round starts with). Reported: ms per round over the last 10."""
-    import rapid
+    import components
 
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
-        store = rapid.LabelStore(common.RunDir(pathlib.Path(tmp) / "run"), device)
+        store = components.LabelStore(common.RunDir(pathlib.Path(tmp) / "run"), device)
         secs = []
         for r in range(args.label_rounds):
             pairs = {"images_a": rng.integers(0, 256, (40, *IMAGE), dtype=np.uint8),
@@ -297,7 +297,7 @@ def bench_labels(args, device) -> list[dict]:
 
 
 def bench_pool(args, device) -> list[dict]:
-    import rapid
+    import components
 
     rows = []
     buf = ReplayBuffer(args.candidates, OBS_DIM, ACT_DIM, IMAGE, device=device)
@@ -308,7 +308,7 @@ def bench_pool(args, device) -> list[dict]:
             z, torch.zeros(args.candidates, OBS_DIM, device=device), z.bool(), images=imgs)
     ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0)
     for features in ("pixels", "encoder"):
-        pool = rapid.RepresentativePool(args.candidates, 50, features, 16)
+        pool = components.RepresentativePool(args.candidates, 50, features, 16)
         pool.build(buf, ens)
         secs = timed(lambda: pool.build(buf, ens), device, args.repeats)
         rows.append({"part": "pool", "features": features, "candidates": args.candidates, "pool": 50,

@@ -21,6 +21,7 @@ The scripts in train/ are flat and import each other by putting train/ on ``sys.
 
 from __future__ import annotations
 
+import argparse
 import datetime as _dt
 import json
 import os
@@ -121,6 +122,37 @@ def exit_status(summary: dict, script: str) -> int:
 # --------------------------------------------------------------------------------------------
 # device and seeding
 # --------------------------------------------------------------------------------------------
+class _HelpAll(argparse.Action):
+    """``--help-all``: the help with every flag, the advanced ones included."""
+
+    def __init__(self, option_strings, dest, hidden=(), **kwargs):
+        self.hidden = list(hidden)
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        for action, text in self.hidden:
+            action.help = text
+        parser.print_help()
+        parser.exit()
+
+
+def hide_advanced(parser: argparse.ArgumentParser, advanced: Iterable[str], what: str) -> None:
+    """Keep the flags whose ``dest`` is in ``advanced`` out of ``--help`` (they still work, and
+    their defaults are the paper's values); ``--help-all`` prints every flag. ``what`` names the
+    hidden ones in ``--help-all``'s own line."""
+    advanced = set(advanced)
+    unknown = advanced - {a.dest for a in parser._actions}
+    if unknown:
+        raise ValueError(f"hide_advanced: no such flags {sorted(unknown)}")
+    hidden = []
+    for action in parser._actions:
+        if action.dest in advanced and action.help is not argparse.SUPPRESS:
+            hidden.append((action, action.help))
+            action.help = argparse.SUPPRESS
+    parser.add_argument("--help-all", action=_HelpAll, hidden=hidden,
+                        help=f"show every flag, with the {len(hidden)} advanced ones ({what})")
+
+
 def resolve_device(name: str = "auto") -> torch.device:
     """Map ``--device`` to a torch device. "auto" picks CUDA when it is available."""
     if name == "auto":

@@ -186,11 +186,9 @@ def add_speed_args(parser: argparse.ArgumentParser, schedule_help: str | None = 
     """The two user-facing speed switches (rapid.py and sac.py)."""
     g = parser.add_argument_group("speed (the measured best for --device is the default; docs/performance.md)")
     g.add_argument("--fast-numerics", action=argparse.BooleanOptionalAction, default=False,
-                   help="other rounding for speed: TF32 matrix products and bfloat16 reward-model training "
-                        "(CUDA; recorded in config.json)")
+                   help="CUDA: TF32 matrix products and bfloat16 reward training (other rounding; recorded)")
     g.add_argument("--fast-schedule", action=argparse.BooleanOptionalAction, default=False,
-                   help=schedule_help or "beyond the paper's order: SAC updates queued alongside the env step, "
-                        "evaluation played alongside training, labels asked in the background (recorded in config.json)")
+                   help=schedule_help or "beyond the paper's order: updates, evaluation and labels overlapped (recorded)")
 
 
 def step_window(text: str) -> str:

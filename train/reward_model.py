@@ -293,14 +293,10 @@ class RewardEnsemble:
             return torch.zeros((self.n_members, 0), device=self.device)
         return torch.cat(out, dim=1)
 
-    def reward(self, images, batch_size: int = 256, centred: bool = True, bonus: float = 0.0) -> torch.Tensor:
+    def reward(self, images, batch_size: int = 256, centred: bool = True) -> torch.Tensor:
         """Ensemble-mean reward (B,) for uint8 images (B, H, W, 3), less ``offset`` and times
-        ``scale``, clamped to ``clip`` (unless not ``centred``: the head's raw mean); with ``bonus``
-        > 0 plus ``bonus`` x ``spread`` (an exploration bonus where the members disagree) first."""
-        m = self.member_rewards(images, batch_size)
-        r = m.mean(0)
-        if bonus:
-            r = r + bonus * self.spread(m)
+        ``scale``, clamped to ``clip`` (unless not ``centred``: the head's raw mean)."""
+        r = self.member_rewards(images, batch_size).mean(0)
         return self._centred(r) if centred else r
 
     def _centred(self, r: torch.Tensor) -> torch.Tensor:

@@ -181,20 +181,19 @@ def add_sac_args(parser: argparse.ArgumentParser) -> None:
     """SAC flags shared by sac.py and rapid.py (defaults: RL-VLM-F / the paper)."""
     d = SACConfig()
     g = parser.add_argument_group("SAC")
-    g.add_argument("--batch-size", type=int, default=d.batch_size)
+    g.add_argument("--batch-size", type=int, default=d.batch_size, help="SAC minibatch (paper 512)")
     g.add_argument("--hidden", type=int, default=d.hidden, help="MLP width of actor and critics")
     g.add_argument("--depth", type=int, default=d.depth, help="hidden layers of actor and critics")
-    g.add_argument("--actor-lr", type=float, default=d.actor_lr)
-    g.add_argument("--critic-lr", type=float, default=d.critic_lr)
-    g.add_argument("--alpha-lr", type=float, default=d.alpha_lr)
-    g.add_argument("--init-temperature", type=float, default=d.init_temperature)
-    g.add_argument("--discount", type=float, default=d.discount)
-    g.add_argument("--tau", type=float, default=d.tau)
-    g.add_argument("--target-update-every", type=int, default=d.target_update_every)
-    g.add_argument("--grad-clip", type=float, default=d.grad_clip)
+    g.add_argument("--actor-lr", type=float, default=d.actor_lr, help="actor Adam learning rate")
+    g.add_argument("--critic-lr", type=float, default=d.critic_lr, help="critic Adam learning rate")
+    g.add_argument("--alpha-lr", type=float, default=d.alpha_lr, help="temperature Adam learning rate")
+    g.add_argument("--init-temperature", type=float, default=d.init_temperature, help="initial entropy temperature")
+    g.add_argument("--discount", type=float, default=d.discount, help="gamma")
+    g.add_argument("--tau", type=float, default=d.tau, help="Polyak rate of the target critics")
+    g.add_argument("--target-update-every", type=int, default=d.target_update_every, help="SAC updates between target updates")
+    g.add_argument("--grad-clip", type=float, default=d.grad_clip, help="gradient norm clip (0 = none)")
     g.add_argument("--critic-norm", choices=["none", "layer"], default=d.critic_norm,
-                   help="beyond the paper: 'layer' normalises the critics' hidden layers (LayerNorm with a learned "
-                        "gain and shift before each ReLU), a known remedy for Q diverging past the reward's bound")
+                   help="beyond the paper: 'layer' = LayerNorm in the critics' hidden layers, against Q diverging")
 
 
 def sac_config_from_args(args: argparse.Namespace) -> SACConfig:
@@ -517,6 +516,47 @@ def random_actions(num_envs: int, act_dim: int, like, rng: np.random.Generator):
     return rng.uniform(-1, 1, size=(num_envs, act_dim)).astype(np.float32)
 
 
+def rollout_step(env, agent: "SAC", buffer, obs, keep: np.ndarray, explore: bool, rng: np.random.Generator,
+                 overlap: bool, updates, transitions, timers=None):
+    """One step of every env: the loop body that train/sac.py and train/rapid.py share.
+
+    Acts (uniform random while ``explore``, the seed phase), steps the envs, stores the step's
+    transitions (those of the envs where ``keep``: a step after an episode's last one only
+    resets that env) and runs the SAC updates the caller's schedule grants them:
+
+    * ``updates(run_updates, n_new)`` runs the granted updates through ``run_updates(buffer, n)``:
+      ``agent.update_from`` after the store, or with ``overlap`` ``agent.queue_updates`` before
+      the physics, on the buffer without this step's transitions (on CUDA alongside the step);
+    * ``transitions(keep, obs, action, next_obs, terminated, info)`` returns what ``buffer.add``
+      takes for the kept rows (called only when there are some, before the queued updates are
+      joined: rapid.py renders and scores the frames there).
+
+    ``timers``: a ``fast.Timers`` (``env``, ``update``, ``store``). Returns ``(next_obs,
+    terminated, truncated, info, n_new)``."""
+    timers = timers or _no_timer
+    n_new = int(keep.sum())
+    with timers("env"):
+        action = random_actions(len(keep), agent.act_dim, obs, rng) if explore else agent.act(obs)
+    if overlap:
+        updates(agent.queue_updates, n_new)
+    with timers("env"):
+        next_obs, _, term, trunc, info = env.step(action)
+    fields = transitions(keep, obs, action, next_obs, term, info) if n_new else None
+    with timers("update"):
+        agent.join_updates()   # the buffer is written from here on
+    if fields is not None:
+        with timers("store"):
+            buffer.add(**fields)
+    if not overlap:
+        updates(agent.update_from, n_new)
+    return next_obs, term, trunc, info, n_new
+
+
+@contextlib.contextmanager
+def _no_timer(name: str):
+    yield
+
+
 def take_rows(keep: np.ndarray, *arrays):
     """``arrays`` restricted to the rows where the host mask ``keep`` is True (numpy or device
     tensors). All rows kept (the common case): the arrays themselves, no copy, no index tensor."""
@@ -662,14 +702,12 @@ def add_scene_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--home-noise", type=float, default=SCENE_DEFAULTS["home_noise"],
                    help="rad: uniform offset of each arm joint at reset (the paper: 0.1)")
     g.add_argument("--gripper-marker", action=argparse.BooleanOptionalAction, default=SCENE_DEFAULTS["gripper_marker"],
-                   help="draw a small green ball at the gripper's centre (visual only); with --hide-robot the "
-                        "frames show where the gripper is and nothing of the arm")
+                   help="draw a small green ball at the gripper's centre (visual only; shows it with --hide-robot)")
     g.add_argument("--hide-arm", action=argparse.BooleanOptionalAction, default=SCENE_DEFAULTS["hide_arm"],
                    help="of the robot draw the hand and fingers only (physics unchanged): where the gripper is "
                         "and how near, without the arm's pose; excludes --hide-robot")
     g.add_argument("--home-pose", choices=["standard", "near"], default=SCENE_DEFAULTS["home_pose"],
-                   help="where the arm starts and its actions centre: 'near' puts the gripper a few cm from the "
-                        "object (random actions then touch it, as in the paper's scene)")
+                   help="where the arm starts: 'near' = the gripper 8 cm above the object (random actions touch it)")
 
 
 def scene_record(args) -> dict:
@@ -753,28 +791,26 @@ def main(argv=None) -> dict:
     train_info: dict = {}
     out_of_time = False
     stopped_reason, exit_code = None, common.EXIT_COMPLETE
+
+    def updates(run_updates, n_new):         # after the seed phase: the fixed ratio
+        nonlocal train_info
+        if env_steps + n_new >= args.seed_steps and len(buffer) >= args.batch_size:
+            train_info = run_updates(buffer, schedule.updates_for(n_new))
+
+    def transitions(keep, obs, action, next_obs, term, info):
+        reward = info["progress"] if args.reward == "progress" else info["success"]
+        o, act, r, no, te = take_rows(keep, obs, action, reward, next_obs, term)
+        return dict(obs=o, action=act, reward=r, next_obs=no, terminated=te)
+
     with common.StopRequests() as stops:   # SIGTERM / Ctrl-C: a last evaluation, then stop
         while env_steps < args.total_steps and not out_of_time:
-            if env_steps < args.seed_steps:
-                action = random_actions(args.num_envs, act_dim, obs, rng)
-            else:
-                action = agent.act(obs)
-            n_new = int(keep.sum())
-            if speed.overlap_updates and env_steps + n_new >= args.seed_steps and len(buffer) >= args.batch_size:
-                # this step's updates, on the buffer as it is before the step's transitions
-                train_info = agent.queue_updates(buffer, schedule.updates_for(n_new))
-            next_obs, _, term, trunc, info = env.step(action)
-            reward = info["progress"] if args.reward == "progress" else info["success"]
-            agent.join_updates()
-            if n_new:
-                buffer.add(*take_rows(keep, obs, action, reward, next_obs, term))
+            next_obs, term, trunc, info, n_new = rollout_step(
+                env, agent, buffer, obs, keep, explore=env_steps < args.seed_steps, rng=rng,
+                overlap=speed.overlap_updates, updates=updates, transitions=transitions)
             keep = ~clock.step(info)
             obs = next_obs
             env_steps += n_new
             bar.update(n_new)
-
-            if not speed.overlap_updates and env_steps >= args.seed_steps and len(buffer) >= args.batch_size:
-                train_info = agent.update_from(buffer, schedule.updates_for(n_new))
 
             if stops.reason is not None:
                 stopped_reason, exit_code = stops.reason, stops.code

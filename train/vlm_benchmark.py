@@ -51,6 +51,7 @@ import numpy as np
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
 import labelers  # noqa: E402
+import vlm_labeler  # noqa: E402
 
 
 # --------------------------------------------------------------------------------------------
@@ -573,14 +574,14 @@ def cmd_overhead(args) -> dict:
     n = len(a)
     t0 = time.perf_counter()
     for k in range(n):
-        labelers.png_data_url(a[k])
-        labelers.png_data_url(b[k])
+        vlm_labeler.png_data_url(a[k])
+        vlm_labeler.png_data_url(b[k])
     png_s = (time.perf_counter() - t0) / n
     results = {"comparisons": n, "image_shape": list(a.shape[1:]), "png_encode_per_comparison_s": png_s, "runs": []}
     with LocalChatServer(default_responder, record=False) as srv:
         for prompt in args.prompts:
             for conc in args.concurrency:
-                lab = labelers.VLMLabeler("open the drawer", base_url=srv.base_url, prompt=prompt, api_key_env="",
+                lab = vlm_labeler.VLMLabeler("open the drawer", base_url=srv.base_url, prompt=prompt, api_key_env="",
                                           concurrency=conc, cache_dir=None)
                 try:
                     label_all = lambda: lab.label(a, b, np.zeros(n), np.zeros(n), np.zeros(n, bool), np.zeros(n, bool))  # noqa: E731
