@@ -2,7 +2,6 @@
 clock, row selection for numpy and tensors, tensor-in/tensor-out acting, buffer inputs that are
 already tensors, bfloat16 reward inference, the backend choice and the phase timers."""
 
-import argparse
 import pathlib
 import sys
 
