@@ -287,6 +287,7 @@ def test_preset_resolves_to_the_papers_row(name):
     # every row in the scene and with the head that learned (results/learning/README.md)
     assert (a.randomize_objects, a.home_noise, a.hide_robot, a.home_pose, a.reward_output, a.reward_centre,
             a.reward_scale) == (False, 0.1, True, "near", "linear", "anchors", "unit")
+    assert (a.gripper_marker, a.critic_norm, a.reward_clip) == (True, "layer", "labelled")
     if a.stability:
         assert (a.anchors, a.stability_rho, a.stability_delta, a.stability_patience, a.stability_frames) == \
             (512, 0.99, 0.025, 2, "anchors+labels")

@@ -187,8 +187,15 @@ def _explicit_flags(parser: argparse.ArgumentParser, argv) -> set:
 # opening was labelled; section 6 there). The centred reward is also scaled to unit std
 # (reward_scale="unit"): the unbounded head's rewards put Q in the thousands and the critic's
 # loss in the hundreds of thousands; scaled, Q stayed within its bound on four tasks (section 20).
+# With the robot hidden a small marker is drawn at the gripper (gripper_marker: on the CPU
+# backend Sweep Into's robot-free labels were all ties by round 4 and with the marker 498 of 520
+# carried a preference, section 22), the critics get LayerNorm and SAC's reward is clipped to
+# its labelled range (critic_norm="layer", reward_clip="labelled": Sweep Into seed 0's critic
+# diverged on the GPU, section 20; with all three Open Drawer held 0.8-1.0 from 50k on two cores
+# and Push Button and Open Window reached 1.0 by 30-50k, sections 25-27).
 _SCENE = dict(hide_robot=True, randomize_objects=False, home_noise=0.1, home_pose="near", reward_output="linear",
-              reward_centre="anchors", reward_scale="unit")
+              reward_centre="anchors", reward_scale="unit", gripper_marker=True, critic_norm="layer",
+              reward_clip="labelled")
 _BASELINE = dict(num_envs=1, prompt="two", updates_per_step=1.0, update_cap=0, stability=False,
                  sampling="fifo", **_SCENE)
 _PARALLEL = dict(num_envs=50, updates_per_step=0.5, update_cap=50)
