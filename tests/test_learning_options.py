@@ -498,3 +498,35 @@ def test_member_spread_is_centred_per_member():
     again = RewardEnsemble(device="cpu", seed=1, output="linear")
     again.load_state_dict(ens.state_dict())
     assert torch.allclose(again.spread(again.member_rewards(other)), ens.spread(ens.member_rewards(other)), atol=1e-5)
+
+
+def test_pair_scope_episode_through_the_loop(tmp_path):
+    """With random placements, --pair-scope episode asks only about two frames of one episode:
+    both sides of every labelled pair show the same object placement (the goal in the stored
+    observations, which is fixed within an episode and drawn anew at each reset)."""
+    def goals(run):
+        trainer = _trainer(TINY + ["--total-steps", "600", "--randomize-objects", "--run-dir", str(run)] + extra)
+        trainer.train()
+        buf = trainer.buffer
+        out = []
+        for r in range(trainer.rounds_done):
+            pairs = trainer.labels.load_round(r)
+            goal = lambda slots: buf.next_obs[torch.as_tensor(slots)][:, -11:-8].numpy()   # noqa: E731
+            out.append((goal(pairs["slots"]), goal(pairs["slots_b"]),
+                        buf.episode[torch.as_tensor(pairs["slots"])].numpy(),
+                        buf.episode[torch.as_tensor(pairs["slots_b"])].numpy()))
+        trainer.env.close(), trainer.eval_env.close()
+        return out
+    extra = ["--pair-scope", "episode"]
+    rounds = goals(tmp_path / "episode")
+    assert len(rounds) >= 3
+    for ga, gb, ea, eb in rounds:
+        assert np.all(ea >= 0) and np.all(ea == eb)
+        np.testing.assert_allclose(ga, gb)                 # one placement on both sides
+    pools = [e for e in _jsonl(tmp_path / "episode" / "events.jsonl") if e["event"] == "pool"]
+    assert pools and all(p["pair_scope"] == "episode" and p["cross_episode_pairs"] == 0 for p in pools)
+    assert json.loads((tmp_path / "episode" / "config.json").read_text())["pair_scope"] == "episode"
+    extra = []                                              # the paper's scope: placements differ
+    rounds = goals(tmp_path / "any")
+    assert any(not np.allclose(ga, gb) for ga, gb, _, _ in rounds)
+    assert all(np.all(ea == -1) for _, _, ea, _ in rounds)  # keys are stored only where they are read

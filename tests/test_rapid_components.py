@@ -465,3 +465,45 @@ def test_label_store_dataset_grows_on_the_device(tmp_path):
     a, b, y = store.dataset(range(1, 3))                     # not a prefix extension: rebuilt
     assert a[:, 0, 0, 0].tolist() == np.concatenate(expect_a[1:3]).tolist()
     assert len(store.dataset(range(0))[0]) == 0
+
+
+def _episode_buffer(keys):
+    """A buffer of len(keys) tiny images, entry i stored with episode key keys[i]."""
+    buf = ReplayBuffer(64, 2, 1, image_shape=(8, 8, 3), check=False)
+    n = len(keys)
+    img = np.arange(n, dtype=np.uint8)[:, None, None, None] * np.ones((1, 8, 8, 3), np.uint8)
+    buf.add(np.zeros((n, 2)), np.zeros((n, 1)), np.zeros(n), np.zeros((n, 2)), np.zeros(n, bool), images=img,
+            episode=np.asarray(keys))
+    return buf
+
+
+@pytest.mark.parametrize("kind", ["fifo", "representative"])
+def test_pair_scope_episode_pairs_frames_of_one_episode(kind):
+    keys = [7] * 10 + [8] * 10 + [9] + [-1] * 3       # episode 9 has one frame, -1: unknown
+    buf = _episode_buffer(keys)
+    pool = (components.FifoPool(len(keys), scope="episode") if kind == "fifo" else
+            components.RepresentativePool(candidates=len(keys), pool_size=len(keys), res=4, scope="episode"))
+    pool.build(buf)
+    a, b = pool.sample_pairs(200, np.random.default_rng(0))
+    ka, kb = np.asarray(keys)[a], np.asarray(keys)[b]
+    mates = np.isin(ka, [7, 8])
+    assert np.all(a != b)
+    assert np.all(ka[mates] == kb[mates])                        # both sides of one episode
+    assert len(set(b[ka == 7])) > 5                              # drawn across the episode, not one frame
+    assert pool.info["cross_episode_pairs"] == int((~mates).sum()) > 0   # the lone frame and the unknowns
+    # the paper's scope on the same buffer pairs across episodes
+    any_pool = components.FifoPool(len(keys))
+    any_pool.build(buf)
+    a, b = any_pool.sample_pairs(200, np.random.default_rng(0))
+    assert np.any(np.asarray(keys)[a] != np.asarray(keys)[b]) and "cross_episode_pairs" not in any_pool.info
+    with pytest.raises(ValueError, match="pair-scope"):
+        components.FifoPool(10, scope="env")
+
+
+def test_make_pool_passes_the_pair_scope():
+    args = rapid.build_parser().parse_args(["--config", "C5", "--pair-scope", "episode"])
+    rapid_config.apply_preset(args, set())
+    assert components.make_pool(args).scope == "episode"
+    args = rapid.build_parser().parse_args(["--config", "C3"])
+    rapid_config.apply_preset(args, set())
+    assert components.make_pool(args).scope == "any"

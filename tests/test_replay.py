@@ -92,7 +92,7 @@ def test_relabel_values_applied_after_more_transitions(added_since):
 
 def test_memory_check_refuses_impossible_capacity():
     per = bytes_per_entry(39, 8, (128, 128, 3))
-    assert per == 4 * (2 * 39 + 8 + 2) + 4 * 3 + 1 + 128 * 128 * 3   # + progress, the two view fields, success
+    assert per == 4 * (2 * 39 + 8 + 2) + 4 * 3 + 1 + 8 + 128 * 128 * 3   # + progress, the two view fields, success, episode
     with pytest.raises(ReplayMemoryError) as err:
         ReplayBuffer(10**9, 39, 8, (128, 128, 3))
     msg = str(err.value)
@@ -181,3 +181,17 @@ def test_cuda_buffers_chunk_their_images_by_default():
     if torch.cuda.is_available():
         big = ReplayBuffer(500_000, OBS, ACT, (128, 128, 3), device="cuda")
         assert big.images.chunk == replay.IMAGE_CHUNK and big.images.numel() == 0   # nothing until written
+
+
+def test_episode_keys_are_stored_saved_and_default_to_unknown(tmp_path):
+    buf = ReplayBuffer(6, 2, 1, image_shape=None, check=False)
+    z = lambda n: np.zeros((n, 2))   # noqa: E731
+    buf.add(z(3), np.zeros((3, 1)), np.zeros(3), z(3), np.zeros(3, bool), episode=np.array([4, 4, 5]))
+    buf.add(z(2), np.zeros((2, 1)), np.zeros(2), z(2), np.zeros(2, bool))            # no keys given
+    assert buf.episode[:5].tolist() == [4, 4, 5, -1, -1]
+    buf.add(z(3), np.zeros((3, 1)), np.zeros(3), z(3), np.zeros(3, bool), episode=np.array([9, 9, 9]))  # wraps
+    assert buf.episode.tolist() == [9, 9, 5, -1, -1, 9]
+    buf.save(tmp_path / "b.npz")
+    back = ReplayBuffer(6, 2, 1, image_shape=None, check=False)
+    back.load(tmp_path / "b.npz")
+    assert back.episode[:6].tolist() == [5, -1, -1, 9, 9, 9]   # oldest first

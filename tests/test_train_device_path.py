@@ -46,6 +46,21 @@ def test_episode_clock_ignores_physics_resets_and_catches_disagreement():
         clock.check(np.zeros(2, bool), np.zeros(2, bool))
 
 
+def test_episode_clock_keys_name_each_episode_once():
+    clock = EpisodeClock(2, max_steps=3)
+    seen = [clock.keys.tolist()]
+    for _ in range(8):                     # 3 steps, one reset step, 3 steps, one reset step
+        clock.step({})
+        seen.append(clock.keys.tolist())
+    # the keys the next step's transitions are stored with: they change with the reset step (whose
+    # transition is not kept), so the next kept one is the new episode's; env i's episodes are
+    # i, i + 2, i + 4, ...
+    assert seen == [[0, 1]] * 4 + [[2, 3]] * 4 + [[4, 5]]
+    clock.reset()
+    assert clock.keys.tolist() == [6, 7]   # a reset of every env starts new episodes too
+    assert EpisodeClock(2, 3, first_key=10).keys.tolist() == [10, 11]
+
+
 def test_take_rows_numpy_and_tensors():
     keep = np.array([True, False, True])
     a, t = np.arange(6).reshape(3, 2), torch.arange(3)

@@ -319,19 +319,37 @@ def farthest_point_sample(features: torch.Tensor, k: int) -> torch.Tensor:
 # --------------------------------------------------------------------------------------------
 # the query pools
 # --------------------------------------------------------------------------------------------
+PAIR_SCOPES = ("any", "episode")
+
+
 class FifoPool:
     """RL-VLM-F's query pool: the ``size`` most recently stored images; pairs are two distinct
-    entries drawn uniformly from it."""
+    entries drawn uniformly from it.
+
+    ``scope="episode"`` (beyond the paper, ``--pair-scope episode``): the first image of a pair is
+    drawn from the pool as before, the second uniformly among the other considered images of the
+    same episode (``ReplayBuffer.episode``), so both sides show one object placement. A pool image
+    whose episode has no other considered image is paired across episodes as with ``any``; the
+    round's ``pool`` event counts those (``cross_episode_pairs``)."""
 
     name = "fifo"
 
-    def __init__(self, size: int):
-        self.size = size
+    def __init__(self, size: int, scope: str = "any"):
+        if scope not in PAIR_SCOPES:
+            raise ValueError(f"unknown --pair-scope {scope!r} ({' or '.join(PAIR_SCOPES)})")
+        self.size, self.scope = size, scope
         self.candidates = torch.zeros(0, dtype=torch.long)
+        self.considered = self.episodes = None   # all considered slots and their episode keys (scope episode)
 
     def build(self, buffer: ReplayBuffer, ensemble: RewardEnsemble | None = None) -> None:
         self.candidates = buffer.recent_indices(self.size).cpu()
+        self.keep_episodes(buffer, self.candidates)
         self.info = {"sampling": self.name, "pool": len(self.candidates)}
+
+    def keep_episodes(self, buffer: ReplayBuffer, considered: torch.Tensor) -> None:
+        if self.scope == "episode":
+            self.considered = considered.cpu().numpy()
+            self.episodes = buffer.episode[considered.to(buffer.episode.device)].cpu().numpy()
 
     def sample_pairs(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         m = len(self.candidates)
@@ -339,7 +357,25 @@ class FifoPool:
             raise RuntimeError("the query pool needs at least two images")
         a = rng.integers(0, m, size=n)
         b = (a + rng.integers(1, m, size=n)) % m  # never the same entry as a
-        return self.candidates[a].numpy(), self.candidates[b].numpy()
+        slots_a, slots_b = self.candidates[a].numpy(), self.candidates[b].numpy()
+        if self.scope == "episode":
+            slots_b, cross = self.same_episode(slots_a, slots_b, rng)
+            self.info.update(pair_scope="episode", cross_episode_pairs=cross)
+        return slots_a, slots_b
+
+    def same_episode(self, slots_a: np.ndarray, fallback: np.ndarray, rng: np.random.Generator):
+        """For each slot of ``slots_a``, another considered slot of its episode (uniformly), or
+        ``fallback``'s entry where there is none (episode key -1 counts as unknown: none)."""
+        key_of = dict(zip(self.considered.tolist(), self.episodes.tolist()))
+        out, cross = fallback.copy(), 0
+        for i, slot in enumerate(slots_a.tolist()):
+            key = key_of.get(slot, -1)
+            mates = self.considered[(self.episodes == key) & (self.considered != slot)] if key >= 0 else ()
+            if len(mates):
+                out[i] = mates[rng.integers(0, len(mates))]
+            else:
+                cross += 1
+        return out, cross
 
 
 class RepresentativePool(FifoPool):
@@ -352,10 +388,10 @@ class RepresentativePool(FifoPool):
     name = "representative"
 
     def __init__(self, candidates: int = 5000, pool_size: int = 50, features: str = "pixels", res: int = 16,
-                 batch: int = 512):
+                 batch: int = 512, scope: str = "any"):
         if features not in ("pixels", "encoder"):
             raise ValueError(f"unknown --sample-features {features!r} (pixels or encoder)")
-        super().__init__(pool_size)
+        super().__init__(pool_size, scope)
         self.n_candidates, self.features, self.res, self.batch = int(candidates), features, int(res), int(batch)
 
     def candidate_features(self, buffer: ReplayBuffer, slots: torch.Tensor, ensemble: RewardEnsemble | None):
@@ -376,6 +412,7 @@ class RepresentativePool(FifoPool):
         feats = self.candidate_features(buffer, slots, ensemble)
         picked = farthest_point_sample(feats, self.size)
         self.candidates = slots.cpu()[picked]
+        self.keep_episodes(buffer, slots)
         self.info = {"sampling": self.name, "method": "farthest_point", "candidates": len(slots),
                      "pool": len(self.candidates), "features": self.features,
                      "feature_dim": int(feats.shape[1]), "build_s": round(time.time() - t, 3),
@@ -395,8 +432,9 @@ def check_reward_options(args: argparse.Namespace) -> None:
 
 def make_pool(args: argparse.Namespace):
     if args.sampling == "representative":
-        return RepresentativePool(args.candidates, args.pool_size, args.sample_features, args.feature_res)
-    return FifoPool(args.query_pool)
+        return RepresentativePool(args.candidates, args.pool_size, args.sample_features, args.feature_res,
+                                  scope=getattr(args, "pair_scope", "any"))
+    return FifoPool(args.query_pool, getattr(args, "pair_scope", "any"))
 
 
 # --------------------------------------------------------------------------------------------

@@ -299,9 +299,9 @@ class Trainer:
         else:
             n = min(a.pairs_per_round, a.max_feedback - self.pairs_asked)
             self.pool.build(self.buffer, self.ensemble)
+            ia, ib = self.pool.sample_pairs(n, self.rng)
             self.run.append_jsonl("events.jsonl", {"event": "pool", "round": r, "env_steps": self.env_steps,
                                                    **self.pool.info})
-            ia, ib = self.pool.sample_pairs(n, self.rng)
             ia_t, ib_t = torch.as_tensor(ia, device=self.device), torch.as_tensor(ib, device=self.device)
             pairs = {"images_a": self.buffer.images[ia_t].cpu().numpy(), "images_b": self.buffer.images[ib_t].cpu().numpy(),
                      "progress_a": self.buffer.progress[ia_t].cpu().numpy(), "progress_b": self.buffer.progress[ib_t].cpu().numpy(),
@@ -692,6 +692,8 @@ class Trainer:
         bar = common.make_progress(a.total_steps, initial=self.env_steps, enabled=a.progress_bar)
         obs, _ = self.env.reset(seed=a.seed + 7919 * (1 + self.evals if self.resuming else 0))
         self.clock.reset()
+        if self.resuming:   # episodes of this process get keys above those in a restored buffer
+            self.clock.keys += int(self.buffer.episode.max()) + 1
         return obs, self.clock.pending, bar
 
     def query(self) -> None:
@@ -788,8 +790,10 @@ class Trainer:
         with self.timers("reward_infer"):
             reward = (torch.as_tensor(prog, dtype=torch.float32, device=self.device) if self.privileged
                       else self.scorer.reward(im, self.speed.relabel_batch))
+        # the episode keys only where the pool reads them (a host-to-device copy per step otherwise)
+        episode = self.clock.keys[keep] if self.args.pair_scope == "episode" else None
         return dict(obs=o, action=act, reward=reward, next_obs=no, terminated=te, images=im, progress=prog,
-                    success=succ, view=view)
+                    success=succ, view=view, episode=episode)
 
     def sac_updates(self, run_updates, n_new: int) -> None:
         """The SAC updates that the schedule grants the transitions counted so far, ``n_new`` of

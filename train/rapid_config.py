@@ -121,6 +121,8 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     g.add_argument("--sample-features", choices=["pixels", "encoder"], default="pixels",
                    help="representative: grayscale pixels or the reward ensemble's conv features")
     g.add_argument("--feature-res", type=int, default=16, help="representative, pixels: side of the grayscale thumbnail (paper 16)")
+    g.add_argument("--pair-scope", choices=["any", "episode"], default="any",
+                   help="any two pool images (paper), or a pool image and another frame of its episode (same placement)")
 
     g = p.add_argument_group("evaluation")
     g.add_argument("--eval-every", type=int, default=10_000, help="env steps between evaluations (paper 10k)")

@@ -48,7 +48,7 @@ class ReplayMemoryError(MemoryError):
 def bytes_per_entry(obs_dim: int, act_dim: int, image_shape: tuple | None) -> int:
     """Bytes one stored transition takes (float32 obs/next_obs/action/reward/terminated/progress,
     the two ``VIEW_FIELDS``, the success flag, uint8 image)."""
-    n = 4 * (2 * obs_dim + act_dim + 2) + 4 * (1 + len(VIEW_FIELDS)) + 1  # SAC's row; progress, view; success
+    n = 4 * (2 * obs_dim + act_dim + 2) + 4 * (1 + len(VIEW_FIELDS)) + 1 + 8  # SAC's row; progress, view; success; episode
     if image_shape is not None:
         n += int(np.prod(image_shape))
     return n
@@ -175,6 +175,9 @@ class ReplayBuffer:
         self.progress = torch.zeros((capacity,), **f32)
         self.view = torch.zeros((capacity, len(VIEW_FIELDS)), **f32)   # columns: VIEW_FIELDS
         self.success = torch.zeros((capacity,), dtype=torch.bool, device=self.device)
+        # which episode of which env each entry came from (a key unique within the run, -1: unknown),
+        # for query pairs drawn within one episode (--pair-scope episode)
+        self.episode = torch.full((capacity,), -1, dtype=torch.int64, device=self.device)
         if image_chunk is None and self.device.type == "cuda":
             image_chunk = IMAGE_CHUNK
         self.images = (ImageStore(capacity, self.image_shape, self.device, image_chunk)
@@ -195,9 +198,11 @@ class ReplayBuffer:
     def _t(self, x, dtype):
         return torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x, dtype=dtype, device=self.device)
 
-    def add(self, obs, action, reward, next_obs, terminated, images=None, progress=None, success=None, view=None):
+    def add(self, obs, action, reward, next_obs, terminated, images=None, progress=None, success=None, view=None,
+            episode=None):
         """Append a batch of B transitions (arrays with leading dim B, numpy or torch). ``view``:
-        (B, 2), the ``VIEW_FIELDS`` of each next state (privileged, like ``progress``)."""
+        (B, 2), the ``VIEW_FIELDS`` of each next state (privileged, like ``progress``); ``episode``:
+        (B,) integer keys of the episodes the transitions belong to (``EpisodeClock.keys``)."""
         obs = self._t(obs, torch.float32)
         b = obs.shape[0]
         if b == 0:
@@ -206,7 +211,7 @@ class ReplayBuffer:
             cut = slice(b - self.capacity, b)
             pick = lambda x: None if x is None else x[cut]  # noqa: E731
             self.add(obs[cut], pick(action), pick(reward), pick(next_obs), pick(terminated),
-                     pick(images), pick(progress), pick(success), pick(view))
+                     pick(images), pick(progress), pick(success), pick(view), pick(episode))
             self.total_added += b - self.capacity
             return
         # at most two contiguous slices (the second when the ring wraps): plain copies, no index
@@ -225,6 +230,8 @@ class ReplayBuffer:
             fields.append((self.success, self._t(success, torch.bool).reshape(b)))
         if view is not None:
             fields.append((self.view, self._t(view, torch.float32).reshape(b, len(VIEW_FIELDS))))
+        if episode is not None:
+            fields.append((self.episode, self._t(episode, torch.int64).reshape(b)))
         if self.images is not None:
             if images is None:
                 raise ValueError("this buffer stores images: pass images=")
@@ -238,6 +245,8 @@ class ReplayBuffer:
                 self.success[dst] = False
             if view is None:
                 self.view[dst] = 0.0
+            if episode is None:
+                self.episode[dst] = -1
         self.pos = (self.pos + b) % self.capacity
         self.size = min(self.size + b, self.capacity)
         self._size_t.fill_(self.size)
@@ -332,7 +341,8 @@ class ReplayBuffer:
         """Write the stored entries (oldest first) to an .npz, atomically."""
         idx = self.stored_indices()
         arrays = {name: getattr(self, name)[idx].cpu().numpy()
-                  for name in ("obs", "next_obs", "action", "reward", "progress", "view", "terminated", "success")}
+                  for name in ("obs", "next_obs", "action", "reward", "progress", "view", "terminated", "success",
+                               "episode")}
         if self.images is not None:
             arrays["images"] = self.images[idx].cpu().numpy()
         arrays["total_added"] = np.array(self.total_added)
@@ -348,7 +358,8 @@ class ReplayBuffer:
             self.add(z["obs"][keep], z["action"][keep], z["reward"][keep], z["next_obs"][keep],
                      z["terminated"][keep], images=z["images"][keep] if "images" in z else None,
                      progress=z["progress"][keep], success=z["success"][keep],
-                     view=z["view"][keep] if "view" in z else None)
+                     view=z["view"][keep] if "view" in z else None,
+                     episode=z["episode"][keep] if "episode" in z else None)
             self.total_added = int(z["total_added"])
 
 

@@ -484,19 +484,27 @@ class EpisodeClock:
     ``terminated | truncated`` back every step.
     ``check(terminated, truncated)`` compares the count with the env's own flags (the loops call
     it when they synchronise anyway, at evaluation) and raises if they ever disagree.
+
+    ``keys`` names each env's current episode with an integer unique within the run (env ``i``'s
+    episodes are ``i, i + num_envs, i + 2 num_envs, ...`` from ``first_key``): the replay buffer
+    stores it with every transition, so that query pairs can be drawn within one episode.
     """
 
-    def __init__(self, num_envs: int, max_steps: int):
-        self.max_steps = int(max_steps)
+    def __init__(self, num_envs: int, max_steps: int, first_key: int = 0):
+        self.max_steps, self.num_envs = int(max_steps), int(num_envs)
         self.steps = np.zeros(num_envs, np.int64)
         self.pending = np.zeros(num_envs, bool)   # True: this env's next step is a reset step
+        self.keys = int(first_key) + np.arange(num_envs, dtype=np.int64)
 
     def reset(self) -> None:
+        """Every env starts a new episode (new keys: entries stored before keep theirs)."""
         self.steps[:] = 0
         self.pending[:] = False
+        self.keys = self.keys + self.num_envs
 
     def step(self, info: dict) -> np.ndarray:
         """Advance after one ``env.step``; returns (and keeps) the autoreset mask for the next."""
+        self.keys = np.where(self.pending, self.keys + self.num_envs, self.keys)
         self.steps = np.where(self.pending, 0, self.steps + 1)
         self.pending = self.steps >= self.max_steps
         return self.pending
