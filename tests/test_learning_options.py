@@ -49,6 +49,37 @@ def test_privileged_reward_is_the_progress_and_asks_no_one(tmp_path):
     assert len(idx) == 400
     torch.testing.assert_close(buf.reward[idx], buf.progress[idx])  # stored reward = progress
     assert float(buf.progress[idx].std()) > 0                     # and it is not a constant
+    # no frame is ever scored or labelled: the envs draw nothing and the buffer holds no images
+    assert buf.images is None and trainer.timers.totals["render"] == 0.0
+    assert trainer.env.unwrapped.render_mode is None
+
+
+def test_success_bonus_adds_to_the_privileged_progress(tmp_path):
+    run = tmp_path / "run"
+    trainer = _trainer(TINY + ["--total-steps", "200", "--reward", "privileged", "--success-bonus", "2",
+                               "--run-dir", str(run)])
+    config = json.loads((run / "config.json").read_text())
+    assert config["success_bonus"] == 2.0 and config["reward_source"] == "privileged progress + 2 x success"
+    env = trainer.env
+    obs, _ = env.reset(seed=0)
+    action = np.zeros((2,) + env.single_action_space.shape, np.float32)
+    next_obs, _, term, _, info = env.step(action)
+    info = dict(info, progress=np.array([0.3, 1.0]), success=np.array([False, True]))
+    fields = trainer.transitions(np.array([True, True]), obs, action, next_obs, term, info)
+    np.testing.assert_allclose(np.asarray(fields["reward"]), [0.3, 3.0], rtol=1e-6)
+    assert fields["images"] is None
+    trainer.env.close()
+    trainer.eval_env.close()
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--success-bonus", "1"], "setting of --reward privileged"),
+    (["--reward", "privileged", "--success-bonus", "-1"], "finite number >= 0"),
+])
+def test_success_bonus_is_checked(tmp_path, extra, message):
+    with pytest.raises(SystemExit, match=message):
+        _trainer(TINY + ["--total-steps", "200", "--run-dir", str(tmp_path / "run")] + extra)
+    assert not (tmp_path / "run" / "config.json").exists()
 
 
 def test_learned_first_round_waits_and_no_label_rounds_never_freeze(tmp_path):

@@ -428,6 +428,16 @@ def check_reward_options(args: argparse.Namespace) -> None:
         raise SystemExit("--reward-scale unit needs --reward-centre anchors: the scale is taken after the centring")
     if getattr(args, "reward_clip", "none") != "none" and args.reward_centre != "anchors":
         raise SystemExit("--reward-clip labelled needs --reward-centre anchors: the range is taken after the centring")
+    bonus = getattr(args, "success_bonus", 0.0)
+    if bonus and args.reward != "privileged":
+        raise SystemExit("--success-bonus is a setting of --reward privileged (a learned reward has no success term)")
+    if not (bonus >= 0.0 and bonus == bonus and bonus != float("inf")):
+        raise SystemExit(f"--success-bonus must be a finite number >= 0, got {bonus}")
+
+
+def privileged_source(bonus: float) -> str:
+    """config.json's ``reward_source`` of a ``--reward privileged`` run."""
+    return "privileged progress" if not bonus else f"privileged progress + {bonus:g} x success"
 
 
 def make_pool(args: argparse.Namespace):

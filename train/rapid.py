@@ -73,7 +73,8 @@ import common  # noqa: E402
 import fast  # noqa: E402
 import labelers  # noqa: E402
 from components import (IMAGE_SIZE, SCALE_FRAMES, LabelStore, check_reward_options,  # noqa: E402
-                        drop_replay_images, evenly_spaced, make_pool, make_schedule, make_stability, pair_view)
+                        drop_replay_images, evenly_spaced, make_pool, make_schedule, make_stability, pair_view,
+                        privileged_source)
 from replay import VIEW_FIELDS, ReplayBuffer  # noqa: E402
 from fast import SpeedConfig  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
@@ -116,22 +117,26 @@ class Trainer:
         if args.replay_capacity is None:
             args.replay_capacity = 500_000 if self.device.type == "cuda" else 100_000
         self.privileged = args.reward == "privileged"
+        check_reward_options(args)
         if not self.resuming:
             if (self.run / "checkpoint.pt").exists() or (self.run / "labels.jsonl").exists():
                 raise SystemExit(f"{self.run.path} already holds a run: use --resume {self.run.path}")
             config = dict(vars(args), device_resolved=str(self.device), backend_resolved=self.backend,
-                          reward_source="privileged progress" if self.privileged else f"learned from {args.labeler} preferences",
+                          reward_source=(privileged_source(args.success_bonus) if self.privileged
+                                         else f"learned from {args.labeler} preferences"),
                           scene=scene_record(args), speed=self.speed.record(),
                           script="train/rapid.py",
                           pool=args.sampling, **common.code_version())
             key = os.environ.get(getattr(args, "api_key_env", "") or "", "")
             self.run.write_json("config.json", common.strip_secrets(config, (key,)))
 
-        # envs: training envs render the next-state images; eval envs need no camera
+        # envs: training envs render the next-state images; eval envs need no camera; with
+        # --reward privileged no frame is ever scored, labelled or relabelled: no camera, no images
         # stream priorities (CUDA): the loop's latency-bound chains first (see train())
         self.streams = fast.Streams(self.device, self.speed)
         scene = scene_from_args(args)
-        self.env = make_vec_env(args.env, args.num_envs, render=True, image_size=IMAGE_SIZE,
+        self.uses_images = not self.privileged
+        self.env = make_vec_env(args.env, args.num_envs, render=self.uses_images, image_size=IMAGE_SIZE,
                                 backend=self.backend, device=self.device, stream_priority=self.streams.env_priority,
                                 scene=scene)
         self.eval_env = make_vec_env(args.env, max(1, min(args.eval_envs, args.eval_episodes)),
@@ -145,11 +150,11 @@ class Trainer:
         self.ensemble = RewardEnsemble(3, IMAGE_SIZE, lr=args.reward_lr, device=self.device, output=args.reward_output,
                                        speed=self.speed)
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,
-                                   image_shape=(IMAGE_SIZE, IMAGE_SIZE, 3), device=self.device)
+                                   image_shape=(IMAGE_SIZE, IMAGE_SIZE, 3) if self.uses_images else None,
+                                   device=self.device)
         self.labels = LabelStore(self.run, self.device)
         # overlap_reward: new frames are scored by a copy of the model while it trains
         self.scorer = self.ensemble.inference_copy() if self.speed.overlap_reward else self.ensemble
-        check_reward_options(args)
         self.reward_job = None        # overlap_reward: the reward update in flight
         self.labeler = labelers.make_labeler(args, self.goal_phrase, self.run.path)
         # the three seams of the RAPID components
@@ -779,17 +784,24 @@ class Trainer:
 
     def transitions(self, keep, obs, action, next_obs, term, info) -> dict:
         """The step's new transitions as the buffer stores them: with the next states' frames
-        (one render of every env), their reward from the current reward model (the privileged
-        progress with ``--reward privileged``) and what the oracle's ``visible`` rule reads."""
-        with self.timers("render"):
-            images = self.env.unwrapped.render_batch()
+        (one render of every env), their reward from the current reward model and what the
+        oracle's ``visible`` rule reads; with ``--reward privileged`` no frames, the reward is the
+        privileged progress."""
         view = self.env.unwrapped.visible_state()
         view = (torch.stack if torch.is_tensor(view[VIEW_FIELDS[0]]) else np.stack)([view[k] for k in VIEW_FIELDS], 1)
-        o, act, no, te, im, prog, succ, view = take_rows(keep, obs, action, next_obs, term, images,
-                                                        info["progress"], info["success"], view)
-        with self.timers("reward_infer"):
-            reward = (torch.as_tensor(prog, dtype=torch.float32, device=self.device) if self.privileged
-                      else self.scorer.reward(im, self.speed.relabel_batch))
+        if not self.uses_images:
+            o, act, no, te, prog, succ, view = take_rows(keep, obs, action, next_obs, term, info["progress"],
+                                                         info["success"], view)
+            reward, im = torch.as_tensor(prog, dtype=torch.float32, device=self.device), None
+            if self.args.success_bonus:
+                reward = reward + self.args.success_bonus * torch.as_tensor(succ, device=self.device).float()
+        else:
+            with self.timers("render"):
+                images = self.env.unwrapped.render_batch()
+            o, act, no, te, im, prog, succ, view = take_rows(keep, obs, action, next_obs, term, images,
+                                                            info["progress"], info["success"], view)
+            with self.timers("reward_infer"):
+                reward = self.scorer.reward(im, self.speed.relabel_batch)
         # the episode keys only where the pool reads them (a host-to-device copy per step otherwise)
         episode = self.clock.keys[keep] if self.args.pair_scope == "episode" else None
         return dict(obs=o, action=act, reward=reward, next_obs=no, terminated=te, images=im, progress=prog,

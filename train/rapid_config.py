@@ -25,7 +25,7 @@ from sac import add_sac_args, add_scene_args  # noqa: E402
 # the labeller's transport and noise settings, and knobs of the components' internals.
 ADVANCED = frozenset({
     "first_updates", "hidden", "depth", "actor_lr", "critic_lr", "alpha_lr", "init_temperature", "discount",
-    "tau", "target_update_every", "grad_clip", "hide_arm", "train_first_round", "query_pool", "reward_epochs",
+    "tau", "target_update_every", "grad_clip", "hide_arm", "success_bonus", "train_first_round", "query_pool", "reward_epochs",
     "reward_batch", "reward_lr", "reward_early_stop", "stability_rho", "stability_delta", "stability_patience",
     "stability_frames", "sample_features", "feature_res", "oracle_visible_dist", "oracle_equal", "oracle_mistake",
     "oracle_beta", "oracle_skip", "oracle_latency", "vlm_timeout", "vlm_retries", "vlm_backoff", "vlm_max_wait",
@@ -80,6 +80,9 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     g = p.add_argument_group("preferences and reward model")
     g.add_argument("--reward", choices=["learned", "privileged"], default="learned",
                    help="SAC's reward: learned from preferences, or the env's privileged progress (the upper bound)")
+    g.add_argument("--success-bonus", type=float, default=0.0,
+                   help="with --reward privileged: SAC's reward is progress + this x success (1 = the oracle's "
+                        "utility, where a success counts as one more unit of progress); 0 = the progress alone")
     g.add_argument("--reward-output", choices=["tanh", "linear"], default="tanh",
                    help="the reward head: tanh-bounded (the paper's) or linear (unbounded; in the presets)")
     g.add_argument("--reward-centre", choices=["none", "anchors"], default="none",
