@@ -27,6 +27,7 @@ This module is imported by ``make_tables.py`` and ``make_figures.py`` (which put
 
 from __future__ import annotations
 
+import gzip
 import json
 import math
 import pathlib
@@ -75,11 +76,24 @@ def read_jsonl(path: pathlib.Path) -> tuple[list[dict], list[str]]:
 
     Lines are read in order up to the last whole line: a last line without its newline that does
     not parse (a writer killed mid-line) is dropped, and so is every line from the first unreadable
-    one on (nothing after a corrupt spot is trusted). Each such case gives one warning."""
+    one on (nothing after a corrupt spot is trusted). Each such case gives one warning.
+
+    A file kept gzip-compressed (``labels.jsonl.gz`` beside no ``labels.jsonl``, as committed
+    results store their larger files) is read the same; asking for either name finds it."""
     path = pathlib.Path(path)
     if not path.exists():
-        return [], []
+        other = path.with_name(path.name[:-3]) if path.name.endswith(".gz") else path.with_name(path.name + ".gz")
+        if not other.exists():
+            return [], []
+        path = other
     raw = path.read_bytes()
+    if path.name.endswith(".gz"):
+        try:
+            raw = gzip.decompress(raw)
+        except (OSError, EOFError) as exc:     # not gzip, or cut off: nothing in it is trusted
+            note = f"{path}: not a whole gzip file ({exc}); nothing read"
+            warnings.warn(note, TruncatedFileWarning, stacklevel=2)
+            return [], [note]
     records, notes = [], []
     lines = raw.split(b"\n")
     ends_whole = raw.endswith(b"\n") or not raw

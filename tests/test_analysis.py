@@ -527,6 +527,24 @@ def test_truncated_metrics_read_to_last_whole_line(runs_root, tmp_path):
     assert {t.name: t for t in tables}["components"].rows == []
 
 
+def test_jsonl_read_the_same_gzip_compressed(tmp_path):
+    import gzip
+    recs = [{"round": 0, "pair": i, "label": i % 2} for i in range(5)]
+    text = "".join(json.dumps(r) + "\n" for r in recs).encode()
+    (tmp_path / "labels.jsonl.gz").write_bytes(gzip.compress(text))
+    assert rundata.read_jsonl(tmp_path / "labels.jsonl") == (recs, [])       # the plain name finds it
+    assert rundata.read_jsonl(tmp_path / "labels.jsonl.gz") == (recs, [])
+    # a torn last line inside the archive is dropped as in a plain file
+    (tmp_path / "torn.jsonl.gz").write_bytes(gzip.compress(text + b'{"round": 1, "pa'))
+    with pytest.warns(rundata.TruncatedFileWarning, match="last line is torn"):
+        assert rundata.read_jsonl(tmp_path / "torn.jsonl")[0] == recs
+    # an archive cut off mid-stream is not trusted at all
+    (tmp_path / "cut.jsonl.gz").write_bytes(gzip.compress(text)[:-12])
+    with pytest.warns(rundata.TruncatedFileWarning, match="not a whole gzip file"):
+        assert rundata.read_jsonl(tmp_path / "cut.jsonl")[0] == []
+    assert rundata.read_jsonl(tmp_path / "absent.jsonl") == ([], [])
+
+
 def _hand_run(d, config, metrics, summary=None):
     d.mkdir(parents=True)
     (d / "config.json").write_text(json.dumps(config))
