@@ -46,3 +46,22 @@ def test_c5_on_warp_cpu(tmp_path):
     pool = [json.loads(x) for x in (run / "events.jsonl").read_text().splitlines()
             if json.loads(x)["event"] == "pool"]
     assert pool[0]["sampling"] == "representative" and pool[0]["pool"] == 12
+
+
+def test_privileged_on_warp_cpu_draws_nothing(tmp_path):
+    # the upper bound on the device path: rewards are the env's progress tensors (plus the
+    # success bonus), the env has no camera and the buffer no images
+    run = tmp_path / "run"
+    trainer = rapid.Trainer(rapid.parse_args([
+        "--env", "FrankaPushButton-v0", "--config", "C5", "--backend", "warp", "--device", "cpu",
+        "--num-envs", "2", "--total-steps", "200", "--seed-steps", "100", "--eval-every", "200",
+        "--eval-episodes", "2", "--eval-envs", "2", "--batch-size", "32", "--hidden", "32",
+        "--first-updates", "4", "--update-cap", "4", "--replay-capacity", "1000", "--reward", "privileged",
+        "--success-bonus", "0.5", "--run-dir", str(run), "--no-progress-bar", "--no-tensorboard"]))
+    summary = trainer.train()
+    assert summary["complete"] and summary["labels"] == 0 and summary["backend"] == "warp"
+    buf = trainer.buffer
+    assert buf.images is None and trainer.env.unwrapped.render_mode is None
+    idx = buf.stored_indices()
+    expect = buf.progress[idx] + 0.5 * buf.success[idx].float()
+    torch.testing.assert_close(buf.reward[idx], expect)
