@@ -8,7 +8,9 @@ rapid.py's final success is the mean of its last 10 evaluations: 10 episodes eac
 different policies along the way. This asks how good the one policy in checkpoint.pt is, and how
 sure that number is: per seed and pooled, the share of episodes with a success at any step (what
 rapid.py's evaluations count), with a success at the last step, the mean final progress, and a
-95 % Wilson interval for the success rate. Seed s resets the envs as ``sac.Evaluation`` does (seed
+95 % Wilson interval for the success rate, and which episodes succeeded (``success_per_episode``,
+in reset order: two policies evaluated with the same seeds and --num-envs met the same starts, so
+their lists show whether they fail on the same ones). Seed s resets the envs as ``sac.Evaluation`` does (seed
 s for the first round of envs, s + num_envs for the next, ...), so seeds far apart (the defaults
 10000 and 20000) give disjoint start states, none of them one of rapid.py's own evaluations.
 
@@ -74,9 +76,11 @@ def evaluate(run_dir, episodes: int = 100, seeds=(10_000, 20_000), num_envs: int
     agent = build_policy(config, state, env, dev)
     per_seed = []
     for seed in seeds:
-        r = Evaluation(agent, env, episodes, int(seed)).run()
+        ev = Evaluation(agent, env, episodes, int(seed))
+        r = ev.run()
         hits = round(r["success"] * r["episodes"])
-        per_seed.append({"seed": int(seed), **r, "success_ci95": wilson(hits, r["episodes"])})
+        per_seed.append({"seed": int(seed), **r, "success_ci95": wilson(hits, r["episodes"]),
+                         "success_per_episode": [int(x) for x in ev.ever[:episodes]]})
         if not quiet:
             lo, hi = per_seed[-1]["success_ci95"]
             print(f"seed {seed}: success {r['success']:.3f} [{lo:.3f}, {hi:.3f}] over {r['episodes']} episodes, "

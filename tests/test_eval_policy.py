@@ -55,6 +55,7 @@ def test_eval_of_a_tiny_run(run_dir, tmp_path, capsys):
     for s in report["per_seed"]:
         assert s["episodes"] == 3 and 0.0 <= s["success_final"] <= 1.0 and 0.0 <= s["final_progress"] <= 1.0
         hits = round(s["success"] * 3)
+        assert len(s["success_per_episode"]) == 3 and sum(s["success_per_episode"]) == hits
         assert math.isclose(s["success"], hits / 3) and tuple(s["success_ci95"]) == eval_policy.wilson(hits, 3)
     pooled = report["pooled"]
     assert pooled["episodes"] == 6
