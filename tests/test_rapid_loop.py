@@ -255,6 +255,25 @@ def test_async_labels_same_rounds_less_waiting(tmp_path):
     assert len({(r["round"], r["pair"]) for r in labels}) == len(labels) == 36
 
 
+def test_async_labels_flag_alone_and_against_fast_schedule(tmp_path):
+    """--async-labels turns the background labelling on without the rest of --fast-schedule;
+    --fast-schedule --no-async-labels keeps the overlaps and waits for every round (the study's
+    'waiting for the labels' arm). Both are recorded in config.json."""
+    common = TINY + ["--total-steps", "400"]
+    rapid.main(common + ["--run-dir", str(tmp_path / "alone"), "--async-labels"])
+    rapid.main(common + ["--run-dir", str(tmp_path / "waits"), "--fast-schedule", "--no-async-labels"])
+    alone = json.loads((tmp_path / "alone" / "config.json").read_text())
+    waits = json.loads((tmp_path / "waits" / "config.json").read_text())
+    assert alone["async_labels"] is True and alone["speed"]["async_labels"] is True
+    assert not alone["speed"]["overlap_updates"] and not alone["fast_schedule"]
+    assert waits["async_labels"] is False and waits["speed"]["async_labels"] is False
+    assert waits["speed"]["overlap_updates"] and waits["speed"]["overlap_eval"] and waits["fast_schedule"]
+    rounds = {name: [e["async"] for e in _jsonl(tmp_path / name / "events.jsonl") if e["event"] == "label_round"]
+              for name in ("alone", "waits")}
+    assert rounds["alone"][0] is False and all(rounds["alone"][1:]) and len(rounds["alone"]) >= 2
+    assert not any(rounds["waits"]) and len(rounds["waits"]) == len(rounds["alone"])
+
+
 def test_kill_and_resume_with_async_labels(tmp_path):
     """kill -9 while rounds are labelled in the background (--fast-schedule: async labels, and the
     evaluation overlapped, so the first checkpoint lands ~250 env steps after step 300): resume

@@ -107,7 +107,10 @@ class Trainer:
         self.device = common.resolve_device(args.device)
         self.backend = common.resolve_backend(args.backend, self.device)
         common.set_threads(args.threads)
-        self.speed = SpeedConfig.for_device(self.device, args.fast_numerics, args.fast_schedule, **(speed or {}))
+        speed = dict(speed or {})
+        if getattr(args, "async_labels", None) is not None:     # --async-labels / --no-async-labels
+            speed.setdefault("async_labels", bool(args.async_labels))
+        self.speed = SpeedConfig.for_device(self.device, args.fast_numerics, args.fast_schedule, **speed)
         fast.apply_process_settings(self.speed, self.device)
         self.rng = common.seed_everything(args.seed)
         self.resuming = args.resume is not None

@@ -96,6 +96,9 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     g.add_argument("--query-every", type=int, default=4000, help="env steps between label rounds (paper 4000)")
     g.add_argument("--pairs-per-round", type=int, default=40, help="pairs labelled per round (paper 40)")
     g.add_argument("--max-feedback", type=int, default=20_000, help="stop querying after this many pairs")
+    g.add_argument("--async-labels", action=argparse.BooleanOptionalAction, default=None,
+                   help="label each round in the background while rollout and SAC go on (the first round "
+                        "waits; default: on with --fast-schedule, else off)")
     g.add_argument("--query-pool", type=int, default=4000,
                    help="FIFO pool: the most recent stored images that query pairs are drawn from")
     g.add_argument("--reward-epochs", type=int, default=5, help="max passes over all labels per round")
