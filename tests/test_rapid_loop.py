@@ -51,6 +51,7 @@ def test_tiny_run_writes_every_file(tmp_path, monkeypatch):
     config = json.loads((run / "config.json").read_text())
     assert config["env"] == "FrankaOpenDrawer-v0" and config["total_steps"] == 600
     assert config["labeler"] == "oracle" and "git_commit" in config and config["pool"] == "fifo"
+    assert config["device_resolved"] == "cpu" and config["device_name"].endswith("cores)")   # what ran it
     assert config["api_key_env"] == "OPENROUTER_API_KEY" and "vlm_max_tokens" in config  # flags kept
     assert not any(k.lower().endswith("api_key") for k in config)
     for f in run.rglob("*"):               # the secret is nowhere in the run directory

@@ -25,6 +25,7 @@ import argparse
 import datetime as _dt
 import json
 import os
+import platform
 import pathlib
 import random
 import signal
@@ -160,6 +161,21 @@ def resolve_device(name: str = "auto") -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit(f"--device {name} was asked for, but torch sees no CUDA device")
     return torch.device(name)
+
+
+def device_name(device: torch.device) -> str:
+    """What ran the run, for config.json (figures name their card): the CUDA card's name, or the
+    CPU's model and the cores this process may use."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            model = next((line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")), model)
+    except OSError:
+        pass
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"{model} ({cores} cores)"
 
 
 def resolve_backend(name: str, device: torch.device) -> str:

@@ -124,7 +124,8 @@ class Trainer:
         if not self.resuming:
             if (self.run / "checkpoint.pt").exists() or (self.run / "labels.jsonl").exists():
                 raise SystemExit(f"{self.run.path} already holds a run: use --resume {self.run.path}")
-            config = dict(vars(args), device_resolved=str(self.device), backend_resolved=self.backend,
+            config = dict(vars(args), device_resolved=str(self.device), device_name=common.device_name(self.device),
+                          backend_resolved=self.backend,
                           reward_source=(privileged_source(args.success_bonus) if self.privileged
                                          else f"learned from {args.labeler} preferences"),
                           scene=scene_record(args), speed=self.speed.record(),
