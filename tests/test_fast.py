@@ -27,8 +27,10 @@ OLD_CONFIG = ROOT / "results" / "learning" / "h200_scale_button" / "config.json"
 REMOVED = ["--cuda-graphs", "--compile", "--compile-mode", "--compile-optimizer", "--stream-priorities",
            "--cudnn-benchmark", "--reward-convs", "--reward-fused-inference", "--reward-channels-last",
            "--reward-first-layer-channels", "--tf32", "--reward-bf16", "--reward-bf16-training", "--overlap-updates",
-           "--overlap-eval", "--overlap-reward", "--async-labels", "--sync-timers", "--profile-steps",
+           "--overlap-eval", "--overlap-reward", "--sync-timers", "--profile-steps",
            "--relabel-batch", "--drop-images-after-freeze"]
+# --async-labels came back on its own (--async-labels / --no-async-labels, the study's background-
+# labelling arm): config.json records it flat as `async_labels` (None unless given) beside speed's field
 FLAGS_BEFORE = 117     # `python train/rapid.py --help` lines starting with "  --" before SpeedConfig
 
 TINY = ["--env", "FrankaOpenDrawer-v0", "--num-envs", "2", "--seed-steps", "200", "--query-every", "100",
@@ -112,6 +114,7 @@ def test_switches_land_in_config_json_of_a_real_run(tmp_path):
     assert not speed["compile"] and not speed["cuda_graphs"]           # the CPU's defaults
     for flag in REMOVED:                                                # no flat speed keys any more
         assert flag[2:].replace("-", "_") not in config, flag
+    assert config["async_labels"] is None               # not given: --fast-schedule alone set speed's field
     rounds = [json.loads(x) for x in (run / "events.jsonl").read_text().splitlines()]
     assert [e["async"] for e in rounds if e["event"] == "label_round"][:2] == [False, True]   # async labels ran
     # without the switches: both recorded off
