@@ -165,6 +165,38 @@ def test_bench_loop_part_runs_each_flag_set(tmp_path):
     assert loops[0]["steps_per_s_after_first_labelling"] > 0
 
 
+def test_bench_loop_projects_a_c1_run_to_full_length(tmp_path):
+    """--loop-config C1 runs the one-env preset; its row projects the run's wall clock to
+    --project-steps from the run's own files. Projected to its own length the projection gives
+    back the run's wall clock; to a longer run it grows with the label rounds' quadratic training."""
+    import json
+
+    import bench
+
+    runs = tmp_path / "runs"
+    rows = bench.main(["--device", "cpu", "--parts", "loop", "--loop-config", "C1", "--loop-steps", "500",
+                       "--seed-steps", "200", "--replay-capacity", "2000", "--no-loop-sync", "--project-steps", "5000",
+                       "--loop-variants", "--query-every 100 --batch-size 32 --eval-episodes 2 --eval-envs 2",
+                       "--loop-run-dir", str(runs)])
+    (loop,) = [r for r in rows if r["part"] == "loop"]
+    assert loop["config"] == "C1" and loop["num_envs"] == 1 and loop["env_steps"] == 500
+    config = json.loads((runs / "loop_0" / "config.json").read_text())
+    assert config["config"] == "C1" and config["num_envs"] == 1 and config["prompt"] == "two"
+    pr = loop["projection"]
+    assert pr["reason"] is None and pr["projected_steps"] == 5000 and pr["label_rounds"] == 49   # 200, 300, ..., 5000
+    assert pr["projected_s"] == pytest.approx(pr["first_labelling_s"] + pr["steps_s"] + pr["label_rounds_s"] + pr["eval_s"], abs=0.5)
+    wall = json.loads((runs / "loop_0" / "summary.json").read_text())["wall_s"]
+    own = bench.project_full_run(runs / "loop_0", 500)
+    assert own["label_rounds"] == 4 and own["projected_s"] == pytest.approx(wall, rel=0.25)
+    assert pr["projected_s"] > 10 * own["projected_s"] * 0.5        # ten times the steps, more rounds on more labels
+    # too short for a second label round: no projection, and why
+    short = bench.main(["--device", "cpu", "--parts", "loop", "--loop-config", "C2", "--loop-steps", "250",
+                        "--seed-steps", "200", "--replay-capacity", "2000", "--no-loop-sync",
+                        "--loop-variants", "--batch-size 32 --eval-episodes 2 --eval-envs 2"])
+    (row,) = [r for r in short if r["part"] == "loop"]
+    assert row["projection"]["projected_s"] is None and "second label round" in row["projection"]["reason"]
+
+
 def test_code_digest_follows_the_source(tmp_path):
     """config.json's code_sha256 names the code even without git (an archived copy): the same
     for the same files, different once a file changes."""

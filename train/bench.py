@@ -19,14 +19,16 @@ Parts (``--parts``, comma separated):
           ``--label-rounds`` rounds of 40 pairs.
   pool    building RAPID's representative query pool (farthest-point sampling over
           ``--candidates`` images; pixel and encoder features).
-  loop    the whole loop: ``train/rapid.py --config C5`` with the oracle for ``--loop-steps`` env
-          steps (``--num-envs`` envs), env steps/s after the first labelling, once per
+  loop    the whole loop: ``train/rapid.py --config C5`` (``--loop-config``) with the oracle for
+          ``--loop-steps`` env steps (``--num-envs`` envs), env steps/s after the first labelling, once per
           ``--loop-variants`` flag set; then the first set with synchronised timers for an honest
           per-phase breakdown (GPU work charged to the phase that queued it). ``--speed
           FIELD=VALUE`` sets any field of train/fast.py's ``SpeedConfig`` for these runs (the
           knobs that are no rapid.py flag, e.g. ``compile_mode=max-autotune-no-cudagraphs``);
           ``--profile-steps START:STOP`` records torch.profiler in that window of each run;
-          ``--loop-run-dir DIR`` keeps the runs' directories.
+          ``--loop-run-dir DIR`` keeps the runs' directories. Each row also projects the wall clock
+          of the same run at full length (``--project-steps``, 1M) from the short run's own files
+          (``project_full_run``): does a config fit a machine held 30 minutes?
 
 Profiling lives here, not in rapid.py: ``--sync-timers`` (loop part: summary.json's timers charge
 GPU work to the phase that queued it; ``--loop-sync`` adds such a run of the first variant),
@@ -344,6 +346,63 @@ def speed_overrides(items) -> dict:
     return out
 
 
+def project_full_run(run_dir, total_steps: int = 1_000_000, capacity: int | None = None) -> dict:
+    """The wall clock of a run's configuration at full length (``total_steps`` env steps), from
+    a short run of it: what each part cost per unit in the short run, times how many units the
+    full run has.
+
+    - up to the end of the first labelling (start-up, compiling, seed phase, first reward fit):
+      as measured;
+    - every later env step (acting, physics, camera, reward scoring, SAC updates): the short
+      run's seconds per step after the first labelling, less the label rounds in that window;
+    - label rounds (one per ``query_every`` env steps until ``max_feedback`` pairs were asked;
+      no freeze assumed, so for C4/C5 an upper bound): reward training at the measured seconds per
+      valid labelled pair of a round (it trains on every label so far, up to ``reward_epochs``
+      epochs), relabelling at the measured seconds per stored image (the whole buffer, up to
+      ``capacity``: the full run's replay size, by default rapid.py's for the run's device);
+    - evaluations: the measured seconds per evaluation, one per ``eval_every``.
+    With ``async_labels`` (``--fast-schedule``) the reward work partly overlaps the loop, so the
+    projection is then an upper bound. ``None`` values and a ``reason`` where the short run did
+    not reach a second label round."""
+    run_dir = pathlib.Path(run_dir)
+    cfg = json.loads((run_dir / "config.json").read_text())
+    summ = json.loads((run_dir / "summary.json").read_text())
+    events = [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines() if x.strip()]
+    rounds = [e for e in events if e.get("event") == "reward_update"]
+    rate = summ.get("env_steps_per_s_after_first_labelling")
+    out = {"projected_steps": total_steps, "projected_s": None, "reason": None}
+    if not rounds or not rate or len(rounds) < 2:
+        out["reason"] = "the short run ended before its second label round: run it longer (--loop-steps)"
+        return out
+    if capacity is None:
+        capacity = 500_000 if str(summ.get("device", "cpu")).startswith("cuda") else 100_000
+    capacity = min(capacity, total_steps)
+    s0 = rounds[0]["env_steps"]
+    window_steps = summ["env_steps"] - s0
+    window_s = window_steps / rate
+    first_s = summ["wall_s"] - window_s
+    later = rounds[1:]
+    round_s = sum(e["train_s"] + e["relabel_s"] for e in later)
+    per_train = statistics.median(e["train_s"] / max(e["labels_valid_total"], 1) for e in later)
+    per_image = statistics.median(e["relabel_s"] / max(e["relabelled"], 1) for e in rounds)
+    valid = rounds[-1]["labels_valid_total"] / max(rounds[-1]["labels_total"], 1)
+    n_evals = int(summ.get("evaluations") or 0)
+    eval_each = summ["timers_s"].get("eval", 0.0) / n_evals if n_evals else 0.0
+    per_step = max(window_s - round_s - eval_each * n_evals, 0.0) / max(window_steps, 1)
+    pairs, every = int(cfg["pairs_per_round"]), int(cfg["query_every"])
+    n_rounds = min(int(cfg["max_feedback"]) // pairs, (total_steps - s0) // every + 1)
+    label_s = sum(per_train * valid * pairs * (r + 1) + per_image * min(s0 + r * every, capacity)
+                  for r in range(1, n_rounds))
+    eval_s = eval_each * (total_steps // int(cfg["eval_every"]))
+    steps_s = per_step * (total_steps - s0)
+    out.update(projected_s=round(first_s + steps_s + label_s + eval_s, 1), first_labelling_s=round(first_s, 1),
+               steps_s=round(steps_s, 1), ms_per_env_step=round(1000 * per_step, 3), label_rounds=n_rounds,
+               label_rounds_s=round(label_s, 1), reward_train_ms_per_pair=round(1000 * per_train, 4),
+               relabel_us_per_image=round(1e6 * per_image, 2), eval_s=round(eval_s, 1), replay_capacity=capacity,
+               no_freeze=bool(cfg.get("stability")), async_labels=bool((cfg.get("speed") or {}).get("async_labels")))
+    return out
+
+
 def bench_loop(args, device) -> list[dict]:
     import rapid
 
@@ -358,7 +417,8 @@ def bench_loop(args, device) -> list[dict]:
         with tempfile.TemporaryDirectory() as tmp:
             run_dir = (pathlib.Path(args.loop_run_dir) / f"loop_{i}{'_sync' if sync else ''}" if args.loop_run_dir
                        else pathlib.Path(tmp) / "run")
-            argv = ["--env", args.env, "--config", "C5", "--num-envs", str(args.num_envs),
+            n_envs = 1 if args.loop_config in ("C1", "C2") else args.num_envs     # their one env
+            argv = ["--env", args.env, "--config", args.loop_config, "--num-envs", str(n_envs),
                     "--total-steps", str(args.loop_steps), "--seed-steps", str(args.seed_steps),
                     "--eval-every", str(args.loop_eval_every or 10 * args.loop_steps), "--eval-episodes", "10",
                     "--device", str(device), "--backend", args.backend, "--run-dir", str(run_dir),
@@ -367,13 +427,15 @@ def bench_loop(args, device) -> list[dict]:
             t = time.perf_counter()
             summary = rapid.main(argv, speed=dict(speed, sync_timers=True) if sync or args.sync_timers else speed)
             wall = time.perf_counter() - t
-        rows.append({"part": "loop", "flags": " ".join(flags), "speed": speed,
+            projection = project_full_run(run_dir, args.project_steps)
+        rows.append({"part": "loop", "config": args.loop_config, "flags": " ".join(flags), "speed": speed,
                      "sync_timers": bool(sync or args.sync_timers), "env": args.env,
-                     "num_envs": args.num_envs, "env_steps": summary["env_steps"], "backend": summary["backend"],
+                     "num_envs": n_envs, "env_steps": summary["env_steps"], "backend": summary["backend"],
                      "steps_per_s_after_first_labelling": summary["env_steps_per_s_after_first_labelling"],
                      "wall_s": summary["wall_s"], "process_wall_s": round(wall, 1), "timers_s": summary["timers_s"],
                      "sac_updates": summary["sac_updates"], "labeler_calls": summary["labeler_calls"],
-                     "gpu_queue": summary.get("gpu_queue"), "run_dir": str(run_dir) if args.loop_run_dir else None})
+                     "gpu_queue": summary.get("gpu_queue"), "projection": projection,
+                     "run_dir": str(run_dir) if args.loop_run_dir else None})
     return rows
 
 
@@ -404,9 +466,20 @@ def table(rows: list[dict]) -> str:
             what = "with synchronised timers" if r["sync_timers"] else "free-running"
             flags = f" {r['flags']}" if r.get("flags") else ""
             flags += "".join(f" {k}={v}" for k, v in (r.get("speed") or {}).items())
-            lines.append(f"loop C5{flags} {r['env']} x{r['num_envs']} ({r['backend']}, {what}): "
+            lines.append(f"loop {r.get('config', 'C5')}{flags} {r['env']} x{r['num_envs']} ({r['backend']}, {what}): "
                          f"{r['steps_per_s_after_first_labelling']} env steps/s after the first labelling; "
                          f"timers {r['timers_s']}")
+            pr = r.get("projection") or {}
+            if pr.get("projected_s") is not None:
+                bound = " (no freeze assumed: an upper bound)" if pr["no_freeze"] else ""
+                lines.append(f"  projected to {pr['projected_steps']:,} env steps: {pr['projected_s']:,.0f} s{bound} = "
+                             f"{pr['first_labelling_s']} s to the first labelling + {pr['steps_s']:,.0f} s of steps "
+                             f"({pr['ms_per_env_step']} ms each) + {pr['label_rounds_s']:,.0f} s for {pr['label_rounds']} "
+                             f"label rounds ({pr['reward_train_ms_per_pair']} ms per labelled pair trained, "
+                             f"{pr['relabel_us_per_image']} us per image relabelled, replay {pr['replay_capacity']:,}) "
+                             f"+ {pr['eval_s']:,.0f} s of evaluations")
+            elif pr.get("reason"):
+                lines.append(f"  no projection: {pr['reason']}")
     return "\n".join(lines)
 
 
@@ -439,6 +512,10 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--env", default="FrankaPushButton-v0")
     p.add_argument("--backend", default="auto")
     p.add_argument("--loop-steps", type=int, default=20_000, help="env steps of each loop run (seed phase included)")
+    p.add_argument("--loop-config", default="C5", choices=["C1", "C2", "C3", "C4", "C5", "C3-two"],
+                   help="loop part: the preset of the runs (C1 and C2 run their one env; --num-envs sets the others')")
+    p.add_argument("--project-steps", type=int, default=1_000_000,
+                   help="loop part: project each run's wall clock to this many env steps (project_full_run)")
     p.add_argument("--seed-steps", type=int, default=10_000)
     p.add_argument("--loop-variants", default="",
                    help="loop part: ';'-separated sets of extra rapid.py flags, one run each, in one process "
