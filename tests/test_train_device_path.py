@@ -197,6 +197,40 @@ def test_bench_loop_projects_a_c1_run_to_full_length(tmp_path):
     assert row["projection"]["projected_s"] is None and "second label round" in row["projection"]["reason"]
 
 
+def test_projection_fits_a_fixed_and_a_per_pair_cost_to_the_rounds(tmp_path):
+    """The label rounds' reward training is projected as a fixed cost per round plus a cost per
+    labelled pair, fitted to the short run's rounds after the first: rounds of 0.5 s + 1 ms per
+    pair project exactly, rounds of equal cost (a fixed cost only) do not grow with the labels."""
+    import json
+
+    import bench
+
+    assert bench.fit_round_cost([80, 120, 160], [0.58, 0.62, 0.66]) == pytest.approx((0.5, 0.001))
+    assert bench.fit_round_cost([80, 120], [0.7, 0.6]) == pytest.approx((0.65, 0.0))    # falling: the mean, fixed
+    assert bench.fit_round_cost([100, 200], [0.1, 0.5]) == pytest.approx((0.0, 110 / 50_000))  # through the origin
+    assert bench.fit_round_cost([40], [0.3]) == (0.3, 0.0)
+
+    def run_dir(name, train_s):
+        d = tmp_path / name
+        d.mkdir()
+        cfg = dict(pairs_per_round=40, query_every=1000, max_feedback=20_000, eval_every=10_000, stability=False)
+        (d / "config.json").write_text(json.dumps(cfg))
+        (d / "summary.json").write_text(json.dumps(dict(env_steps=4000, wall_s=30.0, device="cpu", evaluations=0,
+                                                        env_steps_per_s_after_first_labelling=200.0, timers_s={})))
+        events = [dict(event="reward_update", env_steps=1000 * (i + 1), labels_total=40 * (i + 1),
+                       labels_valid_total=40 * (i + 1), train_s=train_s(40 * (i + 1)), relabel_s=0.0,
+                       relabelled=1000 * (i + 1)) for i in range(4)]
+        (d / "events.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+        return d
+
+    linear = bench.project_full_run(run_dir("linear", lambda n: 0.5 + 0.001 * n), 10_000)
+    assert linear["label_rounds"] == 10 and linear["reward_train_s_per_round"] == pytest.approx(0.5)
+    # rounds 2..10 (the first is in the time to the first labelling) on 80, 120, ..., 400 labels
+    assert linear["label_rounds_s"] == pytest.approx(sum(0.5 + 0.001 * 40 * (r + 1) for r in range(1, 10)), abs=0.05)
+    flat = bench.project_full_run(run_dir("flat", lambda n: 0.6), 10_000)
+    assert flat["reward_train_ms_per_pair"] == 0 and flat["label_rounds_s"] == pytest.approx(9 * 0.6, abs=0.05)
+
+
 def test_code_digest_follows_the_source(tmp_path):
     """config.json's code_sha256 names the code even without git (an archived copy): the same
     for the same files, different once a file changes."""

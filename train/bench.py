@@ -346,6 +346,24 @@ def speed_overrides(items) -> dict:
     return out
 
 
+def fit_round_cost(labels: list, seconds: list) -> tuple[float, float]:
+    """(fixed seconds per round, seconds per labelled pair): the least-squares line through the
+    rounds' (labels, training seconds), neither part negative (a negative slope: the mean as the
+    fixed cost; a negative intercept: the line through the origin). One distinct label count:
+    all of it fixed."""
+    n = len(labels)
+    mx, my = sum(labels) / n, sum(seconds) / n
+    var = sum((x - mx) ** 2 for x in labels)
+    if var == 0:
+        return my, 0.0
+    slope = sum((x - mx) * (y - my) for x, y in zip(labels, seconds)) / var
+    if slope <= 0:
+        return my, 0.0
+    if my - slope * mx < 0:
+        return 0.0, sum(x * y for x, y in zip(labels, seconds)) / sum(x * x for x in labels)
+    return my - slope * mx, slope
+
+
 def project_full_run(run_dir, total_steps: int = 1_000_000, capacity: int | None = None) -> dict:
     """The wall clock of a run's configuration at full length (``total_steps`` env steps), from
     a short run of it: what each part cost per unit in the short run, times how many units the
@@ -356,10 +374,16 @@ def project_full_run(run_dir, total_steps: int = 1_000_000, capacity: int | None
     - every later env step (acting, physics, camera, reward scoring, SAC updates): the short
       run's seconds per step after the first labelling, less the label rounds in that window;
     - label rounds (one per ``query_every`` env steps until ``max_feedback`` pairs were asked;
-      no freeze assumed, so for C4/C5 an upper bound): reward training at the measured seconds per
-      valid labelled pair of a round (it trains on every label so far, up to ``reward_epochs``
-      epochs), relabelling at the measured seconds per stored image (the whole buffer, up to
-      ``capacity``: the full run's replay size, by default rapid.py's for the run's device);
+      no freeze assumed, so for C4/C5 an upper bound): reward training as a fixed cost per round
+      plus a cost per valid labelled pair (it trains on every label so far, up to
+      ``reward_epochs`` epochs), both fitted (least squares, neither negative) to the short run's
+      rounds after the first; relabelling at the measured seconds per stored image (the whole
+      buffer, up to ``capacity``: the full run's replay size, by default rapid.py's for the run's
+      device). A short run's rounds hold few labels, so the fixed part (the stability check, the
+      centring, graph captures) dominates them; a cost per pair alone, scaled to the thousands of
+      labels of a full run's late rounds, overstated C1's reward training 30-fold on an H100
+      (6,479 s against ~200 s measured in 1M runs). The first run of a process also pays
+      compilation and captures in its rounds: ``--loop-variants 'X;X'`` and read the second;
     - evaluations: the measured seconds per evaluation, one per ``eval_every``.
     With ``async_labels`` (``--fast-schedule``) the reward work partly overlaps the loop, so the
     projection is then an upper bound. ``None`` values and a ``reason`` where the short run did
@@ -383,21 +407,22 @@ def project_full_run(run_dir, total_steps: int = 1_000_000, capacity: int | None
     first_s = summ["wall_s"] - window_s
     later = rounds[1:]
     round_s = sum(e["train_s"] + e["relabel_s"] for e in later)
-    per_train = statistics.median(e["train_s"] / max(e["labels_valid_total"], 1) for e in later)
-    per_image = statistics.median(e["relabel_s"] / max(e["relabelled"], 1) for e in rounds)
+    fixed_train, per_train = fit_round_cost([e["labels_valid_total"] for e in later], [e["train_s"] for e in later])
+    per_image = statistics.median(e["relabel_s"] / max(e["relabelled"], 1) for e in later)
     valid = rounds[-1]["labels_valid_total"] / max(rounds[-1]["labels_total"], 1)
     n_evals = int(summ.get("evaluations") or 0)
     eval_each = summ["timers_s"].get("eval", 0.0) / n_evals if n_evals else 0.0
     per_step = max(window_s - round_s - eval_each * n_evals, 0.0) / max(window_steps, 1)
     pairs, every = int(cfg["pairs_per_round"]), int(cfg["query_every"])
     n_rounds = min(int(cfg["max_feedback"]) // pairs, (total_steps - s0) // every + 1)
-    label_s = sum(per_train * valid * pairs * (r + 1) + per_image * min(s0 + r * every, capacity)
+    label_s = sum(fixed_train + per_train * valid * pairs * (r + 1) + per_image * min(s0 + r * every, capacity)
                   for r in range(1, n_rounds))
     eval_s = eval_each * (total_steps // int(cfg["eval_every"]))
     steps_s = per_step * (total_steps - s0)
     out.update(projected_s=round(first_s + steps_s + label_s + eval_s, 1), first_labelling_s=round(first_s, 1),
                steps_s=round(steps_s, 1), ms_per_env_step=round(1000 * per_step, 3), label_rounds=n_rounds,
-               label_rounds_s=round(label_s, 1), reward_train_ms_per_pair=round(1000 * per_train, 4),
+               label_rounds_s=round(label_s, 1), reward_train_s_per_round=round(fixed_train, 4),
+               reward_train_ms_per_pair=round(1000 * per_train, 4),
                relabel_us_per_image=round(1e6 * per_image, 2), eval_s=round(eval_s, 1), replay_capacity=capacity,
                no_freeze=bool(cfg.get("stability")), async_labels=bool((cfg.get("speed") or {}).get("async_labels")))
     return out
@@ -475,7 +500,8 @@ def table(rows: list[dict]) -> str:
                 lines.append(f"  projected to {pr['projected_steps']:,} env steps: {pr['projected_s']:,.0f} s{bound} = "
                              f"{pr['first_labelling_s']} s to the first labelling + {pr['steps_s']:,.0f} s of steps "
                              f"({pr['ms_per_env_step']} ms each) + {pr['label_rounds_s']:,.0f} s for {pr['label_rounds']} "
-                             f"label rounds ({pr['reward_train_ms_per_pair']} ms per labelled pair trained, "
+                             f"label rounds (training {pr['reward_train_s_per_round']} s a round + {pr['reward_train_ms_per_pair']} ms "
+                             f"per labelled pair, "
                              f"{pr['relabel_us_per_image']} us per image relabelled, replay {pr['replay_capacity']:,}) "
                              f"+ {pr['eval_s']:,.0f} s of evaluations")
             elif pr.get("reason"):
