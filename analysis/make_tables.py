@@ -42,6 +42,7 @@ import argparse
 import csv
 import io
 import pathlib
+import statistics
 import sys
 from collections import Counter
 from dataclasses import dataclass, field
@@ -330,11 +331,66 @@ def table_success_by_task(runs: list[Run], paper: dict | None = None) -> Table:
             paper_row("Aggregate", "Aggregate")
     notes = with_footnotes(incomplete_notes(cells, lambda k: f"{k[0]} / {k[1]}"))
     notes += coverage_note(by_label)
+    notes += length_note(runs)
     if paper is not None:
         notes.append(PAPER_LEGEND + " The paper gives C3-two per task for Open Window and Push Button only.")
     return Table("success_by_task", "Final success (%) per task and configuration "
                  "(mean of the last 10 evaluations per run; mean ± sample std over seeds)",
                  cols, rows, records, notes)
+
+
+def run_lengths(runs: list[Run]) -> dict:
+    """Per label, the median planned length of its runs (env steps)."""
+    out = {}
+    for label, rs in group(runs, lambda r: r.label).items():
+        steps = [r.total_steps for r in rs if r.total_steps is not None]
+        if steps:
+            out[label] = statistics.median(steps)
+    return out
+
+
+def common_length(runs: list[Run]) -> float | None:
+    """Where configurations ran for different lengths (C1 and C2 shortened to fit a machine: docs/
+    study.md), the shortest: the length at which ``table_success_at_steps`` compares them all;
+    None when every configuration ran as long."""
+    lengths = run_lengths(runs)
+    return min(lengths.values()) if len(set(lengths.values())) > 1 else None
+
+
+def length_note(runs: list[Run]) -> list[str]:
+    """A footnote naming each configuration's run length when they differ."""
+    lengths = run_lengths(runs)
+    if len(set(lengths.values())) <= 1:
+        return []
+    parts = [f"{label} {lengths[label]:,.0f}" for label in rundata.label_order(lengths)]
+    return [f"Run length (env steps per run) differs: {'; '.join(parts)} (the paper's runs: 1M); the table "
+            f"'Success at {min(lengths.values()):,.0f} env steps' compares every configuration at the shortest."]
+
+
+def table_success_at_steps(runs: list[Run], paper: dict | None = None) -> Table | None:
+    """Success per task and configuration at the shortest run length, where lengths differ: every
+    run's mean success over its last 10 evaluations up to that step (``Run.success_at``). None
+    when every configuration ran as long (then it is the final-success table)."""
+    steps = common_length(runs)
+    if steps is None:
+        return None
+    labels = rundata.label_order({r.label for r in runs})
+    tasks = rundata.task_order({r.env for r in runs if r.env})
+    cells = group(runs, lambda r: (r.env, r.label))
+    by_label = group(runs, lambda r: r.label)
+    rows, records = [], []
+    for name, getter in [(t, lambda c, t=t: cells.get((t, c), [])) for t in tasks] + [("Aggregate", lambda c: by_label.get(c, []))]:
+        row = [name]
+        for c in labels:
+            st = stat(getter(c), lambda r: r.success_at(steps))
+            row.append(fmt_stat(st, fmt_pct))
+            records.append({"task": name, "config": c, "env_steps": int(steps), "runs": st.runs, "n": st.n,
+                            "success_pct_mean": _pct(st.mean), "success_pct_std": _pct(st.std)})
+        rows.append(row)
+    notes = length_note(runs)
+    return Table("success_at_steps", f"Success (%) at {steps:,.0f} env steps per task and configuration (mean "
+                 f"of the last 10 evaluations up to that step per run; mean ± sample std over seeds; ours only: the "
+                 f"paper reports its 1M runs)", ["task"] + labels, rows, records, notes)
 
 
 def _pct(x):
@@ -740,8 +796,10 @@ def table_coverage(runs: list[Run]) -> Table:
 
 def make_all(runs: list[Run], bench: list[dict], paper: dict | None = None,
              calibrations: list[dict] | None = None) -> list[Table]:
-    tables = [table_coverage(runs), table_success_by_task(runs, paper), table_components(runs, paper), table_features(runs, paper),
-              table_stability(runs, paper), table_vlm_benchmark(bench, paper, calibrations)]
+    at_steps = table_success_at_steps(runs, paper)
+    tables = [table_coverage(runs), table_success_by_task(runs, paper)] + ([at_steps] if at_steps else []) + [
+        table_components(runs, paper), table_features(runs, paper), table_stability(runs, paper),
+        table_vlm_benchmark(bench, paper, calibrations)]
     if paper is not None:
         tables.append(table_differences(runs, paper))
     return tables

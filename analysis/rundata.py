@@ -201,6 +201,19 @@ class Run:
             return sum(s[-LAST_EVALS:]) / len(s[-LAST_EVALS:])
         return _number((self.summary or {}).get("final_success"))
 
+    @property
+    def total_steps(self) -> float | None:
+        """The run's planned length (``--total-steps`` in config.json), else the env steps it made."""
+        planned = _number(self.config.get("total_steps"))
+        return planned if planned is not None else self.env_steps
+
+    def success_at(self, steps: float) -> float | None:
+        """Final success as if the run had ended at ``steps`` env steps: the mean success of its
+        last 10 evaluations at or before ``steps`` (None without one)."""
+        s = [x for x in (_number(m.get("success")) for m in self.metrics
+                         if (_number(m.get("env_steps")) or 0) <= steps) if x is not None]
+        return sum(s[-LAST_EVALS:]) / len(s[-LAST_EVALS:]) if s else None
+
     def _last(self, key: str) -> float | None:
         """The summary's value, else the last evaluation line's."""
         if self.summary is not None and _number(self.summary.get(key)) is not None:

@@ -306,6 +306,40 @@ def test_success_by_task_every_cell(runs_root, tables_out):
     assert any("published numbers" in n and "n/p" in n for n in notes)
 
 
+def test_success_at_the_shortest_run_length(runs_root, tables_out):
+    """Configurations that ran for different lengths (the study's C1 and C2 are shortened to fit a
+    machine) are also compared at the shortest length: every cell is the mean over runs of the
+    success of their last 10 evaluations up to that step; both tables name each length."""
+    out, tables = tables_out
+    own = own_runs(runs_root)
+    lengths = {}
+    for o in own:
+        lengths.setdefault(o["label"], []).append(o["config"]["total_steps"])
+    lengths = {label: statistics.median(v) for label, v in lengths.items()}
+    assert len(set(lengths.values())) > 1            # the fixture: 500, 400 and 300 env steps
+    steps = min(lengths.values())
+    text = (out / "tables.md").read_text()
+    header, rows, notes = md_table(text, f"Success (%) at {steps:,.0f} env steps")
+    assert header[0] == "task" and set(header[1:]) == set(lengths)
+    assert [r[0] for r in rows] == [t for t in TASKS if any(o["env"] == t for o in own)] + ["Aggregate"]
+    for row in rows:
+        for label, cell in zip(header[1:], row[1:]):
+            vals = []
+            for o in own:
+                if (o["env"] == row[0] or row[0] == "Aggregate") and o["label"] == label:
+                    upto = [m["success"] for m in _jsonl(o["dir"] / "metrics.jsonl") if m["env_steps"] <= steps][-10:]
+                    vals.append(sum(upto) / len(upto))
+            if not vals:
+                assert cell == "- (0 runs)", (row[0], label)
+                continue
+            assert cell.split(" (n=")[0] == _pm(vals, 100, pct).split(" (n=")[0], (row[0], label)
+    recs = [r for r in tables["success_at_steps"].records if r["n"]]
+    assert recs and all(r["env_steps"] == steps for r in recs)
+    for ns in (notes, md_table(text, "Final success")[2]):
+        note = next(n for n in ns if n.startswith("Run length"))
+        assert all(f"{label} {n:,.0f}" in note for label, n in lengths.items())
+
+
 def test_components_every_cell(runs_root, tables_out):
     out, tables = tables_out
     own = own_runs(runs_root)
@@ -486,7 +520,8 @@ def test_differences_beyond_spread(runs_root, tables_out):
 def test_formats_written(tables_out):
     out, tables = tables_out
     tex = (out / "tables.tex").read_text()
-    assert tex.count("\\toprule") == 7 and tex.count("\\bottomrule") == 7 and "$\\pm$" in tex
+    # seven tables, and the success at the shortest run length (the fixture's runs differ in length)
+    assert tex.count("\\toprule") == 8 and tex.count("\\bottomrule") == 8 and "$\\pm$" in tex
     assert "±" not in tex and "success (\\%)" in tex and "paper\\_numbers.json" in tex
     for name in tables:
         csv_text = (out / f"{name}.csv").read_text()
