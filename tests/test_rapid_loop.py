@@ -418,3 +418,37 @@ def test_stream_priorities_change_nothing_on_the_cpu(tmp_path):
     strip = lambda m: {k: v for k, v in m.items() if k != "wall_s"}  # noqa: E731
     assert [strip(m) for m in _jsonl(tmp_path / "prio" / "metrics.jsonl")] == \
         [strip(m) for m in _jsonl(tmp_path / "plain" / "metrics.jsonl")]
+
+
+def test_staged_transitions_are_scored_and_stored_together(tmp_path, monkeypatch):
+    """--stage-transitions N: the new transitions reach the buffer N at a time (and before every
+    label round, and at the end), scored in one batch by the reward model of that moment; the
+    update budget and the label rounds are those of the unstaged run, nothing is lost, and every
+    stored reward is the final model's reward of its frame."""
+    import replay
+
+    base = TINY + ["--total-steps", "600", "--max-feedback", "48"]
+    plain = rapid.main(base + ["--run-dir", str(tmp_path / "plain")])
+    sizes = []
+    add = replay.ReplayBuffer.add
+
+    def added(self, obs, *rest, **kw):
+        sizes.append(len(obs))
+        return add(self, obs, *rest, **kw)
+
+    monkeypatch.setattr(replay.ReplayBuffer, "add", added)
+    args = rapid.parse_args(base + ["--run-dir", str(tmp_path / "staged"), "--stage-transitions", "16"])
+    trainer = rapid.Trainer(args)
+    staged = trainer.train()
+    assert staged["complete"] and staged["env_steps"] == 600
+    assert staged["sac_updates"] == plain["sac_updates"] > 0 and staged["label_rounds"] == plain["label_rounds"]
+    # 2 envs a step: writes of 16 (8 steps), shorter ones only where a label round or the end flushed
+    assert sum(sizes) == 600 and sizes.count(16) >= 30 and max(sizes) == 16 and len(sizes) < 600 // 2
+    config = json.loads((tmp_path / "staged" / "config.json").read_text())
+    assert config["speed"]["stage_transitions"] == 16 and config["stage_transitions"] == 16
+    buf = trainer.buffer
+    assert len(buf) == 600 and trainer.stage.count == 0
+    torch.testing.assert_close(buf.reward[:len(buf)], trainer.ensemble.reward(buf.images[:len(buf)]),
+                               rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="use the buffer itself"):
+        replay.TransitionStage(1)

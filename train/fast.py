@@ -125,6 +125,11 @@ class SpeedConfig:
     async_labels: bool = False
     """A round's pairs go to the labeller in a background thread while rollout and SAC go on
     (the first labelling stays synchronous; at most one round in flight). ``--fast-schedule``."""
+    stage_transitions: int = 1
+    """Hold back this many transitions (at least), then score their frames in one batch and store
+    them in one write (``replay.TransitionStage``); 1: every step, as the paper. For one-env runs
+    (C1, C2), where a step scores and stores a single frame: the buffer lags the envs by fewer than
+    this + num_envs transitions. ``rapid.py --stage-transitions N``; not in ``--fast-schedule``."""
     overlap_reward: bool = False
     """The reward training and relabelling of each round (after the first) on a CUDA stream of
     their own while rollout and SAC go on (measured: no faster, 633.95 vs 633.25 s, H100)."""
@@ -164,6 +169,8 @@ class SpeedConfig:
             raise ValueError("first_layer_channels must be >= 3 (the RGB channels)")
         if self.profile_steps is not None:
             step_window(self.profile_steps)
+        if self.stage_transitions < 1:
+            raise ValueError(f"stage_transitions must be >= 1 (1: no staging), not {self.stage_transitions}")
         return self
 
     def record(self) -> dict:

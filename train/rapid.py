@@ -75,7 +75,7 @@ import labelers  # noqa: E402
 from components import (IMAGE_SIZE, SCALE_FRAMES, LabelStore, check_reward_options,  # noqa: E402
                         drop_replay_images, evenly_spaced, make_pool, make_schedule, make_stability, pair_view,
                         privileged_source)
-from replay import VIEW_FIELDS, ReplayBuffer  # noqa: E402
+from replay import VIEW_FIELDS, ReplayBuffer, TransitionStage  # noqa: E402
 from fast import SpeedConfig  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
 import rapid_config  # noqa: E402
@@ -110,6 +110,8 @@ class Trainer:
         speed = dict(speed or {})
         if getattr(args, "async_labels", None) is not None:     # --async-labels / --no-async-labels
             speed.setdefault("async_labels", bool(args.async_labels))
+        if getattr(args, "stage_transitions", None) is not None:
+            speed.setdefault("stage_transitions", int(args.stage_transitions))
         self.speed = SpeedConfig.for_device(self.device, args.fast_numerics, args.fast_schedule, **speed)
         fast.apply_process_settings(self.speed, self.device)
         self.rng = common.seed_everything(args.seed)
@@ -156,6 +158,8 @@ class Trainer:
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,
                                    image_shape=(IMAGE_SIZE, IMAGE_SIZE, 3) if self.uses_images else None,
                                    device=self.device)
+        # stage_transitions: new transitions scored and stored that many at a time
+        self.stage = TransitionStage(self.speed.stage_transitions) if self.speed.stage_transitions > 1 else None
         self.labels = LabelStore(self.run, self.device)
         # overlap_reward: new frames are scored by a copy of the model while it trains
         self.scorer = self.ensemble.inference_copy() if self.speed.overlap_reward else self.ensemble
@@ -215,6 +219,7 @@ class Trainer:
     # -- checkpoints
     def save_checkpoint(self) -> None:
         self.join_reward()               # the checkpoint holds the model of every finished round
+        self.flush_stage()               # and the buffer every transition so far
         t = time.time()
         save_buffer = self.buffer.stored_bytes() <= self.args.checkpoint_buffer_gb * 1e9
         if save_buffer:
@@ -662,10 +667,12 @@ class Trainer:
         try:
             while self.env_steps < a.total_steps and not self.stop_requested():
                 obs, autoreset = self.step(obs, autoreset, bar)     # rollout and SAC updates
-                if self.env_steps >= self.next_query and len(self.buffer) >= 2:
-                    self.query()                                     # label round, reward update, stability
-                    if self.stopped_reason is not None:
-                        break
+                if self.env_steps >= self.next_query:
+                    self.flush_stage()                               # the pool samples the whole buffer
+                    if len(self.buffer) >= 2:
+                        self.query()                                 # label round, reward update, stability
+                        if self.stopped_reason is not None:
+                            break
                 self.collect_round(wait=False)     # async_labels: answers in? reward update now
                 self.advance_reward()              # overlap_reward: the update in flight
                 if self.stopped_reason is not None:
@@ -673,6 +680,7 @@ class Trainer:
                 self.evaluation_due(bar)
             self.collect_round(wait=True)      # a round still in flight: its answers are paid for, keep them
             self.join_reward()                 # and its reward update
+            self.flush_stage()                 # the staged transitions into the buffer
             self.finish_eval()                 # an evaluation still in flight: its record
             if self.stopped_reason is not None:
                 self.save_checkpoint()         # resume continues from here
@@ -777,10 +785,12 @@ class Trainer:
         if self.labelled_at is not None:
             self.gpu_queue.tick()     # the steady loop: is the GPU or the host the limit?
         next_obs, term, trunc, info, n_new = rollout_step(
-            self.env, self.agent, self.buffer, obs, ~autoreset,
+            self.env, self.agent, self.stage or self.buffer, obs, ~autoreset,
             explore=self.env_steps < a.seed_steps and not self.labeled_once, rng=self.rng,
             overlap=self.speed.overlap_updates, updates=self.sac_updates, transitions=self.transitions,
             timers=self.timers)
+        if self.stage is not None and self.stage.full:
+            self.flush_stage()
         self.last_done = (term, trunc)
         self.env_steps += n_new
         bar.update(n_new)
@@ -804,12 +814,28 @@ class Trainer:
                 images = self.env.unwrapped.render_batch()
             o, act, no, te, im, prog, succ, view = take_rows(keep, obs, action, next_obs, term, images,
                                                             info["progress"], info["success"], view)
-            with self.timers("reward_infer"):
-                reward = self.scorer.reward(im, self.speed.relabel_batch)
+            if self.stage is not None:
+                reward = None                  # scored with the stage, by the model of that moment
+            else:
+                with self.timers("reward_infer"):
+                    reward = self.scorer.reward(im, self.speed.relabel_batch)
         # the episode keys only where the pool reads them (a host-to-device copy per step otherwise)
         episode = self.clock.keys[keep] if self.args.pair_scope == "episode" else None
         return dict(obs=o, action=act, reward=reward, next_obs=no, terminated=te, images=im, progress=prog,
                     success=succ, view=view, episode=episode)
+
+    def flush_stage(self) -> None:
+        """``stage_transitions``: the staged transitions' frames scored in one batch by the
+        current reward model (with ``--reward privileged`` their reward is already there) and
+        the transitions written to the buffer in one ``add``."""
+        fields = self.stage.take() if self.stage is not None else None
+        if fields is None:
+            return
+        if fields["reward"] is None:
+            with self.timers("reward_infer"):
+                fields["reward"] = self.scorer.reward(fields["images"], self.speed.relabel_batch)
+        with self.timers("store"):
+            self.buffer.add(**fields)
 
     def sac_updates(self, run_updates, n_new: int) -> None:
         """The SAC updates that the schedule grants the transitions counted so far, ``n_new`` of

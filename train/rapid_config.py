@@ -33,6 +33,17 @@ ADVANCED = frozenset({
     "vlm_price_completion", "vlm_app_url", "vlm_app_name"})
 
 
+
+def stage_size(text: str) -> int:
+    """``--stage-transitions``: an integer >= 1 (an argparse type)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, not {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1 (1: every step, no staging), not {n}")
+    return n
+
 def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     """The flags, in the order of Algorithm 1. ``--help`` shows the common ones, ``--help-all``
     also ``ADVANCED``; docs/rapid_components.md gives each component's flags with the paper's
@@ -99,6 +110,9 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     g.add_argument("--async-labels", action=argparse.BooleanOptionalAction, default=None,
                    help="label each round in the background while rollout and SAC go on (the first round "
                         "waits; default: on with --fast-schedule, else off)")
+    g.add_argument("--stage-transitions", type=stage_size, default=None, metavar="N",
+                   help="score and store the new transitions N at a time (one batch of frames, one write) "
+                        "instead of every step; for one-env runs (C1, C2); default 1 (every step, as the paper)")
     g.add_argument("--query-pool", type=int, default=4000,
                    help="FIFO pool: the most recent stored images that query pairs are drawn from")
     g.add_argument("--reward-epochs", type=int, default=5, help="max passes over all labels per round")

@@ -363,6 +363,56 @@ class ReplayBuffer:
             self.total_added = int(z["total_added"])
 
 
+class TransitionStage:
+    """Transitions held back and then scored and stored together (``SpeedConfig.stage_transitions``).
+
+    A one-env run (C1, C2) stores one transition per env step, and on a GPU scoring its one frame
+    with the reward ensemble and writing its fields into the buffer cost about as much as for a
+    batch (1.46 and 0.49 of a C1 step's 4.6 ms, H100): staged, the frames of ``size`` transitions
+    are scored in one batch with the reward model of that moment and written in one ``add``. The
+    buffer then lags the envs by fewer than ``size`` + num_envs transitions; SAC samples what is
+    stored. ``add`` takes what ``ReplayBuffer.add`` takes and keeps a copy (an env may reuse its
+    arrays); ``take`` returns the staged rows concatenated, oldest first, and empties the stage."""
+
+    def __init__(self, size: int):
+        if size < 2:
+            raise ValueError(f"a stage of {size} transitions: use the buffer itself (stage_transitions=1)")
+        self.size = int(size)
+        self.rows: list[dict] = []
+        self.count = 0
+
+    @staticmethod
+    def _copy(x):
+        if x is None:
+            return None
+        return x.clone() if torch.is_tensor(x) else np.array(x, copy=True)
+
+    def add(self, **fields) -> None:
+        self.rows.append({k: self._copy(v) for k, v in fields.items()})
+        self.count += len(fields["obs"])
+
+    @property
+    def full(self) -> bool:
+        return self.count >= self.size
+
+    def take(self) -> dict | None:
+        if not self.rows:
+            return None
+        out = {}
+        for key in self.rows[0]:
+            parts = [r[key] for r in self.rows]
+            if any(x is None for x in parts):
+                if not all(x is None for x in parts):
+                    raise ValueError(f"staged transitions disagree on whether {key!r} is given")
+                out[key] = None
+            elif torch.is_tensor(parts[0]):
+                out[key] = torch.cat([torch.as_tensor(x, device=parts[0].device) for x in parts])
+            else:
+                out[key] = np.concatenate([np.asarray(x) for x in parts])
+        self.rows, self.count = [], 0
+        return out
+
+
 def max_capacity_for(obs_dim: int, act_dim: int, image_shape: tuple | None, device="cpu",
                      headroom: float = 0.9) -> int:
     """The largest capacity ``check_memory`` would accept right now."""
