@@ -79,16 +79,6 @@ def blocked_on_labels_s(run: Run) -> float | None:
     return float(timers.get("label", 0.0)) + float(timers.get("label_wait", 0.0))
 
 
-def device_of(run: Run) -> str:
-    """The card (or CPU) the run ran on: config.json's ``device_name`` (runs since 2026-12-23), else
-    only the device type."""
-    name = run.config.get("device_name")
-    if name:
-        return str(name)
-    kind = run.config.get("device_resolved") or run.config.get("device")
-    return f"{kind}, card not recorded" if kind else "device not recorded"
-
-
 def _fmt(x, spec: str) -> str:
     return MISSING if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
 
@@ -147,7 +137,7 @@ def table_env_scaling(runs: list[Run]) -> Table:
         wall, succ = stat(g, lambda r: r.wall_s), stat(g, lambda r: r.final_success)
         calls, freeze = stat(g, lambda r: r.vlm_calls), stat(g, lambda r: r.freeze_step)
         upt, steps = stat(g, updates_per_transition), stat(g, lambda r: r.env_steps)
-        device = ", ".join(sorted({device_of(r) for r in g}))
+        device = rundata.devices(g)
         rows.append([rundata.TASK_SHORT.get(task, task), lab, device, str(n), u_max_rule(cap, n), str(len(g)),
                      _fmt(steps.mean, ",.0f"), fmt_stat(wall, lambda x: f"{x / 60:.1f}"),
                      fmt_stat(rate, lambda x: f"{x:,.0f}"),
@@ -207,7 +197,7 @@ def fig_env_scaling(runs: list[Run], out: pathlib.Path, formats, dpi: int) -> li
         ax.set_title(title, fontsize=10)
     if series:
         axes[0].legend(fontsize=7)
-    cards = sorted({device_of(r) for g in groups.values() for r in g})
+    cards = [rundata.devices([r for g in groups.values() for r in g])] if groups else []
     fig.suptitle("Scaling the env count (" + ", ".join(cards) + ")" if cards else "Scaling the env count", fontsize=11)
     out.mkdir(parents=True, exist_ok=True)
     paths = []

@@ -292,7 +292,8 @@ def fig_success_vs_time(runs: list[Run], save: Saver, grid_min: float, paper: di
         ax.axis("off")
     if not tasks:
         _empty(axes.flat[0], "no runs found")
-    fig.suptitle("Success vs wall-clock time (mean ± sample std over seeds)"
+    cards = rundata.devices(runs)
+    fig.suptitle("Success vs wall-clock time (mean ± sample std over seeds" + (f"; {cards}" if cards else "") + ")"
                  + ("; hollow: the paper's final success at its mean run time" if paper is not None else ""), fontsize=10)
     fig.tight_layout()
     paths = save(fig, "success_vs_time")
@@ -538,8 +539,9 @@ def fig_summary_vs_paper(runs: list[Run], paper: dict, save: Saver) -> list[path
             rows.append({"metric": key, "config": c, "ours_mean": s.mean, "ours_std": s.std, "ours_n": s.n,
                          "paper": None if e is None else e["value"], "paper_std": None if e is None else e.get("std")})
     axes[0].legend(fontsize=7)
+    cards = rundata.devices(runs)
     fig.suptitle("Ours vs the paper's published numbers (mean ± sample std over task-seed runs; "
-                 + paper.get("cite", "analysis/paper_numbers.json") + ")", fontsize=9)
+                 + (f"ours on {cards}; " if cards else "") + paper.get("cite", "analysis/paper_numbers.json") + ")", fontsize=9)
     fig.tight_layout()
     paths = save(fig, "summary_vs_paper")
     paths.append(_write_csv(save.out / "summary_vs_paper.csv", rows,

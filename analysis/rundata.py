@@ -202,6 +202,16 @@ class Run:
         return _number((self.summary or {}).get("final_success"))
 
     @property
+    def device(self) -> str:
+        """The card (or CPU) the run ran on: config.json's ``device_name`` (runs since 2026-12-23),
+        else only the device type."""
+        name = self.config.get("device_name")
+        if name:
+            return str(name)
+        kind = self.config.get("device_resolved") or self.config.get("device")
+        return f"{kind}, card not recorded" if kind else "device not recorded"
+
+    @property
     def total_steps(self) -> float | None:
         """The run's planned length (``--total-steps`` in config.json), else the env steps it made."""
         planned = _number(self.config.get("total_steps"))
@@ -304,6 +314,11 @@ class Run:
 
     def describe(self) -> str:
         return f"{self.env} {self.label} seed {self.seed} ({self.path})"
+
+
+def devices(runs) -> str:
+    """The cards (or CPUs) of ``runs``, for a figure's title: '' without runs."""
+    return ", ".join(sorted({r.device for r in runs}))
 
 
 def load_run(path: pathlib.Path) -> Run:

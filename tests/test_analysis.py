@@ -830,3 +830,25 @@ def test_collect_runs_copies_the_small_files_only(runs_root, tmp_path):
     (to / "a-s1" / "config.json").write_text(json.dumps(dict(cfg, seed=99)))
     with pytest.raises(SystemExit, match="another run"):
         collect_runs.main([str(src), "--to", str(to)])
+
+
+def test_wall_clock_figures_name_the_card(runs_root, tmp_path):
+    """The figures that show wall-clock time or hours name the card (or CPU) of their runs, from
+    config.json's device_name."""
+    runs = rundata.load_runs([runs_root])
+    rundata.assign_labels(runs)
+    names = {json.loads((r.path / "config.json").read_text())["device_name"] for r in runs}
+    assert names and all(names)
+    titles = {}
+
+    class Capture(make_figures.Saver):
+        def __call__(self, fig, name):
+            titles[name] = fig._suptitle.get_text()
+            return super().__call__(fig, name)
+
+    save = Capture(tmp_path, ["png"], 40)
+    make_figures.fig_success_vs_time(runs, save, 5.0)
+    make_figures.fig_summary_vs_paper(runs, rundata.load_paper(), save)
+    for name in ("success_vs_time", "summary_vs_paper"):
+        assert all(n in titles[name] for n in names), titles[name]
+    assert rundata.devices(runs) == ", ".join(sorted(names)) and rundata.devices([]) == ""
