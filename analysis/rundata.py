@@ -482,7 +482,12 @@ def find_benchmark_files(roots) -> list[pathlib.Path]:
 
 def labeller_name(config: dict) -> str:
     """Who labels, from a run's or benchmark's config: the VLM's model id; 'oracle-like NAME' (the
-    oracle standing in for a VLM, ``--oracle-like``); or 'oracle' with its noise flags."""
+    oracle standing in for a VLM, ``--oracle-like``); 'oracle' with its noise flags; or, for a run
+    whose SAC learns from the env's own progress (``--reward privileged``, the upper bound), no one:
+    'privileged progress' (with '+ B x success' under ``--success-bonus B``)."""
+    if config.get("reward") == "privileged":
+        bonus = _number(config.get("success_bonus"))
+        return "privileged progress" + (f" + {bonus:g} x success" if bonus else "")
     if config.get("labeler", "oracle") == "vlm":
         return str(config.get("vlm_model", "?"))
     if config.get("oracle_like"):

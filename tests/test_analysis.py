@@ -622,6 +622,26 @@ def test_labellers_are_never_pooled_and_vlm_calls_of_older_runs(tmp_path):
     assert any("derived" in n for n in comp.notes)
 
 
+def test_the_privileged_bound_is_never_pooled_with_learned_rewards(tmp_path):
+    """A ``--reward privileged`` run labels nothing: it is its own row, named by its reward (and
+    its success bonus), beside the learned-reward runs of the same preset and oracle."""
+    m = [{"env_steps": 100, "wall_s": 10.0, "success": 1.0}]
+    common = {"env": DRAWER, "config": "C5", "seed": 0, "labeler": "oracle", "num_envs": 50}
+    _hand_run(tmp_path / "learned", {**common, "reward": "learned"}, [{**m[0], "success": 0.5}])
+    _hand_run(tmp_path / "priv", {**common, "reward": "privileged", "success_bonus": 0.0}, m)
+    _hand_run(tmp_path / "bonus", {**common, "reward": "privileged", "success_bonus": 1.0}, m)
+    runs = {r.path.name: r for r in rundata.load_runs([tmp_path])}
+    assert runs["learned"].label == "C5 [oracle]"
+    assert runs["priv"].label == "C5 [privileged progress]"
+    assert runs["bonus"].label == "C5 [privileged progress + 1 x success]"
+    tables = {t.name: t for t in make_tables.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet",
+                                                   "--no-paper"])}
+    ours = {r[0]: r for r in tables["components"].rows}           # --no-paper: no source column
+    assert ours["C5 [oracle]"][7] == "50.0 (n=1)"          # not pooled with the bound's 100
+    assert ours["C5 [privileged progress]"][1] == "privileged progress"
+    assert ours["C5 [privileged progress + 1 x success]"][7] == "100.0 (n=1)"
+
+
 def test_empty_results_directory_shows_the_paper(tmp_path):
     """What is committed before any study run: every table with the paper's numbers and our cells
     missing, every figure, and a README section that shows the figures."""
