@@ -282,7 +282,7 @@ def _labels_with_presets(runs: list[Run], paper: dict | None) -> list[str]:
     is named after, so that the paper's columns always show."""
     labels = {r.label for r in runs}
     if paper is not None:
-        bases = {rundata.base_config(lab) for lab in labels}
+        bases = {rundata.paper_config(lab) for lab in labels}
         labels |= {c for c in rundata.PRESETS if c not in bases}
     return rundata.label_order(labels)
 
@@ -315,7 +315,7 @@ def table_success_by_task(runs: list[Run], paper: dict | None = None) -> Table:
     def paper_row(name, task_key):
         row = [name, "paper"]
         for c in labels:
-            e = rundata.paper_value(paper, "success_by_task", "success_pct", task=task_key, config=rundata.base_config(c))
+            e = rundata.paper_value(paper, "success_by_task", "success_pct", task=task_key, config=rundata.paper_config(c))
             row.append(fmt_paper(e, _pct1))
             records.append({"task": name, "config": c, "source": "paper", "runs": _paper_num(e, "n"),
                             "n": _paper_num(e, "n"), "success_pct_mean": _paper_num(e), "success_pct_std": _paper_num(e, "std")})
@@ -712,11 +712,11 @@ def table_differences(runs: list[Run], paper: dict | None) -> Table:
     cells = group(runs, lambda r: (r.env, r.label))
     checks = []   # (where, metric, stat of ours (scaled), paper entry, formatter)
     for (task, label), g in cells.items():
-        e = rundata.paper_value(paper, "success_by_task", "success_pct", task=task, config=rundata.base_config(label))
+        e = rundata.paper_value(paper, "success_by_task", "success_pct", task=task, config=rundata.paper_config(label))
         checks.append((f"{rundata.TASK_SHORT.get(task, task)} / {label}", "success (%)",
                        stat(g, lambda r: None if r.final_success is None else 100 * r.final_success), e, _pct1))
     for label, g in by_label.items():
-        base = rundata.base_config(label)
+        base = rundata.paper_config(label)
         e = rundata.paper_value(paper, "success_by_task", "success_pct", task="Aggregate", config=base)
         checks.append((f"Aggregate / {label}", "success (%)",
                        stat(g, lambda r: None if r.final_success is None else 100 * r.final_success), e, _pct1))
@@ -754,20 +754,25 @@ def table_differences(runs: list[Run], paper: dict | None) -> Table:
 
 STUDY_CONFIGS = ("C1", "C2", "C3", "C4", "C5", "C3-two", "C5 (32 px)", "C5 (64 px)", "C5 (encoder)")
 STUDY_SEEDS = (0, 1, 2)
+STUDY_LABELLER = "oracle-like gemma-3-12b"     # the study's labeller (issue 25): the grid counts its runs
 
 
-def _study_key(run: Run) -> str:
+def _study_key(run: Run, labeller: str | None = STUDY_LABELLER) -> str:
+    """The run's cell of the study's grid ('C5', 'C5 (32 px)'); a run labelled by anyone but the
+    study's labeller (or by no one: the privileged bound) gets a row of its own, 'C5 [oracle]'."""
     feat = run.feature
-    return run.config_name if feat in (None, rundata.DEFAULT_FEATURE) else f"{run.config_name} ({feat})"
+    key = run.config_name if feat in (None, rundata.DEFAULT_FEATURE) else f"{run.config_name} ({feat})"
+    return key if labeller is None or run.labeller == labeller else f"{key} [{run.labeller}]"
 
 
-def table_coverage(runs: list[Run]) -> Table:
+def table_coverage(runs: list[Run], labeller: str | None = STUDY_LABELLER) -> Table:
     """Which runs of the paper's grid (5 tasks x C1..C5, C3-two and the three feature variants of
-    C5 x seeds 0-2) are here: per cell the seeds with a complete run, and those still running or
-    stopped."""
-    keys = list(STUDY_CONFIGS) + sorted({_study_key(r) for r in runs} - set(STUDY_CONFIGS))
+    C5 x seeds 0-2, with the study's labeller; None: any labeller) are here: per cell the seeds
+    with a complete run, and those still running or stopped; runs beside the grid (other
+    labellers, the privileged bound) in rows of their own."""
+    keys = list(STUDY_CONFIGS) + sorted({_study_key(r, labeller) for r in runs} - set(STUDY_CONFIGS))
     tasks = rundata.task_order(set(rundata.TASKS) | {r.env for r in runs})
-    cells = group(runs, lambda r: (_study_key(r), r.env))
+    cells = group(runs, lambda r: (_study_key(r, labeller), r.env))
     rows, records, owed = [], [], 0
     for k in keys:
         row = [k]
@@ -789,15 +794,17 @@ def table_coverage(runs: list[Run]) -> Table:
              f"({len(STUDY_CONFIGS)} configurations x {len(rundata.TASKS)} tasks x seeds "
              f"{STUDY_SEEDS[0]}-{STUDY_SEEDS[-1]}); {owed} of them are not here yet "
              "(`python train/sweep.py --dry-run` lists the commands; the sweep names the feature variants "
-             "C5-px32, C5-px64 and C5-encoder)."]
+             "C5-px32, C5-px64 and C5-encoder)."
+             + (f" The grid counts the runs labelled by {labeller} (`--study-labeller`); the rows in brackets are "
+                "runs beside it." if labeller else "")]
     return Table("coverage", "Runs here: seeds with a complete run, per configuration and task",
                  ["config"] + [rundata.TASK_SHORT.get(t, t) for t in tasks], rows, records, notes)
 
 
 def make_all(runs: list[Run], bench: list[dict], paper: dict | None = None,
-             calibrations: list[dict] | None = None) -> list[Table]:
+             calibrations: list[dict] | None = None, study_labeller: str | None = STUDY_LABELLER) -> list[Table]:
     at_steps = table_success_at_steps(runs, paper)
-    tables = [table_coverage(runs), table_success_by_task(runs, paper)] + ([at_steps] if at_steps else []) + [
+    tables = [table_coverage(runs, study_labeller), table_success_by_task(runs, paper)] + ([at_steps] if at_steps else []) + [
         table_components(runs, paper), table_features(runs, paper), table_stability(runs, paper),
         table_vlm_benchmark(bench, paper, calibrations)]
     if paper is not None:
@@ -913,6 +920,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the paper's published numbers beside ours (analysis/paper_numbers.json; default on)")
     p.add_argument("--paper-file", default=str(rundata.PAPER_FILE), help=argparse.SUPPRESS)
     p.add_argument("--complete-only", action="store_true", help="leave out runs that did not finish")
+    p.add_argument("--study-labeller", default=STUDY_LABELLER,
+                   help="the labeller whose runs fill the study's grid in the coverage table (others get rows "
+                        "of their own); '' = any labeller")
     p.add_argument("--readme", default=None, metavar="FILE",
                    help="also write the README's Results section to FILE; a file that holds the markers "
                         f"{RESULTS_START} ... {RESULTS_END} (README.md) gets the section replaced between them")
@@ -968,7 +978,7 @@ def main(argv=None) -> list[Table]:
     bench = rundata.load_benchmarks(rundata.find_benchmark_files(bench_roots))
     calibrations = rundata.load_calibrations(rundata.find_calibration_files(bench_roots))
     paper = rundata.load_paper(args.paper_file) if args.paper else None
-    tables = make_all(runs, bench, paper, calibrations)
+    tables = make_all(runs, bench, paper, calibrations, args.study_labeller or None)
     if args.readme_tables:
         unknown = set(args.readme_tables) - {t.name for t in tables}
         if unknown:

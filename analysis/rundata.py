@@ -166,12 +166,18 @@ class Run:
         return self.config.get("prompt")
 
     @property
+    def privileged(self) -> bool:
+        """SAC learned from the env's own progress (``--reward privileged``, the upper bound): no
+        labels, so no query sampling and no stability stopping took part."""
+        return self.config.get("reward") == "privileged"
+
+    @property
     def stability(self):
-        return self.config.get("stability")
+        return None if self.privileged else self.config.get("stability")
 
     @property
     def sampling(self):
-        return self.config.get("sampling")
+        return None if self.privileged else self.config.get("sampling")
 
     @property
     def feature(self) -> str | None:
@@ -374,7 +380,8 @@ def assign_labels(runs: list[Run]) -> None:
     sampling features than the default gets them appended ("C5 (32 px)"); a run of no preset
     ("baseline", "custom", ...) keeps its name, with its component flags appended when runs of the
     same name differ in them. Runs of one name with different labellers are never pooled: each
-    gets its labeller appended ("C5 [oracle]", "C5 [oracle-like gemma-3-12b]")."""
+    gets its labeller appended ("C5 [oracle]", "C5 [oracle-like gemma-3-12b]"); so does the
+    privileged bound always ("C5 [privileged progress]")."""
     by_name: dict[str, set] = {}
     labellers: dict[str, set] = {}
     for r in runs:
@@ -384,7 +391,7 @@ def assign_labels(runs: list[Run]) -> None:
         name = r.config_name
         if name not in PRESETS and len(by_name[name]) > 1:
             name = f"{name} [{_signature(r)}]"
-        if len(labellers[r.config_name]) > 1:
+        if len(labellers[r.config_name]) > 1 or r.privileged:      # the bound is never the preset's row
             name = f"{name} [{r.labeller}]"
         feat = r.feature
         if feat is not None and feat != DEFAULT_FEATURE:
@@ -395,6 +402,15 @@ def assign_labels(runs: list[Run]) -> None:
 def base_config(label: str) -> str:
     """The preset (or config) name a group label starts with: 'C5 (32 px)' -> 'C5'."""
     return label.split(" ")[0]
+
+
+PRIVILEGED = "privileged progress"     # the labeller name of --reward privileged runs (labeller_name)
+
+
+def paper_config(label: str) -> str | None:
+    """The paper's configuration a group of ours is compared with: its preset, or None for the
+    privileged bound ('C5 [privileged progress]'), which the paper did not run."""
+    return None if f"[{PRIVILEGED}" in label else base_config(label)
 
 
 def label_order(labels) -> list[str]:
@@ -487,7 +503,7 @@ def labeller_name(config: dict) -> str:
     'privileged progress' (with '+ B x success' under ``--success-bonus B``)."""
     if config.get("reward") == "privileged":
         bonus = _number(config.get("success_bonus"))
-        return "privileged progress" + (f" + {bonus:g} x success" if bonus else "")
+        return PRIVILEGED + (f" + {bonus:g} x success" if bonus else "")
     if config.get("labeler", "oracle") == "vlm":
         return str(config.get("vlm_model", "?"))
     if config.get("oracle_like"):
@@ -567,7 +583,10 @@ def load_paper(path: pathlib.Path = PAPER_FILE) -> dict:
 
 
 def paper_entries(paper: dict | None, table: str, **match) -> list[dict]:
-    """The paper's entries of one table whose fields equal ``match`` (e.g. config="C5")."""
+    """The paper's entries of one table whose fields equal ``match`` (e.g. config="C5"); a field
+    given as None matches nothing (a group of ours with no counterpart, ``paper_config``)."""
+    if any(v is None for v in match.values()):
+        return []
     return [e for e in (paper or {}).get("entries", [])
             if e.get("table") == table and all(e.get(k) == v for k, v in match.items())]
 

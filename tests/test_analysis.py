@@ -626,10 +626,11 @@ def test_the_privileged_bound_is_never_pooled_with_learned_rewards(tmp_path):
     """A ``--reward privileged`` run labels nothing: it is its own row, named by its reward (and
     its success bonus), beside the learned-reward runs of the same preset and oracle."""
     m = [{"env_steps": 100, "wall_s": 10.0, "success": 1.0}]
+    done = {"complete": True}
     common = {"env": DRAWER, "config": "C5", "seed": 0, "labeler": "oracle", "num_envs": 50}
-    _hand_run(tmp_path / "learned", {**common, "reward": "learned"}, [{**m[0], "success": 0.5}])
-    _hand_run(tmp_path / "priv", {**common, "reward": "privileged", "success_bonus": 0.0}, m)
-    _hand_run(tmp_path / "bonus", {**common, "reward": "privileged", "success_bonus": 1.0}, m)
+    _hand_run(tmp_path / "learned", {**common, "reward": "learned"}, [{**m[0], "success": 0.5}], done)
+    _hand_run(tmp_path / "priv", {**common, "reward": "privileged", "success_bonus": 0.0}, m, done)
+    _hand_run(tmp_path / "bonus", {**common, "reward": "privileged", "success_bonus": 1.0}, m, done)
     runs = {r.path.name: r for r in rundata.load_runs([tmp_path])}
     assert runs["learned"].label == "C5 [oracle]"
     assert runs["priv"].label == "C5 [privileged progress]"
@@ -640,6 +641,23 @@ def test_the_privileged_bound_is_never_pooled_with_learned_rewards(tmp_path):
     assert ours["C5 [oracle]"][7] == "50.0 (n=1)"          # not pooled with the bound's 100
     assert ours["C5 [privileged progress]"][1] == "privileged progress"
     assert ours["C5 [privileged progress + 1 x success]"][7] == "100.0 (n=1)"
+    # the study's grid counts the study labeller's runs only; the rest are rows beside it
+    cov = {r[0]: r for r in tables["coverage"].rows}
+    assert set(cov["C5"][1:]) == {"-"}
+    assert cov["C5 [oracle]"][1] == cov["C5 [privileged progress]"][1] == "s0"       # Open Drawer
+    like = tmp_path / "like"
+    _hand_run(like, {**common, "reward": "learned", "oracle_like": "gemma-3-12b"}, m, done)
+    tables = {t.name: t for t in make_tables.main(["--runs", str(like), "--out", str(tmp_path / "o2"), "--quiet",
+                                                   "--no-paper"])}
+    assert {r[0]: r for r in tables["coverage"].rows}["C5"][1] == "s0"
+    # with the paper: the bound alone is still its own column, and the paper has none like it
+    tables = {t.name: t for t in make_tables.main(["--runs", str(tmp_path / "priv"), "--out", str(tmp_path / "o3"),
+                                                   "--quiet"])}
+    by_task = tables["success_by_task"]
+    col = by_task.columns.index("C5 [privileged progress]")
+    ours, paper = [r for r in by_task.rows if r[0] == DRAWER]
+    assert ours[col] == "100.0 (n=1)" and paper[col] == "n/p" and paper[by_task.columns.index("C5")] != "n/p"
+    assert not any("privileged" in r[0] for r in tables["differences"].rows)
 
 
 def test_empty_results_directory_shows_the_paper(tmp_path):
