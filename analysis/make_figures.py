@@ -5,6 +5,11 @@
 
 Figures (PNG and PDF by default, ``--formats``; the numbers drawn are in a CSV beside each):
 
+  learning_curves   success rate vs env steps, one panel per task, one line per configuration: each
+                    seed's evaluations interpolated on a grid of ``--grid-steps`` env steps (10k) over
+                    the range its seeds share, mean +- sample std over seeds; with the paper's numbers a
+                    hollow marker at its final success on the task at 1M env steps.
+
   success_vs_time   success rate vs wall-clock time, one panel per task, one line per configuration:
                     each seed's evaluations (metrics.jsonl: wall_s, success) linearly interpolated on a
                     5-minute grid (``--grid-min``) over the time range all seeds of the configuration
@@ -12,6 +17,9 @@ Figures (PNG and PDF by default, ``--formats``; the numbers drawn are in a CSV b
                     Runs shorter than two grid steps get a grid of 20 steps over their shared range
                     (said in the CSV and on the axis). With the paper's numbers: a hollow marker per
                     configuration at the paper's final success on that task and its mean run time.
+  success_vs_calls  final success vs VLM API calls: a dot per run, per configuration the mean +- sample
+                    std of both over its task-seed runs (log axis: runs without calls, the privileged
+                    bound, are in the CSV only), the paper's configurations as hollow markers.
   freeze_success    success around the reward freeze: (a) success vs env steps since the freeze, per
                     configuration, mean +- sample std over its frozen runs (each run interpolated on a
                     common offset grid, inside its own range only); (b) per configuration, the mean over
@@ -56,10 +64,11 @@ OURS_COLOR, VLM_COLOR, PAPER_COLOR = "tab:blue", "tab:orange", "0.55"
 # --------------------------------------------------------------------------------------------
 # the numbers behind the figures (plain functions, so the tests can check them)
 # --------------------------------------------------------------------------------------------
-def curve(run: Run) -> tuple[np.ndarray, np.ndarray]:
-    """(wall_s, success) of a run's evaluation lines that have both, in time order."""
-    pts = [(float(m["wall_s"]), float(m["success"])) for m in run.metrics
-           if rundata._number(m.get("wall_s")) is not None and rundata._number(m.get("success")) is not None]
+def curve(run: Run, x: str = "wall_s") -> tuple[np.ndarray, np.ndarray]:
+    """(x, success) of a run's evaluation lines that have both, in x order (x: ``wall_s`` or
+    ``env_steps``)."""
+    pts = [(float(m[x]), float(m["success"])) for m in run.metrics
+           if rundata._number(m.get(x)) is not None and rundata._number(m.get("success")) is not None]
     pts.sort()
     if not pts:
         return np.zeros(0), np.zeros(0)
@@ -86,9 +95,10 @@ def time_grid(curves, step_s: float) -> tuple[np.ndarray, float]:
     return np.linspace(lo, hi, FALLBACK_STEPS + 1), step
 
 
-def interpolated(runs: list[Run], step_s: float) -> dict:
-    """Mean and sample std of the runs' success on their shared time grid."""
-    curves = [curve(r) for r in runs]
+def interpolated(runs: list[Run], step_s: float, x: str = "wall_s") -> dict:
+    """Mean and sample std of the runs' success on their shared grid of ``x`` (wall-clock time or
+    env steps; ``step_s`` is the grid step in that unit)."""
+    curves = [curve(r, x) for r in runs]
     grid, step = time_grid(curves, step_s)
     curves = [c for c in curves if len(c[0])]
     if not len(grid):
@@ -226,7 +236,7 @@ def _write_csv(path: pathlib.Path, rows: list[dict], fields: list[str]) -> pathl
 def _labels(runs: list[Run], paper: dict | None) -> list[str]:
     labels = {r.label for r in runs}
     if paper is not None:
-        bases = {rundata.base_config(lab) for lab in labels}
+        bases = {rundata.paper_config(lab) for lab in labels}
         labels |= {c for c in rundata.PRESETS if c not in bases}
     return rundata.label_order(labels)
 
@@ -248,6 +258,7 @@ def fig_success_vs_time(runs: list[Run], save: Saver, grid_min: float, paper: di
     if paper is not None:
         longest = max([longest] + [3600.0 * e["value"] for e in rundata.paper_entries(paper, "components", metric="time_h")])
     unit, scale = ("h", 3600.0) if longest > 3600 else ("min", 60.0)
+    beside = rundata.paper_beside(labels)
     for ax, task in zip(axes.flat, tasks):
         fallback, drawn = False, 0
         for c in labels:
@@ -267,14 +278,14 @@ def fig_success_vs_time(runs: list[Run], save: Saver, grid_min: float, paper: di
                     if d["n"] >= 2:
                         ax.fill_between(x, 100 * (d["mean"] - d["std"]), 100 * (d["mean"] + d["std"]),
                                         color=colors[c], alpha=0.2)
-            if paper is not None:
-                base = rundata.base_config(c)
+            if paper is not None and c in beside:
+                base = beside[c]
                 s = rundata.paper_value(paper, "success_by_task", "success_pct", task=task, config=base)
                 h = rundata.paper_value(paper, "components", "time_h", config=base)
-                if s is not None and h is not None and c == base:
+                if s is not None and h is not None:
                     ax.plot([3600.0 * h["value"] / scale], [s["value"]], marker="o", mfc="none", ms=7,
-                            color=colors[c], linestyle="none", label=f"{c} paper")
-                    rows.append({"task": task, "config": c, "source": "paper", "t_s": 3600.0 * h["value"],
+                            color=colors[c], linestyle="none", label=f"{base} paper")
+                    rows.append({"task": task, "config": base, "source": "paper", "t_s": 3600.0 * h["value"],
                                  "success_mean": s["value"] / 100.0, "success_std": (s.get("std") or 0) / 100.0,
                                  "seeds": s.get("n")})
         if not drawn:
@@ -299,6 +310,131 @@ def fig_success_vs_time(runs: list[Run], save: Saver, grid_min: float, paper: di
     paths = save(fig, "success_vs_time")
     paths.append(_write_csv(save.out / "success_vs_time.csv", rows,
                             ["task", "config", "source", "t_s", "success_mean", "success_std", "seeds", "grid_step_s"]))
+    return paths
+
+
+def fig_learning_curves(runs: list[Run], save: Saver, grid_steps: float,
+                        paper: dict | None = None) -> list[pathlib.Path]:
+    """Success vs env steps per task, mean ± sample std over seeds on a shared grid of env steps;
+    the paper's final success (its runs: 1M env steps) as a hollow marker at its run length."""
+    tasks = rundata.task_order({r.env for r in runs} | (set(rundata.TASKS) if paper is not None else set()))
+    labels = _labels(runs, paper)
+    colors = _colors(labels)
+    beside = rundata.paper_beside(labels)
+    n = max(1, len(tasks))
+    cols = min(n, 3)
+    fig, axes = plt.subplots(math.ceil(n / cols), cols, figsize=(4.2 * cols, 3.2 * math.ceil(n / cols)),
+                             squeeze=False)
+    rows = []
+    paper_steps = float((paper or {}).get("env_steps", 1_000_000))
+    for ax, task in zip(axes.flat, tasks):
+        fallback, drawn = False, 0
+        for c in labels:
+            g = [r for r in runs if r.env == task and r.label == c]
+            if g:
+                d = interpolated(g, grid_steps, "env_steps")
+                for i, t in enumerate(d["t"]):
+                    rows.append({"task": task, "config": c, "source": "ours", "env_steps": float(t),
+                                 "success_mean": float(d["mean"][i]), "success_std": float(d["std"][i]),
+                                 "seeds": d["n"], "grid_step": d["step_s"]})
+                if len(d["t"]):
+                    drawn += 1
+                    fallback |= d["step_s"] != grid_steps
+                    xs = d["t"] / 1000.0
+                    ax.plot(xs, 100 * d["mean"], color=colors[c], label=f"{c} (n={d['n']})",
+                            marker="." if len(xs) < 30 else None)
+                    if d["n"] >= 2:
+                        ax.fill_between(xs, 100 * (d["mean"] - d["std"]), 100 * (d["mean"] + d["std"]),
+                                        color=colors[c], alpha=0.2)
+            if paper is not None and c in beside:
+                e = rundata.paper_value(paper, "success_by_task", "success_pct", task=task, config=beside[c])
+                if e is not None:
+                    ax.plot([paper_steps / 1000.0], [e["value"]], marker="o", mfc="none", ms=7, color=colors[c],
+                            linestyle="none", label=f"{beside[c]} paper")
+                    rows.append({"task": task, "config": beside[c], "source": "paper", "env_steps": paper_steps,
+                                 "success_mean": e["value"] / 100.0, "success_std": (e.get("std") or 0) / 100.0,
+                                 "seeds": e.get("n")})
+        if not drawn:
+            ax.text(0.5, 0.5, "no runs of ours yet", ha="center", va="center", transform=ax.transAxes, fontsize=9,
+                    color="0.3")
+        ax.set_title(rundata.TASK_SHORT.get(task, task))
+        ax.set_xlabel("env steps (K)" + (" [short runs: 20-step grid]" if fallback else ""))
+        ax.set_ylabel("success (%)")
+        ax.set_ylim(-3, 103)
+        ax.set_xlim(left=0)
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6, ncol=2)
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    if not tasks:
+        _empty(axes.flat[0], "no runs found")
+    fig.suptitle("Learning curves: success vs env steps (mean ± sample std over seeds)"
+                 + ("; hollow: the paper's final success at 1M env steps" if paper is not None else ""), fontsize=10)
+    fig.tight_layout()
+    paths = save(fig, "learning_curves")
+    paths.append(_write_csv(save.out / "learning_curves.csv", rows,
+                            ["task", "config", "source", "env_steps", "success_mean", "success_std", "seeds",
+                             "grid_step"]))
+    return paths
+
+
+def fig_success_vs_calls(runs: list[Run], save: Saver, paper: dict | None = None) -> list[pathlib.Path]:
+    """Final success against VLM API calls: one dot per run, and per configuration the mean ± sample
+    std of both over its task-seed runs; the paper's configurations as hollow markers (its ablation
+    table's success and API calls). Runs without calls (the privileged bound) have no place on the log
+    axis and are named in the CSV only."""
+    labels = _labels(runs, paper)
+    colors = _colors(labels)
+    beside = rundata.paper_beside(labels)
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    rows, drawn = [], 0
+    for c in labels:
+        g = [r for r in runs if r.label == c]
+        pts = [(r.vlm_calls, 100 * r.final_success) for r in g if r.vlm_calls is not None and r.final_success is not None]
+        for r in g:
+            rows.append({"config": c, "source": "ours", "run": r.path.name, "task": r.env, "seed": r.seed,
+                         "vlm_calls": r.vlm_calls, "success_pct": None if r.final_success is None else 100 * r.final_success,
+                         "on_axis": bool(r.vlm_calls) and r.final_success is not None})
+        pts = [p for p in pts if p[0] > 0]
+        if pts:
+            drawn += 1
+            xs, ys = np.array(pts, dtype=float).T
+            ax.scatter(xs, ys, s=12, color=colors[c], alpha=0.45)
+            ex = xs.std(ddof=1) if len(xs) >= 2 else 0.0
+            ey = ys.std(ddof=1) if len(ys) >= 2 else 0.0
+            ax.errorbar([xs.mean()], [ys.mean()], xerr=[ex], yerr=[ey], marker="s", ms=6, color=colors[c], capsize=3,
+                        label=f"{c} (runs={len(xs)})")
+            rows.append({"config": c, "source": "ours mean", "vlm_calls": float(xs.mean()), "success_pct": float(ys.mean()),
+                         "vlm_calls_std": ex if len(xs) >= 2 else None, "success_std": ey if len(ys) >= 2 else None,
+                         "runs": len(xs)})
+        if paper is not None and c in beside:
+            calls = rundata.paper_value(paper, "components", "api_calls", config=beside[c])
+            succ = rundata.paper_value(paper, "components", "success_pct", config=beside[c])
+            if calls is not None and succ is not None:
+                ax.plot([calls["value"]], [succ["value"]], marker="o", mfc="none", ms=9, color=colors[c],
+                        linestyle="none", label=f"{beside[c]} paper")
+                rows.append({"config": beside[c], "source": "paper", "vlm_calls": calls["value"],
+                             "success_pct": succ["value"], "vlm_calls_std": calls.get("std"),
+                             "success_std": succ.get("std"), "runs": succ.get("n")})
+    if drawn or paper is not None:
+        ax.set_xscale("log")
+    if not drawn:
+        ax.text(0.5, 0.5, "no runs of ours yet", ha="center", va="center", transform=ax.transAxes, fontsize=9,
+                color="0.3")
+    ax.set_xlabel("VLM API calls per run (made, or that a VLM would have made)")
+    ax.set_ylabel("final success (%)")
+    ax.set_ylim(-3, 103)
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=6, ncol=2, loc="lower left")
+    ax.set_title("Success vs VLM API calls (dots: runs; squares: mean ± sample std over task-seed runs"
+                 + ("; hollow: the paper" if paper is not None else "") + ")", fontsize=9)
+    fig.tight_layout()
+    paths = save(fig, "success_vs_calls")
+    paths.append(_write_csv(save.out / "success_vs_calls.csv", rows,
+                            ["config", "source", "run", "task", "seed", "vlm_calls", "success_pct", "vlm_calls_std",
+                             "success_std", "runs", "on_axis"]))
     return paths
 
 
@@ -394,7 +530,8 @@ def fig_calls(runs: list[Run], save: Saver, paper: dict | None = None) -> list[p
             rows.append({"config": c, "source": "ours", "metric": "labeller_calls" if k == 0 else "vlm_calls",
                          "mean": s.mean, "std": s.std, "n": s.n})
     if paper is not None:
-        ent = [rundata.paper_value(paper, "components", "api_calls", config=c) if c == rundata.base_config(c) else None
+        beside = rundata.paper_beside(labels)
+        ent = [rundata.paper_value(paper, "components", "api_calls", config=beside[c]) if c in beside else None
                for c in labels]
         vals = [np.nan if e is None else e["value"] for e in ent]
         err = [0 if e is None or e.get("std") is None else e["std"] for e in ent]
@@ -403,7 +540,7 @@ def fig_calls(runs: list[Run], save: Saver, paper: dict | None = None) -> list[p
         ax1.bar_label(bars, labels=["" if np.isnan(v) else f"{v:,.0f}" for v in vals], fontsize=6, rotation=90, padding=2)
         for c, e in zip(labels, ent):
             if e is not None:
-                rows.append({"config": c, "source": "paper", "metric": "api_calls", "mean": e["value"], "std": e.get("std"),
+                rows.append({"config": beside[c], "source": "paper", "metric": "api_calls", "mean": e["value"], "std": e.get("std"),
                              "n": e.get("n")})
     if any(not np.isnan(r["mean"]) and r["mean"] > 0 for r in rows if r["mean"] is not None):
         ax1.set_yscale("log")
@@ -517,11 +654,12 @@ def fig_summary_vs_paper(runs: list[Run], paper: dict, save: Saver) -> list[path
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     x = np.arange(len(labels))
     rows = []
+    beside = rundata.paper_beside(labels)
     for ax, (title, getter, key) in zip(axes, panels):
         ours = [stat([r for r in runs if r.label == c], getter) for c in labels]
         mean = [np.nan if s.mean is None else s.mean for s in ours]
         err = [0 if s.std is None else s.std for s in ours]
-        ent = [rundata.paper_value(paper, "components", key, config=c) if c == rundata.base_config(c) else None
+        ent = [rundata.paper_value(paper, "components", key, config=beside[c]) if c in beside else None
                for c in labels]
         paper_vals = [np.nan if e is None else e["value"] for e in ent]
         paper_err = [0 if e is None or e.get("std") is None else e["std"] for e in ent]
@@ -556,6 +694,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="VLM-benchmark result files or directories (default: the --runs directories)")
     p.add_argument("--out", default="runs/analysis", help="where the figures go (default runs/analysis)")
     p.add_argument("--grid-min", type=float, default=5.0, help="interpolation grid step in minutes (default 5)")
+    p.add_argument("--grid-steps", type=float, default=10_000,
+                   help="learning curves: interpolation grid step in env steps (default 10000, rapid.py's evaluations)")
     p.add_argument("--paper", action=argparse.BooleanOptionalAction, default=True,
                    help="draw the paper's published numbers beside ours (default on)")
     p.add_argument("--paper-file", default=str(rundata.PAPER_FILE), help=argparse.SUPPRESS)
@@ -579,7 +719,9 @@ def main(argv=None) -> list[pathlib.Path]:
         rundata.assign_labels(runs)
     bench = rundata.load_benchmarks(rundata.find_benchmark_files(args.runs if args.bench is None else args.bench))
     paper = rundata.load_paper(args.paper_file) if args.paper else None
-    paths = fig_success_vs_time(runs, save, args.grid_min, paper)
+    paths = fig_learning_curves(runs, save, args.grid_steps, paper)
+    paths += fig_success_vs_time(runs, save, args.grid_min, paper)
+    paths += fig_success_vs_calls(runs, save, paper)
     paths += fig_freeze(runs, save, paper)
     paths += fig_calls(runs, save, paper)
     calibrations = rundata.load_calibrations(rundata.find_calibration_files(args.runs if args.bench is None else args.bench))

@@ -837,6 +837,10 @@ def write(tables: list[Table], out: pathlib.Path, formats: set) -> list[pathlib.
 
 # the figures of make_figures.py that the Results section shows, in this order, with their captions
 FIGURES = (
+    ("learning_curves", "Learning curves: success vs env steps per task (mean ± sample std over seeds; hollow "
+                        "markers: the paper's final success at 1M env steps)"),
+    ("success_vs_calls", "Success vs VLM API calls: a dot per run, per configuration the mean ± sample std over "
+                         "its task-seed runs, the paper's configurations hollow"),
     ("success_vs_time", "Success vs wall-clock time per task (mean ± sample std over seeds; hollow markers: the "
                         "paper's final success at its mean run time of that configuration)"),
     ("freeze_success", "Success around the reward freeze: success vs env steps since the freeze (mean ± std over "

@@ -407,6 +407,19 @@ def base_config(label: str) -> str:
 PRIVILEGED = "privileged progress"     # the labeller name of --reward privileged runs (labeller_name)
 
 
+def paper_beside(labels) -> dict[str, str]:
+    """Which of our group labels (in the order given) the paper's numbers are drawn beside: the
+    first label of each preset the paper ran ('C5 [oracle-like gemma-3-12b]' -> 'C5' when C5 has
+    several labellers), never the privileged bound; label -> the paper's configuration."""
+    out, seen = {}, set()
+    for lab in labels:
+        base = paper_config(lab)
+        if base is not None and base not in seen:
+            seen.add(base)
+            out[lab] = base
+    return out
+
+
 def paper_config(label: str) -> str | None:
     """The paper's configuration a group of ours is compared with: its preset, or None for the
     privileged bound ('C5 [privileged progress]'), which the paper did not run."""

@@ -658,6 +658,15 @@ def test_the_privileged_bound_is_never_pooled_with_learned_rewards(tmp_path):
     ours, paper = [r for r in by_task.rows if r[0] == DRAWER]
     assert ours[col] == "100.0 (n=1)" and paper[col] == "n/p" and paper[by_task.columns.index("C5")] != "n/p"
     assert not any("privileged" in r[0] for r in tables["differences"].rows)
+    # the figures draw the paper beside the first C5 group only, and the bound (no calls) off the log axis
+    import csv
+    make_figures.main(["--runs", str(tmp_path / "learned"), str(tmp_path / "priv"), "--out", str(tmp_path / "f"),
+                       "--formats", "png", "--dpi", "40"])
+    rows = list(csv.DictReader(open(tmp_path / "f" / "success_vs_calls.csv")))
+    assert [r["on_axis"] for r in rows if r["config"] == "C5 [privileged progress]"] == ["False"]
+    assert [r["config"] for r in rows if r["source"] == "paper"].count("C5") == 1
+    curves = list(csv.DictReader(open(tmp_path / "f" / "learning_curves.csv")))
+    assert {r["config"] for r in curves if r["source"] == "ours"} == {"C5 [oracle]", "C5 [privileged progress]"}
 
 
 def test_empty_results_directory_shows_the_paper(tmp_path):
@@ -730,6 +739,34 @@ def test_figures_written_and_their_numbers(runs_root, tmp_path):
             paper_entry("success_by_task", "success_pct", task=r["task"], config=r["config"])["value"])
         assert float(r["t_s"]) == pytest.approx(3600 * paper_entry("components", "time_h", config=r["config"])["value"])
     assert len(prow) == len([e for e in PAPER["entries"] if e["table"] == "success_by_task" and e["task"] in TASKS])
+    # learning curves: the same seeds on a shared grid of env steps (tiny runs: 20 steps over their range)
+    lrows = [r for r in csv.DictReader(open(out / "learning_curves.csv")) if r["source"] == "ours"]
+    steps = []
+    for o in group:
+        m = _jsonl(o["dir"] / "metrics.jsonl")
+        steps.append((np.array([x["env_steps"] for x in m], float), np.array([x["success"] for x in m])))
+    lo, hi = max(c[0][0] for c in steps), min(c[0][-1] for c in steps)
+    grid = np.linspace(lo, hi, 21)
+    ys = np.stack([np.interp(grid, t, s) for t, s in steps])
+    mine = [r for r in lrows if r["task"] == DRAWER and r["config"] == label]
+    assert len(mine) == 21 and np.allclose([float(r["env_steps"]) for r in mine], grid)
+    assert np.allclose([float(r["success_mean"]) for r in mine], ys.mean(0))
+    assert np.allclose([float(r["success_std"]) for r in mine], ys.std(0, ddof=1))
+    lpaper = [r for r in csv.DictReader(open(out / "learning_curves.csv")) if r["source"] == "paper"]
+    assert all(float(r["env_steps"]) == 1_000_000 for r in lpaper) and len(lpaper) == len(prow)
+    # success vs VLM API calls: a row per run and the mean over each configuration's runs
+    vrows = list(csv.DictReader(open(out / "success_vs_calls.csv")))
+    for lab in {o["label"] for o in own}:
+        g = [o for o in own if o["label"] == lab]
+        per_run = [r for r in vrows if r["config"] == lab and r["source"] == "ours"]
+        assert len(per_run) == len(g)
+        mean = next(r for r in vrows if r["config"] == lab and r["source"] == "ours mean")
+        assert float(mean["vlm_calls"]) == pytest.approx(statistics.mean(o["vlm_calls"] for o in g))
+        assert float(mean["success_pct"]) == pytest.approx(100 * statistics.mean(o["final"] for o in g))
+        assert int(mean["runs"]) == len(g)
+    vpaper = {r["config"]: r for r in vrows if r["source"] == "paper"}
+    assert set(vpaper) == set(PRESETS)
+    assert float(vpaper["C5"]["vlm_calls"]) == paper_entry("components", "api_calls", config="C5")["value"]
     # success around the freeze, from metrics.jsonl and the freeze step
     frows = list(csv.DictReader(open(out / "freeze_success.csv")))
     froze = [o for o in own if o["freeze"] is not None]
