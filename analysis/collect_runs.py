@@ -18,6 +18,7 @@ same run is brought up to date.
 from __future__ import annotations
 
 import argparse
+import json
 import pathlib
 import shutil
 import sys
@@ -33,8 +34,11 @@ def _identity(config: dict | None) -> tuple:
     return (config.get("env"), config.get("config"), config.get("seed"), config.get("oracle_like"), config.get("prompt"))
 
 
-def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: bool = False) -> dict:
-    """Copy the small files of the runs under ``roots`` to ``to``; returns what was done."""
+def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: bool = False,
+            card: str | None = None) -> dict:
+    """Copy the small files of the runs under ``roots`` to ``to``; returns what was done. ``card``:
+    the card the runs ran on, written to ``card.json`` beside those whose config.json predates
+    ``device_name`` (a run that names another card is an error)."""
     to = pathlib.Path(to)
     done = {"copied": [], "skipped_incomplete": [], "unchanged": []}
     to_resolved = to.resolve()
@@ -52,15 +56,25 @@ def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: 
                 raise SystemExit(f"{dst} already holds another run ({_identity(theirs)}) than {src} "
                                  f"({_identity(run.config)}); rename one of them")
         files = [f for f in SMALL_FILES if (src / f).exists()]
+        stated = None
+        if card:
+            recorded = run.config.get("device_name")
+            if recorded and recorded != card:
+                raise SystemExit(f"{src}: --card {card!r}, but its config.json records {recorded!r}")
+            if not recorded:
+                stated = {"device_name": card, "stated": "given to collect_runs.py --card; the run's config.json "
+                                                          "does not record its card"}
         same = all((dst / f).exists() and (dst / f).read_bytes() == (src / f).read_bytes() for f in files)
-        if same:
+        if same and (stated is None or rundata.read_json(dst / rundata.CARD_FILE) == stated):
             done["unchanged"].append(str(dst))
             continue
         if not dry_run:
             dst.mkdir(parents=True, exist_ok=True)
             for f in files:
                 shutil.copy2(src / f, dst / f)
-        done["copied"].append(f"{src} -> {dst} ({', '.join(files)})")
+            if stated is not None:
+                (dst / rundata.CARD_FILE).write_text(json.dumps(stated, indent=1) + "\n")
+        done["copied"].append(f"{src} -> {dst} ({', '.join(files + ([rundata.CARD_FILE] if stated else []))})")
     return done
 
 
@@ -70,8 +84,12 @@ def main(argv=None) -> dict:
     p.add_argument("--to", required=True, help="the results directory (e.g. results/study)")
     p.add_argument("--include-incomplete", action="store_true", help="also copy runs that have not finished")
     p.add_argument("--dry-run", action="store_true", help="only say what would be copied")
+    p.add_argument("--card", default=None,
+                   help="the card the runs ran on (e.g. 'NVIDIA H100 80GB HBM3'), for runs whose config.json "
+                        "predates device_name (2026-12-23): written to card.json beside them, which the "
+                        "tables and figures read")
     args = p.parse_args(argv)
-    done = collect(args.roots, pathlib.Path(args.to), args.include_incomplete, args.dry_run)
+    done = collect(args.roots, pathlib.Path(args.to), args.include_incomplete, args.dry_run, args.card)
     verb = "would copy" if args.dry_run else "copied"
     for line in done["copied"]:
         print(f"{verb} {line}")

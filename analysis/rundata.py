@@ -137,6 +137,7 @@ class Run:
     metrics: list[dict]
     events: list[dict]
     notes: list[str] = field(default_factory=list)   # warnings met reading the run
+    card: dict | None = None                         # card.json: the card stated for a run that predates device_name
     label: str = ""                                  # the group name in tables (see assign_labels)
 
     # -- what the run is
@@ -210,8 +211,9 @@ class Run:
     @property
     def device(self) -> str:
         """The card (or CPU) the run ran on: config.json's ``device_name`` (runs since 2026-12-23),
+        else the one stated in ``card.json`` when the run was collected (``collect_runs.py --card``),
         else only the device type."""
-        name = self.config.get("device_name")
+        name = self.config.get("device_name") or (self.card or {}).get("device_name")
         if name:
             return str(name)
         kind = self.config.get("device_resolved") or self.config.get("device")
@@ -333,7 +335,8 @@ def load_run(path: pathlib.Path) -> Run:
     summary = read_json(path / "summary.json")
     metrics, n1 = read_jsonl(path / "metrics.jsonl")
     events, n2 = read_jsonl(path / "events.jsonl")
-    return Run(path=path, config=config, summary=summary, metrics=metrics, events=events, notes=n1 + n2)
+    return Run(path=path, config=config, summary=summary, metrics=metrics, events=events, notes=n1 + n2,
+               card=read_json(path / CARD_FILE))
 
 
 def is_run_dir(path: pathlib.Path) -> bool:
@@ -478,7 +481,8 @@ def stat(runs: list[Run], getter) -> Stat:
 # --------------------------------------------------------------------------------------------
 # the offline VLM benchmark (train/vlm_benchmark.py run --out FILE)
 # --------------------------------------------------------------------------------------------
-RUN_FILES = {"config.json", "summary.json", "checkpoint.json"}
+CARD_FILE = "card.json"      # collect_runs.py --card: the card of a run whose config.json does not name it
+RUN_FILES = {"config.json", "summary.json", "checkpoint.json", CARD_FILE}
 
 
 def is_benchmark_result(obj) -> bool:

@@ -907,6 +907,28 @@ def test_collect_runs_copies_the_small_files_only(runs_root, tmp_path):
         collect_runs.main([str(src), "--to", str(to)])
 
 
+def test_collect_runs_states_the_card_of_older_runs(runs_root, tmp_path):
+    """--card writes card.json beside a run whose config.json does not name its card, and the
+    analysis then names that card; a run that records another card is refused."""
+    import collect_runs
+    src = tmp_path / "old"
+    shutil.copytree(runs_root / "a-s0", src / "a-s0")
+    cfg = json.loads((src / "a-s0" / "config.json").read_text())
+    cfg.pop("device_name", None)
+    (src / "a-s0" / "config.json").write_text(json.dumps(cfg))
+    to = tmp_path / "study"
+    assert rundata.load_run(src / "a-s0").device.endswith("card not recorded")
+    collect_runs.main([str(src), "--to", str(to), "--card", "NVIDIA H100 80GB HBM3"])
+    stated = json.loads((to / "a-s0" / "card.json").read_text())
+    assert stated["device_name"] == "NVIDIA H100 80GB HBM3"
+    assert rundata.load_run(to / "a-s0").device == "NVIDIA H100 80GB HBM3"
+    assert rundata.devices(rundata.load_runs([to])) == "NVIDIA H100 80GB HBM3"
+    assert collect_runs.main([str(src), "--to", str(to), "--card", "NVIDIA H100 80GB HBM3"])["unchanged"]
+    (src / "a-s0" / "config.json").write_text(json.dumps(dict(cfg, device_name="NVIDIA H200")))
+    with pytest.raises(SystemExit, match="records 'NVIDIA H200'"):
+        collect_runs.main([str(src), "--to", str(tmp_path / "other"), "--card", "NVIDIA H100 80GB HBM3"])
+
+
 def test_wall_clock_figures_name_the_card(runs_root, tmp_path):
     """The figures that show wall-clock time or hours name the card (or CPU) of their runs, from
     config.json's device_name."""
