@@ -35,10 +35,11 @@ def _identity(config: dict | None) -> tuple:
 
 
 def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: bool = False,
-            card: str | None = None) -> dict:
+            card: str | None = None, runs_at_once: int | None = None) -> dict:
     """Copy the small files of the runs under ``roots`` to ``to``; returns what was done. ``card``:
     the card the runs ran on, written to ``card.json`` beside those whose config.json predates
-    ``device_name`` (a run that names another card is an error)."""
+    ``device_name`` (a run that names another card is an error); ``runs_at_once``: how many runs
+    shared that card, for runs whose summary.json does not count it (``card_processes``)."""
     to = pathlib.Path(to)
     done = {"copied": [], "skipped_incomplete": [], "unchanged": []}
     to_resolved = to.resolve()
@@ -56,14 +57,20 @@ def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: 
                 raise SystemExit(f"{dst} already holds another run ({_identity(theirs)}) than {src} "
                                  f"({_identity(run.config)}); rename one of them")
         files = [f for f in SMALL_FILES if (src / f).exists()]
-        stated = None
+        stated = {}
         if card:
             recorded = run.config.get("device_name")
             if recorded and recorded != card:
                 raise SystemExit(f"{src}: --card {card!r}, but its config.json records {recorded!r}")
             if not recorded:
-                stated = {"device_name": card, "stated": "given to collect_runs.py --card; the run's config.json "
-                                                          "does not record its card"}
+                stated["device_name"] = card
+        if runs_at_once is not None and run.card_processes_recorded is None:
+            stated["processes_max"] = int(runs_at_once)
+        if stated:
+            stated["stated"] = ("given to collect_runs.py (--card, --runs-at-once) when the run was collected; "
+                                "the run's own files do not record it")
+        else:
+            stated = None
         same = all((dst / f).exists() and (dst / f).read_bytes() == (src / f).read_bytes() for f in files)
         if same and (stated is None or rundata.read_json(dst / rundata.CARD_FILE) == stated):
             done["unchanged"].append(str(dst))
@@ -88,8 +95,12 @@ def main(argv=None) -> dict:
                    help="the card the runs ran on (e.g. 'NVIDIA H100 80GB HBM3'), for runs whose config.json "
                         "predates device_name (2026-12-23): written to card.json beside them, which the "
                         "tables and figures read")
+    p.add_argument("--runs-at-once", type=int, default=None,
+                   help="how many runs shared the card, for runs whose summary.json does not count it "
+                        "(card_processes, runs since 2026-12-24): written to card.json")
     args = p.parse_args(argv)
-    done = collect(args.roots, pathlib.Path(args.to), args.include_incomplete, args.dry_run, args.card)
+    done = collect(args.roots, pathlib.Path(args.to), args.include_incomplete, args.dry_run, args.card,
+                   args.runs_at_once)
     verb = "would copy" if args.dry_run else "copied"
     for line in done["copied"]:
         print(f"{verb} {line}")

@@ -444,6 +444,7 @@ def table_components(runs: list[Run], paper: dict | None = None) -> Table:
             records.append(_paper_component_record(paper, base))
     notes = with_footnotes(incomplete_notes(by_label, str, compare_counts=False)) + coverage_note(by_label)
     notes += _derived_calls_note(runs)
+    notes += _card_sharing_note(runs)
     if paper is not None:
         notes.append(PAPER_SHORT + " Labeller calls are the labeller's own requests (an oracle answers each "
                      "comparison with one); VLM API calls are what a VLM made, or would have made in the oracle's "
@@ -454,6 +455,30 @@ def table_components(runs: list[Run], paper: dict | None = None) -> Table:
                                  and (hi := rundata.paper_value(paper, "components", "time_h_task_max", config=c))) + ".")
     return Table("components", "Ablation summary: the RAPID components (mean ± sample std over task-seed runs)",
                  cols, rows, records, notes)
+
+
+def _card_sharing_note(runs: list[Run]) -> list[str]:
+    """Which groups' hours include sharing the card with other runs (GPU processes time-slice a
+    card, so a run among k takes up to k times as long as alone)."""
+    parts = []
+    for label, g in sorted(group([r for r in runs if r.device_type == "cuda"], lambda r: r.label).items()):
+        counts = [r.runs_on_card for r in g]
+        known = [k for k in counts if k is not None]
+        if not known:
+            continue
+        alone = sum(1 for k in known if k <= 1)
+        shared = sorted({k for k in known if k > 1})
+        text = f"{label}: {alone} of {len(g)} alone"
+        if shared:
+            text += f", {len(known) - alone} sharing it ({'/'.join(map(str, shared))} processes at once)"
+        if len(known) < len(g):
+            text += f", {len(g) - len(known)} unknown"
+        parts.append(text)
+    if not parts:
+        return []
+    return ["Time on a GPU counts any sharing of the card: runs at once time-slice it, so the hours of runs that "
+            "shared it are longer than alone (rapid.py's `card_processes`, or as stated when collected). "
+            + "; ".join(parts) + "."]
 
 
 def _paper_component_row(paper: dict, c: str) -> list[str]:

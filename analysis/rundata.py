@@ -220,6 +220,29 @@ class Run:
         return f"{kind}, card not recorded" if kind else "device not recorded"
 
     @property
+    def device_type(self) -> str | None:
+        """'cuda' or 'cpu' (config.json's resolved device, without its index), or None."""
+        kind = self.config.get("device_resolved") or self.config.get("device")
+        return str(kind).split(":")[0] if kind else None
+
+    @property
+    def card_processes_recorded(self) -> int | None:
+        """The most GPU processes seen on the run's card while it ran (rapid.py samples them since
+        2026-12-24: summary.json ``card_processes``), or None."""
+        rec = (self.summary or {}).get("card_processes") or {}
+        return int(rec["max"]) if rec.get("samples") and _number(rec.get("max")) is not None else None
+
+    @property
+    def runs_on_card(self) -> int | None:
+        """How many processes shared the run's card (itself included): recorded, else as stated in
+        card.json (``collect_runs.py --runs-at-once``), else None (unknown; a CPU run: None)."""
+        rec = self.card_processes_recorded
+        if rec is not None:
+            return rec
+        stated = _number((self.card or {}).get("processes_max"))
+        return int(stated) if stated is not None else None
+
+    @property
     def total_steps(self) -> float | None:
         """The run's planned length (``--total-steps`` in config.json), else the env steps it made."""
         planned = _number(self.config.get("total_steps"))

@@ -927,6 +927,20 @@ def test_collect_runs_states_the_card_of_older_runs(runs_root, tmp_path):
     (src / "a-s0" / "config.json").write_text(json.dumps(dict(cfg, device_name="NVIDIA H200")))
     with pytest.raises(SystemExit, match="records 'NVIDIA H200'"):
         collect_runs.main([str(src), "--to", str(tmp_path / "other"), "--card", "NVIDIA H100 80GB HBM3"])
+    # how many runs shared the card: stated for a run that does not count it, read by the tables
+    (src / "a-s0" / "config.json").write_text(json.dumps(dict(cfg, device="cuda", device_resolved="cuda")))
+    collect_runs.main([str(src), "--to", str(to), "--card", "NVIDIA H100 80GB HBM3", "--runs-at-once", "4"])
+    assert json.loads((to / "a-s0" / "card.json").read_text())["processes_max"] == 4
+    run = rundata.load_run(to / "a-s0")
+    assert run.runs_on_card == 4 and run.card_processes_recorded is None
+    tables = {t.name: t for t in make_tables.main(["--runs", str(to), "--out", str(tmp_path / "o"), "--quiet"])}
+    note = next(n for n in tables["components"].notes if n.startswith("Time on a GPU"))
+    assert f"{run.label}: 0 of 1 alone, 1 sharing it (4 processes at once)" in note
+    # a run that counted it itself (summary.json card_processes) wins over any statement
+    summ = json.loads((to / "a-s0" / "summary.json").read_text())
+    (to / "a-s0" / "summary.json").write_text(json.dumps(dict(summ, card_processes={"samples": 12, "max": 1,
+                                                                                      "mean": 1.0, "every_s": 30})))
+    assert rundata.load_run(to / "a-s0").runs_on_card == 1
 
 
 def test_wall_clock_figures_name_the_card(runs_root, tmp_path):

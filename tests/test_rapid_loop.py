@@ -414,7 +414,7 @@ def test_stream_priorities_change_nothing_on_the_cpu(tmp_path):
                             speed={"stream_priorities": True})
     assert trainer.streams.loop is None and trainer.agent.stream_priority == 0
     prio = trainer.train()
-    assert prio["sac_updates"] == plain["sac_updates"] and prio["gpu_queue"] is None
+    assert prio["sac_updates"] == plain["sac_updates"] and prio["gpu_queue"] is None and prio["card_processes"] is None
     strip = lambda m: {k: v for k, v in m.items() if k != "wall_s"}  # noqa: E731
     assert [strip(m) for m in _jsonl(tmp_path / "prio" / "metrics.jsonl")] == \
         [strip(m) for m in _jsonl(tmp_path / "plain" / "metrics.jsonl")]

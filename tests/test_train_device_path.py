@@ -306,3 +306,32 @@ def test_queue_depth_sees_the_gpu_behind_and_caught_up():
         idle.tick()
         torch.cuda.synchronize()
     assert idle.stats()["mean_depth"] == 0.0
+
+
+def test_card_share_counts_the_processes_on_its_own_card(tmp_path):
+    """CardShare asks a real nvidia-smi-like program (a script here: CI has no card) for the
+    compute processes, counts those on its card's UUID only, and says why when it cannot."""
+    fake = tmp_path / "nvidia-smi"
+    fake.write_text("#!/bin/sh\n"
+                    "echo 'GPU-ab12cd, 101'\necho 'GPU-AB12CD, 102'\necho 'GPU-ffff00, 103'\necho 'GPU-ab12cd, 102'\n")
+    fake.chmod(0o755)
+    share = common.CardShare("ab12cd", every_s=0.02, command=str(fake))
+    assert share.sample() == 2                      # pids 101 and 102; the other card's 103 is not counted
+    import time
+    deadline = time.time() + 10
+    while len(share.counts) < 3 and time.time() < deadline:
+        time.sleep(0.02)
+    share.close()
+    st = share.stats()
+    assert st["samples"] >= 3 and st["max"] == 2 and st["mean"] == 2.0
+    broken = tmp_path / "broken-smi"
+    broken.write_text("#!/bin/sh\necho 'NVIDIA-SMI has failed' >&2\nexit 9\n")
+    broken.chmod(0o755)
+    share = common.CardShare("GPU-ab12cd", every_s=60, command=str(broken))
+    share.close()
+    assert share.stats() == {"samples": 0, "error": "%s exited 9: NVIDIA-SMI has failed" % broken}
+    missing = common.CardShare("ab12cd", every_s=60, command=str(tmp_path / "absent"))
+    missing.close()
+    assert missing.stats()["samples"] == 0 and "absent" in missing.stats()["error"]
+    cpu = common.CardShare.of(torch.device("cpu"))
+    assert cpu.stats() == {"samples": 0, "error": "no CUDA card"}

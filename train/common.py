@@ -178,6 +178,77 @@ def device_name(device: torch.device) -> str:
     return f"{model} ({cores} cores)"
 
 
+class CardShare:
+    """How many GPU processes shared this run's card: a daemon thread asks ``nvidia-smi`` every
+    ``every_s`` seconds for the compute processes on the card (by UUID, so a multi-GPU host
+    counts this card only) and keeps the counts. Runs time-slice a shared card, so a run's hours
+    are only comparable with those of runs that shared it alike; ``stats()`` goes to summary.json.
+    Without ``nvidia-smi`` (or on the CPU) it records nothing and says why."""
+
+    def __init__(self, uuid: str | None, every_s: float = 30.0, command: str = "nvidia-smi"):
+        import threading
+
+        self.uuid = (uuid or "").lower().removeprefix("gpu-")
+        self.every_s, self.command = every_s, command
+        self.counts: list[int] = []
+        self.error: str | None = None if uuid else "no CUDA card"
+        self._stop = threading.Event()
+        self._thread = None
+        if uuid:
+            self._thread = threading.Thread(target=self._loop, name="card-share", daemon=True)
+            self._thread.start()
+
+    @classmethod
+    def of(cls, device: torch.device, every_s: float = 30.0) -> "CardShare":
+        uuid = None
+        if device.type == "cuda":
+            try:
+                uuid = str(torch.cuda.get_device_properties(device).uuid)
+            except (AttributeError, RuntimeError):
+                uuid = None
+        share = cls(uuid, every_s)
+        if device.type == "cuda" and uuid is None:
+            share.error = "the card's UUID is unknown to torch"
+        return share
+
+    def sample(self) -> int | None:
+        """One count of the compute processes on the card (this one included), or None."""
+        import subprocess
+
+        try:
+            out = subprocess.run([self.command, "--query-compute-apps=gpu_uuid,pid", "--format=csv,noheader"],
+                                 capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.SubprocessError) as e:
+            self.error = f"{self.command}: {e}"
+            return None
+        if out.returncode != 0:
+            self.error = f"{self.command} exited {out.returncode}: {out.stderr.strip()[:200]}"
+            return None
+        pids = {line.split(",")[1].strip() for line in out.stdout.splitlines()
+                if line.count(",") >= 1 and line.split(",")[0].strip().lower().removeprefix("gpu-") == self.uuid}
+        return len(pids)
+
+    def _loop(self) -> None:
+        while True:
+            n = self.sample()
+            if n is not None:
+                self.counts.append(n)
+            if self._stop.wait(self.every_s):
+                return
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=15)
+
+    def stats(self) -> dict:
+        """{'samples', 'max', 'mean', 'every_s'} of the counts, or {'samples': 0, 'error'}."""
+        if not self.counts:
+            return {"samples": 0, "error": self.error or "no sample yet"}
+        return {"samples": len(self.counts), "max": max(self.counts),
+                "mean": round(sum(self.counts) / len(self.counts), 3), "every_s": self.every_s}
+
+
 def resolve_backend(name: str, device: torch.device) -> str:
     """Map ``--backend`` to an env backend: "auto" is MuJoCo Warp on a CUDA device when it
     imports, else the CPU engine ("mujoco")."""

@@ -195,6 +195,7 @@ class Trainer:
         self.last_done = None         # (terminated, truncated) of the latest step, for clock.check
         self.labelled_at = None       # (env_steps, wall_s) when the first labelling finished
         self.gpu_queue = fast.QueueDepth(self.device)
+        self.card_share = None         # common.CardShare, sampling from begin() to end()
         self.stopped_reason = None
         self.exit_code = common.EXIT_COMPLETE   # non-zero once the run stops before its last step
         self.stops = None             # a common.StopRequests (main() installs SIGTERM / Ctrl-C)
@@ -706,6 +707,8 @@ class Trainer:
             self.run.append_jsonl("events.jsonl", {"event": "start", "time": time.time(), "env": a.env,
                                                    "num_envs": a.num_envs, "goal_phrase": self.goal_phrase})
         self.logger = common.ScalarLogger(self.run.path, enabled=a.tensorboard)
+        if self.device.type == "cuda":
+            self.card_share = common.CardShare.of(self.device)
         bar = common.make_progress(a.total_steps, initial=self.env_steps, enabled=a.progress_bar)
         obs, _ = self.env.reset(seed=a.seed + 7919 * (1 + self.evals if self.resuming else 0))
         self.clock.reset()
@@ -747,6 +750,8 @@ class Trainer:
 
     def end(self) -> dict:
         """After the loop: summary.json, the finish event, envs and labeller closed."""
+        if self.card_share is not None:
+            self.card_share.close()
         summary = self.summary()
         self.run.write_json("summary.json", summary)
         self.run.append_jsonl("events.jsonl", {"event": "finish", "env_steps": self.env_steps,
@@ -885,6 +890,7 @@ class Trainer:
             "env_steps_per_s_after_first_labelling": self.rate_after_labelling(),
             # CUDA: loop iterations the GPU was behind the host at (null on the CPU; see QueueDepth)
             "gpu_queue": self.gpu_queue.stats(),
+            "card_processes": None if self.card_share is None else self.card_share.stats(),
             "labeler_stats": self.labeler.stats(),
         }
 
