@@ -333,5 +333,11 @@ def test_card_share_counts_the_processes_on_its_own_card(tmp_path):
     missing = common.CardShare("ab12cd", every_s=60, command=str(tmp_path / "absent"))
     missing.close()
     assert missing.stats()["samples"] == 0 and "absent" in missing.stats()["error"]
+    hidden = tmp_path / "hidden-smi"
+    hidden.write_text("#!/bin/sh\nexit 0\n")          # a container that sees no process, not even its own
+    hidden.chmod(0o755)
+    share = common.CardShare("ab12cd", every_s=60, command=str(hidden))
+    share.close()
+    assert share.stats()["samples"] == 1 and "max" not in share.stats() and "not even this one" in share.stats()["error"]
     cpu = common.CardShare.of(torch.device("cpu"))
     assert cpu.stats() == {"samples": 0, "error": "no CUDA card"}

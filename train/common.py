@@ -245,6 +245,9 @@ class CardShare:
         """{'samples', 'max', 'mean', 'every_s'} of the counts, or {'samples': 0, 'error'}."""
         if not self.counts:
             return {"samples": 0, "error": self.error or "no sample yet"}
+        if max(self.counts) == 0:      # not even this process: the card's process list is hidden here
+            return {"samples": len(self.counts), "error": f"{self.command} lists no process on the card, not even "
+                                                          "this one (a container without the host's process table?)"}
         return {"samples": len(self.counts), "max": max(self.counts),
                 "mean": round(sum(self.counts) / len(self.counts), 3), "every_s": self.every_s}
 
