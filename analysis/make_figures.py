@@ -245,54 +245,54 @@ def _colors(labels) -> dict:
     return {c: plt.get_cmap("tab10")(i % 10) for i, c in enumerate(labels)}
 
 
-def fig_success_vs_time(runs: list[Run], save: Saver, grid_min: float, paper: dict | None = None) -> list[pathlib.Path]:
+def _success_panels(runs: list[Run], paper: dict | None, x_key: str, grid_step: float, scale: float, xlabel: str,
+                    paper_point, col: str, grid_col: str):
+    """One panel per task, one line per configuration: success vs ``x_key`` (``wall_s`` or
+    ``env_steps``) interpolated on a grid of ``grid_step``, mean ± sample std over seeds, drawn
+    at x / ``scale``; ``paper_point(task, config)`` gives the paper's hollow marker, (x, entry) or
+    None, beside the first group of each preset. Returns the figure and the CSV rows (x in
+    ``col``, the grid step in ``grid_col``)."""
     tasks = rundata.task_order({r.env for r in runs} | (set(rundata.TASKS) if paper is not None else set()))
     labels = _labels(runs, paper)
     colors = _colors(labels)
+    beside = rundata.paper_beside(labels)
     n = max(1, len(tasks))
     cols = min(n, 3)
     fig, axes = plt.subplots(math.ceil(n / cols), cols, figsize=(4.2 * cols, 3.2 * math.ceil(n / cols)),
                              squeeze=False)
     rows = []
-    longest = max((float(curve(r)[0][-1]) for r in runs if len(curve(r)[0])), default=0.0)
-    if paper is not None:
-        longest = max([longest] + [3600.0 * e["value"] for e in rundata.paper_entries(paper, "components", metric="time_h")])
-    unit, scale = ("h", 3600.0) if longest > 3600 else ("min", 60.0)
-    beside = rundata.paper_beside(labels)
     for ax, task in zip(axes.flat, tasks):
         fallback, drawn = False, 0
         for c in labels:
             g = [r for r in runs if r.env == task and r.label == c]
             if g:
-                d = interpolated(g, grid_min * 60)
+                d = interpolated(g, grid_step, x_key)
                 for i, t in enumerate(d["t"]):
-                    rows.append({"task": task, "config": c, "source": "ours", "t_s": float(t),
+                    rows.append({"task": task, "config": c, "source": "ours", col: float(t),
                                  "success_mean": float(d["mean"][i]), "success_std": float(d["std"][i]),
-                                 "seeds": d["n"], "grid_step_s": d["step_s"]})
+                                 "seeds": d["n"], grid_col: d["step_s"]})
                 if len(d["t"]):
                     drawn += 1
-                    fallback |= d["step_s"] != grid_min * 60
-                    x = d["t"] / scale
-                    ax.plot(x, 100 * d["mean"], color=colors[c], label=f"{c} (n={d['n']})",
-                            marker="." if len(x) < 30 else None)
+                    fallback |= d["step_s"] != grid_step
+                    xs = d["t"] / scale
+                    ax.plot(xs, 100 * d["mean"], color=colors[c], label=f"{c} (n={d['n']})",
+                            marker="." if len(xs) < 30 else None)
                     if d["n"] >= 2:
-                        ax.fill_between(x, 100 * (d["mean"] - d["std"]), 100 * (d["mean"] + d["std"]),
+                        ax.fill_between(xs, 100 * (d["mean"] - d["std"]), 100 * (d["mean"] + d["std"]),
                                         color=colors[c], alpha=0.2)
-            if paper is not None and c in beside:
-                base = beside[c]
-                s = rundata.paper_value(paper, "success_by_task", "success_pct", task=task, config=base)
-                h = rundata.paper_value(paper, "components", "time_h", config=base)
-                if s is not None and h is not None:
-                    ax.plot([3600.0 * h["value"] / scale], [s["value"]], marker="o", mfc="none", ms=7,
-                            color=colors[c], linestyle="none", label=f"{base} paper")
-                    rows.append({"task": task, "config": base, "source": "paper", "t_s": 3600.0 * h["value"],
-                                 "success_mean": s["value"] / 100.0, "success_std": (s.get("std") or 0) / 100.0,
-                                 "seeds": s.get("n")})
+            point = paper_point(task, beside[c]) if paper is not None and c in beside else None
+            if point is not None:
+                x, e = point
+                ax.plot([x / scale], [e["value"]], marker="o", mfc="none", ms=7, color=colors[c], linestyle="none",
+                        label=f"{beside[c]} paper")
+                rows.append({"task": task, "config": beside[c], "source": "paper", col: x,
+                             "success_mean": e["value"] / 100.0, "success_std": (e.get("std") or 0) / 100.0,
+                             "seeds": e.get("n")})
         if not drawn:
             ax.text(0.5, 0.5, "no runs of ours yet", ha="center", va="center", transform=ax.transAxes, fontsize=9,
                     color="0.3")
         ax.set_title(rundata.TASK_SHORT.get(task, task))
-        ax.set_xlabel(f"wall-clock time ({unit})" + (" [short runs: 20-step grid]" if fallback else ""))
+        ax.set_xlabel(xlabel + (" [short runs: 20-step grid]" if fallback else ""))
         ax.set_ylabel("success (%)")
         ax.set_ylim(-3, 103)
         ax.set_xlim(left=0)
@@ -303,6 +303,22 @@ def fig_success_vs_time(runs: list[Run], save: Saver, grid_min: float, paper: di
         ax.axis("off")
     if not tasks:
         _empty(axes.flat[0], "no runs found")
+    return fig, rows
+
+
+def fig_success_vs_time(runs: list[Run], save: Saver, grid_min: float, paper: dict | None = None) -> list[pathlib.Path]:
+    longest = max((float(curve(r)[0][-1]) for r in runs if len(curve(r)[0])), default=0.0)
+    if paper is not None:
+        longest = max([longest] + [3600.0 * e["value"] for e in rundata.paper_entries(paper, "components", metric="time_h")])
+    unit, scale = ("h", 3600.0) if longest > 3600 else ("min", 60.0)
+
+    def paper_point(task, config):
+        s = rundata.paper_value(paper, "success_by_task", "success_pct", task=task, config=config)
+        h = rundata.paper_value(paper, "components", "time_h", config=config)
+        return (3600.0 * h["value"], s) if s is not None and h is not None else None
+
+    fig, rows = _success_panels(runs, paper, "wall_s", grid_min * 60, scale, f"wall-clock time ({unit})", paper_point,
+                                "t_s", "grid_step_s")
     cards = rundata.devices(runs)
     fig.suptitle("Success vs wall-clock time (mean ± sample std over seeds" + (f"; {cards}" if cards else "") + ")"
                  + ("; hollow: the paper's final success at its mean run time" if paper is not None else ""), fontsize=10)
@@ -317,58 +333,14 @@ def fig_learning_curves(runs: list[Run], save: Saver, grid_steps: float,
                         paper: dict | None = None) -> list[pathlib.Path]:
     """Success vs env steps per task, mean ± sample std over seeds on a shared grid of env steps;
     the paper's final success (its runs: 1M env steps) as a hollow marker at its run length."""
-    tasks = rundata.task_order({r.env for r in runs} | (set(rundata.TASKS) if paper is not None else set()))
-    labels = _labels(runs, paper)
-    colors = _colors(labels)
-    beside = rundata.paper_beside(labels)
-    n = max(1, len(tasks))
-    cols = min(n, 3)
-    fig, axes = plt.subplots(math.ceil(n / cols), cols, figsize=(4.2 * cols, 3.2 * math.ceil(n / cols)),
-                             squeeze=False)
-    rows = []
     paper_steps = float((paper or {}).get("env_steps", 1_000_000))
-    for ax, task in zip(axes.flat, tasks):
-        fallback, drawn = False, 0
-        for c in labels:
-            g = [r for r in runs if r.env == task and r.label == c]
-            if g:
-                d = interpolated(g, grid_steps, "env_steps")
-                for i, t in enumerate(d["t"]):
-                    rows.append({"task": task, "config": c, "source": "ours", "env_steps": float(t),
-                                 "success_mean": float(d["mean"][i]), "success_std": float(d["std"][i]),
-                                 "seeds": d["n"], "grid_step": d["step_s"]})
-                if len(d["t"]):
-                    drawn += 1
-                    fallback |= d["step_s"] != grid_steps
-                    xs = d["t"] / 1000.0
-                    ax.plot(xs, 100 * d["mean"], color=colors[c], label=f"{c} (n={d['n']})",
-                            marker="." if len(xs) < 30 else None)
-                    if d["n"] >= 2:
-                        ax.fill_between(xs, 100 * (d["mean"] - d["std"]), 100 * (d["mean"] + d["std"]),
-                                        color=colors[c], alpha=0.2)
-            if paper is not None and c in beside:
-                e = rundata.paper_value(paper, "success_by_task", "success_pct", task=task, config=beside[c])
-                if e is not None:
-                    ax.plot([paper_steps / 1000.0], [e["value"]], marker="o", mfc="none", ms=7, color=colors[c],
-                            linestyle="none", label=f"{beside[c]} paper")
-                    rows.append({"task": task, "config": beside[c], "source": "paper", "env_steps": paper_steps,
-                                 "success_mean": e["value"] / 100.0, "success_std": (e.get("std") or 0) / 100.0,
-                                 "seeds": e.get("n")})
-        if not drawn:
-            ax.text(0.5, 0.5, "no runs of ours yet", ha="center", va="center", transform=ax.transAxes, fontsize=9,
-                    color="0.3")
-        ax.set_title(rundata.TASK_SHORT.get(task, task))
-        ax.set_xlabel("env steps (K)" + (" [short runs: 20-step grid]" if fallback else ""))
-        ax.set_ylabel("success (%)")
-        ax.set_ylim(-3, 103)
-        ax.set_xlim(left=0)
-        ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=6, ncol=2)
-    for ax in list(axes.flat)[len(tasks):]:
-        ax.axis("off")
-    if not tasks:
-        _empty(axes.flat[0], "no runs found")
+
+    def paper_point(task, config):
+        e = rundata.paper_value(paper, "success_by_task", "success_pct", task=task, config=config)
+        return (paper_steps, e) if e is not None else None
+
+    fig, rows = _success_panels(runs, paper, "env_steps", grid_steps, 1000.0, "env steps (K)", paper_point,
+                                "env_steps", "grid_step")
     fig.suptitle("Learning curves: success vs env steps (mean ± sample std over seeds)"
                  + ("; hollow: the paper's final success at 1M env steps" if paper is not None else ""), fontsize=10)
     fig.tight_layout()
