@@ -505,42 +505,52 @@ def _paper_component_record(paper: dict, c: str) -> dict:
 
 def table_features(runs: list[Run], paper: dict | None = None) -> Table:
     rep = [r for r in runs if r.sampling == "representative"]
-    by_feat = group([r for r in rep if r.feature is not None], lambda r: r.feature)
+    # runs of different labellers are never pooled: with more than one, each group names its labeller
+    several = len({r.labeller for r in rep if r.feature is not None}) > 1
+    by_feat = group([r for r in rep if r.feature is not None],
+                    lambda r: f"{r.feature} [{r.labeller}]" if several else r.feature)
     unknown = [r for r in rep if r.feature is None]
-    feats = list(FEATURE_VARIANTS) + sorted(f for f in by_feat if f not in FEATURE_VARIANTS)
+    bases = list(FEATURE_VARIANTS) + sorted({g[0].feature for g in by_feat.values()} - set(FEATURE_VARIANTS))
     cols = ["features", "configs", "runs", "success (%)", "time (h)", "labeller calls", "VLM API calls", "froze / runs"]
     if paper is not None:
         cols.insert(1, "source")
     rows, records = [], []
+
+    def ours_row(f: str, g: list[Run]) -> None:
+        s, h = stat(g, lambda r: r.final_success), stat(g, lambda r: r.wall_h)
+        k, v = stat(g, lambda r: r.labeler_calls), stat(g, lambda r: r.vlm_calls)
+        froze = sum(r.freeze_step is not None for r in g)
+        cfgs = ", ".join(rundata.label_order(r.config_name for r in g)) or MISSING
+        row = [f, cfgs, str(len(g)), fmt_stat(s, fmt_pct), fmt_stat(h, fmt_hours), fmt_stat(k, fmt_int),
+               fmt_stat(v, fmt_int), f"{froze} / {len(g)}" if g else MISSING]
+        if paper is not None:
+            row.insert(1, "ours")
+        rows.append(row)
+        records.append({"features": f, "source": "ours", "configs": cfgs, "runs": len(g),
+                        "success_pct_mean": _pct(s.mean), "success_pct_std": _pct(s.std), "success_n": s.n,
+                        "time_h_mean": h.mean, "time_h_std": h.std, "labeller_calls_mean": k.mean,
+                        "labeller_calls_std": k.std, "vlm_calls_mean": v.mean, "vlm_calls_std": v.std,
+                        "froze": froze if g else None})
+
+    def paper_row(f: str) -> None:
+        get = lambda m: rundata.paper_value(paper, "features", m, features=f)  # noqa: E731
+        fr, n = get("froze_runs"), get("success_pct")
+        calls = fmt_paper(get("api_calls"), _thousands)
+        rows.append([f, "paper", "C5", str(n["n"]) if n and n.get("n") else NOT_PUBLISHED,
+                     fmt_paper(get("success_pct"), _pct1), fmt_paper(get("time_h"), _hours2), calls, calls,
+                     f"{fr['value']} / {fr['n']}" if fr else NOT_PUBLISHED])
+        records.append({"features": f, "source": "paper", "configs": "C5", "runs": _paper_num(n, "n"),
+                        "success_pct_mean": _paper_num(get("success_pct")),
+                        "success_pct_std": _paper_num(get("success_pct"), "std"),
+                        "time_h_mean": _paper_num(get("time_h")), "labeller_calls_mean": _paper_num(get("api_calls")),
+                        "vlm_calls_mean": _paper_num(get("api_calls")), "froze": _paper_num(fr)})
+
     if rep or paper is not None:
-        for f in feats:
-            g = by_feat.get(f, [])
-            s, h = stat(g, lambda r: r.final_success), stat(g, lambda r: r.wall_h)
-            k, v = stat(g, lambda r: r.labeler_calls), stat(g, lambda r: r.vlm_calls)
-            froze = sum(r.freeze_step is not None for r in g)
-            cfgs = ", ".join(rundata.label_order(r.config_name for r in g)) or MISSING
-            row = [f, cfgs, str(len(g)), fmt_stat(s, fmt_pct), fmt_stat(h, fmt_hours), fmt_stat(k, fmt_int),
-                   fmt_stat(v, fmt_int), f"{froze} / {len(g)}" if g else MISSING]
-            if paper is not None:
-                row.insert(1, "ours")
-            rows.append(row)
-            records.append({"features": f, "source": "ours", "configs": cfgs, "runs": len(g),
-                            "success_pct_mean": _pct(s.mean), "success_pct_std": _pct(s.std), "success_n": s.n,
-                            "time_h_mean": h.mean, "time_h_std": h.std, "labeller_calls_mean": k.mean,
-                            "labeller_calls_std": k.std, "vlm_calls_mean": v.mean, "vlm_calls_std": v.std,
-                            "froze": froze if g else None})
-            if paper is not None and rundata.paper_entries(paper, "features", features=f):
-                get = lambda m, f=f: rundata.paper_value(paper, "features", m, features=f)  # noqa: E731
-                fr, n = get("froze_runs"), get("success_pct")
-                calls = fmt_paper(get("api_calls"), _thousands)
-                rows.append([f, "paper", "C5", str(n["n"]) if n and n.get("n") else NOT_PUBLISHED,
-                             fmt_paper(get("success_pct"), _pct1), fmt_paper(get("time_h"), _hours2), calls, calls,
-                             f"{fr['value']} / {fr['n']}" if fr else NOT_PUBLISHED])
-                records.append({"features": f, "source": "paper", "configs": "C5", "runs": _paper_num(n, "n"),
-                                "success_pct_mean": _paper_num(get("success_pct")),
-                                "success_pct_std": _paper_num(get("success_pct"), "std"),
-                                "time_h_mean": _paper_num(get("time_h")), "labeller_calls_mean": _paper_num(get("api_calls")),
-                                "vlm_calls_mean": _paper_num(get("api_calls")), "froze": _paper_num(fr)})
+        for base in bases:        # our groups of a feature (one per labeller), then the paper's row of it
+            for f in sorted(k for k, g in by_feat.items() if g[0].feature == base) or [base]:
+                ours_row(f, by_feat.get(f, []))
+            if paper is not None and rundata.paper_entries(paper, "features", features=base):
+                paper_row(base)
     notes = with_footnotes(incomplete_notes(by_feat, str, compare_counts=False)) + coverage_note(by_feat)
     if unknown:
         notes.append(f"{len(unknown)} representative-sampling run(s) do not record their features and are left out.")

@@ -669,6 +669,25 @@ def test_the_privileged_bound_is_never_pooled_with_learned_rewards(tmp_path):
     assert {r["config"] for r in curves if r["source"] == "ours"} == {"C5 [oracle]", "C5 [privileged progress]"}
 
 
+def test_the_feature_ablation_never_pools_labellers(tmp_path):
+    """Representative-sampling runs of one feature but different labellers are separate rows of
+    the feature table, the paper's row once after them; with one labeller the rows keep the
+    feature's plain name."""
+    m = [{"env_steps": 100, "wall_s": 10.0, "success": 1.0}]
+    rep = {"env": DRAWER, "config": "C5", "seed": 0, "labeler": "oracle", "num_envs": 50,
+           "sampling": "representative", "sample_features": "pixels", "feature_res": 16}
+    _hand_run(tmp_path / "noiseless", rep, [{**m[0], "success": 0.5}], {"complete": True})
+    _hand_run(tmp_path / "like", {**rep, "oracle_like": "gemma-3-12b"}, m, {"complete": True})
+    rows = {t.name: t for t in make_tables.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"),
+                                                 "--quiet"])}["features"].rows
+    names = [(r[0], r[1]) for r in rows]
+    assert names[:3] == [("16 px [oracle-like gemma-3-12b]", "ours"), ("16 px [oracle]", "ours"), ("16 px", "paper")]
+    assert rows[0][4] == "100.0 (n=1)" and rows[1][4] == "50.0 (n=1)"
+    alone = {t.name: t for t in make_tables.main(["--runs", str(tmp_path / "like"), "--out", str(tmp_path / "o2"),
+                                                  "--quiet"])}["features"].rows
+    assert [(r[0], r[1]) for r in alone[:2]] == [("16 px", "ours"), ("16 px", "paper")]
+
+
 def test_empty_results_directory_shows_the_paper(tmp_path):
     """What is committed before any study run: every table with the paper's numbers and our cells
     missing, every figure, and a README section that shows the figures."""
