@@ -459,7 +459,8 @@ def table_components(runs: list[Run], paper: dict | None = None) -> Table:
 
 def _card_sharing_note(runs: list[Run]) -> list[str]:
     """Which groups' hours include sharing the card with other runs (GPU processes time-slice a
-    card, so a run among k takes up to k times as long as alone)."""
+    card, and the runs of one train/group.py process take turns, so a run among k takes up to k
+    times as long as alone)."""
     parts = []
     for label, g in sorted(group([r for r in runs if r.device_type == "cuda"], lambda r: r.label).items()):
         counts = [r.runs_on_card for r in g]
@@ -470,14 +471,15 @@ def _card_sharing_note(runs: list[Run]) -> list[str]:
         shared = sorted({k for k in known if k > 1})
         text = f"{label}: {alone} of {len(g)} alone"
         if shared:
-            text += f", {len(known) - alone} sharing it ({'/'.join(map(str, shared))} processes at once)"
+            text += f", {len(known) - alone} sharing it ({'/'.join(map(str, shared))} runs at once)"
         if len(known) < len(g):
             text += f", {len(g) - len(known)} unknown"
         parts.append(text)
     if not parts:
         return []
     return ["Time on a GPU counts any sharing of the card: runs at once time-slice it, so the hours of runs that "
-            "shared it are longer than alone (rapid.py's `card_processes`, or as stated when collected). "
+            "shared it are longer than alone (rapid.py's `card_processes`, or as stated when collected, times "
+            "the runs of a train/group.py process). "
             + "; ".join(parts) + "."]
 
 

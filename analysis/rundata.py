@@ -233,14 +233,22 @@ class Run:
         return int(rec["max"]) if rec.get("samples") and _number(rec.get("max")) is not None else None
 
     @property
+    def group_size(self) -> int:
+        """How many runs made up the run's process (train/group.py: config.json ``group``), else 1."""
+        size = _number((self.config.get("group") or {}).get("size"))
+        return int(size) if size is not None else 1
+
+    @property
     def runs_on_card(self) -> int | None:
-        """How many processes shared the run's card (itself included): recorded, else as stated in
-        card.json (``collect_runs.py --runs-at-once``), else None (unknown; a CPU run: None)."""
+        """How many runs shared the run's card (itself included): the GPU processes on it,
+        recorded, else as stated in card.json (``collect_runs.py --runs-at-once``), times the
+        runs of the run's own process (``group_size``; other processes counted as groups of that
+        size); None when the processes are unknown (a CPU run: None)."""
         rec = self.card_processes_recorded
-        if rec is not None:
-            return rec
-        stated = _number((self.card or {}).get("processes_max"))
-        return int(stated) if stated is not None else None
+        if rec is None:
+            stated = _number((self.card or {}).get("processes_max"))
+            rec = int(stated) if stated is not None else None
+        return None if rec is None else rec * self.group_size
 
     @property
     def total_steps(self) -> float | None:

@@ -372,6 +372,17 @@ class FrankaVectorEnv(VectorEnv):
         root = np.random.SeedSequence(seed)
         self._rngs = [np.random.default_rng(s) for s in root.spawn(self.num_envs)]
 
+    def _seed_groups(self, seeds):
+        """``reset(options={"group_seeds": seeds})``: the envs split into ``len(seeds)`` equal
+        consecutive groups, group ``k`` seeded as a vector env of its size alone would be with
+        ``seeds[k]`` (train/group.py: several runs' envs in one batch, each run's initial states
+        those it would get alone)."""
+        seeds = [int(s) for s in seeds]
+        if not seeds or self.num_envs % len(seeds):
+            raise ValueError(f"group_seeds: {len(seeds)} groups do not split {self.num_envs} envs evenly")
+        size = self.num_envs // len(seeds)
+        self._rngs = [np.random.default_rng(s) for seed in seeds for s in np.random.SeedSequence(seed).spawn(size)]
+
     def _initial_state(self, d: mujoco.MjData, rng: np.random.Generator, nominal: bool = False) -> np.ndarray:
         """Put ``d`` in a fresh initial state drawn from the task's reset distribution (robot
         at ``home_qpos``, or near it with ``home_noise``; fingers open; objects placed, at their
@@ -425,10 +436,17 @@ class FrankaVectorEnv(VectorEnv):
 
     def reset(self, *, seed=None, options=None):
         """Reset every env (or, with ``options={"reset_mask": mask}``, the masked ones). With
-        the asynchronous action check, first waits for the check of earlier steps and raises
-        its ``ValueError`` if one was not finite."""
+        ``options={"group_seeds": [s0, s1, ...]}`` instead of ``seed``, the envs are seeded in
+        equal consecutive groups, each as an env of that size alone with its seed. With the
+        asynchronous action check, first waits for the check of earlier steps and raises its
+        ``ValueError`` if one was not finite."""
         self._raise_late_nan(wait=True)
-        if seed is not None or self._rngs is None:
+        group_seeds = None if options is None else options.get("group_seeds")
+        if group_seeds is not None:
+            if seed is not None:
+                raise TypeError("pass either seed or options['group_seeds'], not both")
+            self._seed_groups(group_seeds)
+        elif seed is not None or self._rngs is None:
             if isinstance(seed, (list, tuple, np.ndarray)):
                 raise TypeError("seed must be one int for the whole batch (envs get spawned seeds)")
             self._seed(seed)

@@ -954,12 +954,17 @@ def test_collect_runs_states_the_card_of_older_runs(runs_root, tmp_path):
     assert run.runs_on_card == 4 and run.card_processes_recorded is None
     tables = {t.name: t for t in make_tables.main(["--runs", str(to), "--out", str(tmp_path / "o"), "--quiet"])}
     note = next(n for n in tables["components"].notes if n.startswith("Time on a GPU"))
-    assert f"{run.label}: 0 of 1 alone, 1 sharing it (4 processes at once)" in note
+    assert f"{run.label}: 0 of 1 alone, 1 sharing it (4 runs at once)" in note
     # a run that counted it itself (summary.json card_processes) wins over any statement
     summ = json.loads((to / "a-s0" / "summary.json").read_text())
     (to / "a-s0" / "summary.json").write_text(json.dumps(dict(summ, card_processes={"samples": 12, "max": 1,
                                                                                       "mean": 1.0, "every_s": 30})))
     assert rundata.load_run(to / "a-s0").runs_on_card == 1
+    # a member of a train/group.py process of three: one process on the card, three runs
+    conf = json.loads((to / "a-s0" / "config.json").read_text())
+    (to / "a-s0" / "config.json").write_text(json.dumps(dict(conf, group={"size": 3, "index": 0})))
+    grouped = rundata.load_run(to / "a-s0")
+    assert grouped.group_size == 3 and grouped.runs_on_card == 3
 
 
 def test_wall_clock_figures_name_the_card(runs_root, tmp_path):

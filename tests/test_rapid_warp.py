@@ -65,3 +65,28 @@ def test_privileged_on_warp_cpu_draws_nothing(tmp_path):
     idx = buf.stored_indices()
     expect = buf.progress[idx] + 0.5 * buf.success[idx].float()
     torch.testing.assert_close(buf.reward[idx], expect)
+
+
+def test_group_on_warp_cpu(tmp_path):
+    """train/group.py on the device path: two C5 members' training envs one warp batch of 4
+    worlds (actions joined as tensors, each member's rows copied out of the batch's tensors,
+    frames rendered once per step for both); each member labels, trains and evaluates as alone."""
+    import group
+
+    tiny = ["--env", "FrankaPushButton-v0", "--config", "C5", "--backend", "warp", "--device", "cpu",
+            "--num-envs", "2", "--total-steps", "300", "--seed-steps", "100", "--query-every", "100",
+            "--pairs-per-round", "6", "--candidates", "200", "--pool-size", "12", "--anchors", "64",
+            "--eval-every", "300", "--eval-episodes", "2", "--eval-envs", "2", "--batch-size", "32",
+            "--hidden", "32", "--first-updates", "4", "--update-cap", "4", "--replay-capacity", "1000",
+            "--reward-epochs", "1", "--no-progress-bar", "--no-tensorboard"]
+    results = group.main(["--run", f"--seed 0 --run-dir {tmp_path / 'a'}",
+                          "--run", f"--seed 1 --run-dir {tmp_path / 'b'}", "--", *tiny])
+    assert group.group_exit_code(results) == 0
+    for r, name in zip(results, "ab"):
+        assert r["complete"] and r["env_steps"] == 300 and r["backend"] == "warp"
+        assert r["label_rounds"] == 3 and r["labels"] == 18 and r["group"]["envs_in_batch"] == 4
+        with np.load(tmp_path / name / "labels" / "round_0000.npz") as z:
+            assert z["images_a"].shape == (6, 128, 128, 3) and z["images_a"].std() > 1.0
+    with np.load(tmp_path / "a" / "labels" / "round_0000.npz") as a, \
+            np.load(tmp_path / "b" / "labels" / "round_0000.npz") as b:
+        assert not np.array_equal(a["images_a"], b["images_a"])     # each member its own worlds

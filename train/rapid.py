@@ -96,23 +96,33 @@ def parse_args(argv=None) -> argparse.Namespace:
     return rapid_config.parse_args(argv, build_parser())
 
 
+def speed_config(args: argparse.Namespace, device: torch.device, speed: dict | None = None) -> SpeedConfig:
+    """The run's speed switches: the device's defaults, ``--fast-numerics`` / ``--fast-schedule``,
+    the flags that set one field (``--async-labels``, ``--stage-transitions``), then ``speed``."""
+    speed = dict(speed or {})
+    if getattr(args, "async_labels", None) is not None:     # --async-labels / --no-async-labels
+        speed.setdefault("async_labels", bool(args.async_labels))
+    if getattr(args, "stage_transitions", None) is not None:
+        speed.setdefault("stage_transitions", int(args.stage_transitions))
+    return SpeedConfig.for_device(device, args.fast_numerics, args.fast_schedule, **speed)
+
+
 # --------------------------------------------------------------------------------------------
 # the trainer
 # --------------------------------------------------------------------------------------------
 class Trainer:
-    def __init__(self, args: argparse.Namespace, speed: dict | None = None):
+    def __init__(self, args: argparse.Namespace, speed: dict | None = None, env=None, group: dict | None = None):
         """``speed``: SpeedConfig fields to set beyond ``--fast-numerics`` / ``--fast-schedule``
-        (train/bench.py's ``--speed``, ``--sync-timers``, ``--profile-steps``)."""
+        (train/bench.py's ``--speed``, ``--sync-timers``, ``--profile-steps``). ``env``: the
+        training envs to use instead of building them (train/group.py: a member's slice of a
+        shared batch; ``--num-envs`` of them), with ``group`` (size, index, members) recorded in
+        config.json and summary.json."""
         self.args = args
+        self.group = group
         self.device = common.resolve_device(args.device)
         self.backend = common.resolve_backend(args.backend, self.device)
         common.set_threads(args.threads)
-        speed = dict(speed or {})
-        if getattr(args, "async_labels", None) is not None:     # --async-labels / --no-async-labels
-            speed.setdefault("async_labels", bool(args.async_labels))
-        if getattr(args, "stage_transitions", None) is not None:
-            speed.setdefault("stage_transitions", int(args.stage_transitions))
-        self.speed = SpeedConfig.for_device(self.device, args.fast_numerics, args.fast_schedule, **speed)
+        self.speed = speed_config(args, self.device, speed)
         fast.apply_process_settings(self.speed, self.device)
         self.rng = common.seed_everything(args.seed)
         self.resuming = args.resume is not None
@@ -132,7 +142,7 @@ class Trainer:
                                          else f"learned from {args.labeler} preferences"),
                           scene=scene_record(args), speed=self.speed.record(),
                           script="train/rapid.py",
-                          pool=args.sampling, **common.code_version())
+                          pool=args.sampling, **({"group": group} if group else {}), **common.code_version())
             key = os.environ.get(getattr(args, "api_key_env", "") or "", "")
             self.run.write_json("config.json", common.strip_secrets(config, (key,)))
 
@@ -142,9 +152,14 @@ class Trainer:
         self.streams = fast.Streams(self.device, self.speed)
         scene = scene_from_args(args)
         self.uses_images = not self.privileged
-        self.env = make_vec_env(args.env, args.num_envs, render=self.uses_images, image_size=IMAGE_SIZE,
-                                backend=self.backend, device=self.device, stream_priority=self.streams.env_priority,
-                                scene=scene)
+        if env is not None:
+            if env.num_envs != args.num_envs:
+                raise ValueError(f"the given env has {env.num_envs} envs, --num-envs says {args.num_envs}")
+            self.env = env
+        else:
+            self.env = make_vec_env(args.env, args.num_envs, render=self.uses_images, image_size=IMAGE_SIZE,
+                                    backend=self.backend, device=self.device,
+                                    stream_priority=self.streams.env_priority, scene=scene)
         self.eval_env = make_vec_env(args.env, max(1, min(args.eval_envs, args.eval_episodes)),
                                      backend=self.backend, device=self.device, scene=scene)
         self.goal_phrase = getattr(self.env.unwrapped, "goal_phrase", args.env)
@@ -291,7 +306,8 @@ class Trainer:
         self.run.rewrite_jsonl("metrics.jsonl", metrics)
         self.run.append_jsonl("events.jsonl", {"event": "resume", "env_steps": self.env_steps,
                                                "rounds_done": self.rounds_done, "buffer_restored": len(self.buffer),
-                                               "labeler_calls_before": self.calls_before, "time": time.time()})
+                                               "labeler_calls_before": self.calls_before, "time": time.time(),
+                                               **({"group": self.group} if self.group else {})})
 
     # -- labelling
     def label_round(self) -> None:
@@ -679,6 +695,7 @@ class Trainer:
                 if self.stopped_reason is not None:
                     break
                 self.evaluation_due(bar)
+            self.release_env()
             self.collect_round(wait=True)      # a round still in flight: its answers are paid for, keep them
             self.join_reward()                 # and its reward update
             self.flush_stage()                 # the staged transitions into the buffer
@@ -697,6 +714,13 @@ class Trainer:
             self.logger.close()
         return self.end()
 
+    def release_env(self) -> None:
+        """The loop steps the training envs no more: a member of a group (train/group.py) tells
+        its shared batch, so that the others stop waiting for it."""
+        release = getattr(self.env, "release", None)
+        if release is not None:
+            release()
+
     def begin(self):
         """Before the first iteration: restore a resumed run, open the logs, reset the envs."""
         a = self.args
@@ -705,7 +729,8 @@ class Trainer:
             self.load_checkpoint()
         else:
             self.run.append_jsonl("events.jsonl", {"event": "start", "time": time.time(), "env": a.env,
-                                                   "num_envs": a.num_envs, "goal_phrase": self.goal_phrase})
+                                                   "num_envs": a.num_envs, "goal_phrase": self.goal_phrase,
+                                                   **({"group": self.group} if self.group else {})})
         self.logger = common.ScalarLogger(self.run.path, enabled=a.tensorboard)
         if self.device.type == "cuda":
             self.card_share = common.CardShare.of(self.device)
@@ -891,6 +916,7 @@ class Trainer:
             # CUDA: loop iterations the GPU was behind the host at (null on the CPU; see QueueDepth)
             "gpu_queue": self.gpu_queue.stats(),
             "card_processes": None if self.card_share is None else self.card_share.stats(),
+            **({"group": self.group} if self.group else {}),
             "labeler_stats": self.labeler.stats(),
         }
 

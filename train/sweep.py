@@ -5,6 +5,7 @@
     python train/sweep.py --tasks FrankaSoccer-v0 --configs C3 C5 --seeds 0 --jobs 2
     python train/sweep.py --slurm                            # write runs/sweep/sweep.sbatch (a job array)
     python train/sweep.py -- --total-steps 200000            # flags after '--' go to every rapid.py run
+    python train/sweep.py --configs C5 --seeds 0 1 2 --together 3   # a task's three runs in one process
 
 The grid: 5 tasks x 3 seeds x 9 configurations = 135 runs. The configurations are the presets of
 rapid.py (C1, C2, C3, C4, C5, C3-two) and three variants of C5 with other pool features:
@@ -28,6 +29,12 @@ the same command again to resume those.
 Local runs: a queue, ``--jobs`` runs at a time (default: one per visible GPU, each pinned with
 CUDA_VISIBLE_DEVICES and ``--device cuda``; one on a machine without a GPU). stdout/stderr of a run
 go to ``<root>/logs/<task>-<name>-s<seed>.log``.
+
+``--together K``: up to K runs of one task with the same env count (in the order above) go to
+one process, ``train/group.py``, which steps their training envs as one batch (on a
+GPU one physics launch and one render for all of them; each run keeps everything else its own).
+The skip / resume / restart rules apply to each member; the group's log is
+``<root>/logs/group-<first run>-x<K>.log``.
 
 SLURM: ``--slurm`` writes ``<root>/sweep.sbatch``, an array job with one task per selected run; each
 task calls ``sweep.py --run-index $SLURM_ARRAY_TASK_ID`` with the same filters, which applies the
@@ -148,6 +155,80 @@ def execute(run: Run, root: pathlib.Path, extra: list[str], env: dict | None = N
     return state, proc.returncode
 
 
+def member_argv(run: Run, root: pathlib.Path, extra: list[str], state: str) -> list[str]:
+    """``run``'s rapid.py flags (its command without python and the script)."""
+    return command(run, root, extra, python="python", state=state, script="rapid.py")[2:]
+
+
+def groups(runs: list[Run], root: pathlib.Path, extra: list[str], size: int) -> list[list[Run]]:
+    """``runs`` in groups of at most ``size`` (``--together``): runs of one task and env count go
+    together, each joining the earliest such group with room, so groups are in the order of their
+    first run."""
+    import rapid_config   # the presets' env counts (imports torch, so only here)
+
+    out: list[list[Run]] = []
+    open_group: dict = {}
+    for r in runs:
+        key = (r.task, rapid_config.parse_args(member_argv(r, root, extra, "new")).num_envs)
+        g = open_group.get(key)
+        if g is None or len(g) >= size:
+            g = open_group[key] = []
+            out.append(g)
+        g.append(r)
+    return out
+
+
+def execute_group(members: list[Run], root: pathlib.Path, extra: list[str], env: dict | None = None,
+                  runner=None, stall_s: float | None = None) -> dict:
+    """The skip / resume / restart rules for each member, then the ones left in one
+    ``train/group.py`` process. Returns {label: (state, returncode)}: a member's own exit code
+    (its summary.json) where it wrote one, else the group's."""
+    if len(members) == 1:
+        return {members[0].label: execute(members[0], root, extra, env=env, runner=runner)}
+    runner = runner or subprocess.run
+    out, todo = {}, []
+    for r in members:
+        path = run_dir(root, r)
+        state = state_of(path)
+        if state == "done":
+            out[r.label] = (state, None)
+            continue
+        if state == "failed":
+            stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+            path.rename(path.with_name(f"{path.name}.failed-{stamp}"))
+        todo.append((r, "resume" if state == "resume" else "new"))
+    if not todo:
+        return out
+    if len(todo) == 1:
+        r = todo[0][0]
+        out[r.label] = execute(r, root, extra, env=env, runner=runner)
+        return out
+    cmd = [sys.executable, str(TRAIN_DIR / "group.py")] + ([] if stall_s is None else ["--stall-s", f"{stall_s:g}"])
+    for r, state in todo:
+        cmd += ["--run", shlex.join(member_argv(r, root, extra, state))]
+    logs = pathlib.Path(root) / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    name = f"group-{todo[0][0].label}-x{len(todo)}.log"
+    for r, state in todo:
+        with open(logs / f"{r.label}.log", "a") as log:
+            log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} {state}: in a group of {len(todo)}, log {name}\n")
+    began = time.time()
+    with open(logs / name, "a") as log:
+        log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')}: {shlex.join(cmd)}\n")
+        log.flush()
+        proc = runner(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+    for r, state in todo:
+        summary = run_dir(root, r) / "summary.json"
+        rc = proc.returncode
+        try:
+            if summary.stat().st_mtime >= began:
+                rc = int(json.loads(summary.read_text()).get("exit_code") or 0)
+        except (OSError, ValueError):
+            pass
+        out[r.label] = (state, rc)
+    return out
+
+
 def stopped_early(returncode: int | None) -> bool:
     """A run that stopped before its last step but left a checkpoint (--max-wall-s, the labeller,
     SIGTERM / Ctrl-C): the sweep run again resumes it. Any other non-zero code is a failure."""
@@ -178,15 +259,16 @@ def visible_gpus() -> list[str]:
 
 
 def run_queue(runs: list[Run], root: pathlib.Path, extra: list[str], jobs: int | None = None,
-              gpus: list[str] | None = None, runner=None) -> dict:
-    """Run ``runs`` from a queue: one worker per GPU (pinned), or ``jobs`` CPU workers."""
+              gpus: list[str] | None = None, runner=None, together: int = 1, stall_s: float | None = None) -> dict:
+    """Run ``runs`` from a queue: one worker per GPU (pinned), or ``jobs`` CPU workers; with
+    ``together`` > 1 each queue entry is a group of runs for one process (``groups``)."""
     gpus = visible_gpus() if gpus is None else gpus
     slots = gpus if gpus else [None] * max(1, jobs or 1)
     if gpus and jobs:
         slots = [gpus[i % len(gpus)] for i in range(jobs)]
     todo: queue.Queue = queue.Queue()
-    for r in runs:
-        todo.put(r)
+    for g in (groups(runs, root, extra, together) if together > 1 else [[r] for r in runs]):
+        todo.put(g)
     results: dict = {}
     lock = threading.Lock()
 
@@ -201,13 +283,14 @@ def run_queue(runs: list[Run], root: pathlib.Path, extra: list[str], jobs: int |
             more += ["--device", "cpu"]
         while True:
             try:
-                r = todo.get_nowait()
+                members = todo.get_nowait()
             except queue.Empty:
                 return
-            state, rc = execute(r, root, more, env=env, runner=runner)
-            with lock:
-                results[r.label] = {"state": state, "returncode": rc, "gpu": gpu}
-                print(f"{r.label}: {outcome(state, rc)}", flush=True)
+            for label, (state, rc) in execute_group(members, root, more, env=env, runner=runner,
+                                                        stall_s=stall_s).items():
+                with lock:
+                    results[label] = {"state": state, "returncode": rc, "gpu": gpu}
+                    print(f"{label}: {outcome(state, rc)}", flush=True)
 
     threads = [threading.Thread(target=worker, args=(g,), daemon=True) for g in slots]
     for t in threads:
@@ -244,6 +327,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", nargs="+", type=int, default=None, metavar="SEED", help="subset of seeds (default 0 1 2)")
     p.add_argument("--dry-run", action="store_true", help="print the commands (with their state) and exit")
     p.add_argument("--jobs", type=int, default=None, help="runs at a time (default: one per GPU, else 1)")
+    p.add_argument("--together", type=int, default=1, metavar="K",
+                   help="up to K runs of one task in one process (train/group.py: their envs one batch)")
+    p.add_argument("--stall-s", type=float, default=None, metavar="S",
+                   help="with --together: group.py --stall-s (a group whose batch stands still S seconds exits)")
     p.add_argument("--slurm", action="store_true", help="write <root>/sweep.sbatch (a job array) instead of running")
     p.add_argument("--partition", default=None, help="SLURM partition")
     p.add_argument("--time-limit", default="24:00:00", help="SLURM time limit per run")
@@ -265,12 +352,21 @@ def main(argv=None) -> dict | list:
         if values:
             filters += [flag, *map(str, values)]
 
+    if args.together < 1:
+        raise SystemExit("--together must be >= 1")
     if args.dry_run:
         lines = []
-        for r in runs:
-            state = state_of(run_dir(root, r))
-            script = os.path.relpath(TRAIN_DIR / "rapid.py")
-            lines.append(f"[{state}] " + shlex.join(command(r, root, extra, python="python", state=state, script=script)))
+        for members in (groups(runs, root, extra, args.together) if args.together > 1 else [[r] for r in runs]):
+            states = [state_of(run_dir(root, r)) for r in members]
+            if len(members) == 1:
+                script = os.path.relpath(TRAIN_DIR / "rapid.py")
+                lines.append(f"[{states[0]}] " + shlex.join(command(members[0], root, extra, python="python",
+                                                                      state=states[0], script=script)))
+                continue
+            cmd = ["python", os.path.relpath(TRAIN_DIR / "group.py")]
+            for r, state in zip(members, states):
+                cmd += ["--run", shlex.join(member_argv(r, root, extra, state))]
+            lines.append(f"[{' '.join(states)}] " + shlex.join(cmd))
         print("\n".join(lines))
         print(f"# {len(runs)} runs", file=sys.stderr)
         return lines
@@ -290,7 +386,7 @@ def main(argv=None) -> dict | list:
         if rc:
             raise SystemExit(rc)
         return {r.label: {"state": state, "returncode": rc}}
-    results = run_queue(runs, root, extra, jobs=args.jobs)
+    results = run_queue(runs, root, extra, jobs=args.jobs, together=args.together, stall_s=args.stall_s)
     stopped = [k for k, v in results.items() if stopped_early(v["returncode"])]
     failed = [k for k, v in results.items() if v["returncode"] and k not in stopped]
     print(f"{len(results)} runs: {sum(v['state'] == 'done' for v in results.values())} already done, "
