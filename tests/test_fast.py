@@ -218,3 +218,17 @@ def test_bench_speed_settings_are_typed_and_checked():
     for bad in (["tf16=true"], ["tf32"], ["tf32=maybe"], ["compile_mode=fastest"]):
         with pytest.raises((SystemExit, ValueError)):
             bench.speed_overrides(bad)
+
+
+def test_allow_recompiles_scales_dynamos_limits_and_never_lowers_them(monkeypatch):
+    import torch._dynamo.config as dynamo
+    names = [n for n in ("recompile_limit", "cache_size_limit", "accumulated_recompile_limit") if hasattr(dynamo, n)]
+    assert names, "this torch has none of dynamo's recompile limits"
+    for n in names:
+        monkeypatch.setattr(dynamo, n, 8 if n != "accumulated_recompile_limit" else 256)
+    fast.allow_recompiles(4)
+    assert dynamo.recompile_limit == 32 if hasattr(dynamo, "recompile_limit") else True
+    assert all(getattr(dynamo, n) >= 32 for n in names)
+    high = {n: getattr(dynamo, n) for n in names}
+    fast.allow_recompiles(1)        # a later, smaller group keeps what is already allowed
+    assert {n: getattr(dynamo, n) for n in names} == high

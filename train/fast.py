@@ -265,6 +265,17 @@ def compile_fn(fn, speed: SpeedConfig, elementwise: bool = False):
     return torch.compile(fn, **kw)
 
 
+def allow_recompiles(copies: int) -> None:
+    """Let torch.compile keep ``copies`` times its default number of compiled versions of a
+    function. A compiled bound method (the SAC losses) is guarded on its object, so every
+    further SAC instance in a process (``train/group.py``'s members) compiles it once more; past
+    dynamo's limit (8 versions) it would silently fall back to eager for the rest of the run."""
+    import torch._dynamo.config as dynamo
+    for name, default in (("recompile_limit", 8), ("cache_size_limit", 8), ("accumulated_recompile_limit", 256)):
+        if hasattr(dynamo, name):
+            setattr(dynamo, name, max(int(getattr(dynamo, name)), default * int(copies)))
+
+
 def adam(params, lr: float, device: torch.device | str, compiled_step: bool = False) -> torch.optim.Adam:
     """Adam as the training scripts use it. On CUDA capturable (the step count lives on the
     device, so a CUDA graph can replay the step) and fused (one kernel for all parameters); when

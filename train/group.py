@@ -379,6 +379,7 @@ class Group:
         backend = common.resolve_backend(first.backend, self.device)
         k, n = len(members), first.num_envs
         self.turns = Turns(k, own_random_streams=self.device.type == "cpu")
+        fast.allow_recompiles(k)    # where torch.compile runs, each member's SAC compiles its losses once more
         images = any(a.reward != "privileged" for a in members)
         priority = fast.Streams(self.device, rapid.speed_config(first, self.device, speed)).env_priority
         env = make_vec_env(first.env, k * n, render=images, image_size=IMAGE_SIZE, backend=backend,
