@@ -220,15 +220,18 @@ def test_bench_speed_settings_are_typed_and_checked():
             bench.speed_overrides(bad)
 
 
-def test_allow_recompiles_scales_dynamos_limits_and_never_lowers_them(monkeypatch):
+def test_allow_recompiles_scales_dynamos_limits_and_never_lowers_them():
     import torch._dynamo.config as dynamo
     names = [n for n in ("recompile_limit", "cache_size_limit", "accumulated_recompile_limit") if hasattr(dynamo, n)]
-    assert names, "this torch has none of dynamo's recompile limits"
-    for n in names:
-        monkeypatch.setattr(dynamo, n, 8 if n != "accumulated_recompile_limit" else 256)
-    fast.allow_recompiles(4)
-    assert dynamo.recompile_limit == 32 if hasattr(dynamo, "recompile_limit") else True
-    assert all(getattr(dynamo, n) >= 32 for n in names)
-    high = {n: getattr(dynamo, n) for n in names}
-    fast.allow_recompiles(1)        # a later, smaller group keeps what is already allowed
-    assert {n: getattr(dynamo, n) for n in names} == high
+    assert "recompile_limit" in names or "cache_size_limit" in names
+    saved = {n: getattr(dynamo, n) for n in names}
+    try:      # plain setattr both ways: deleting a dynamo setting (monkeypatch's undo) hides it
+        for n in names:
+            setattr(dynamo, n, 256 if n == "accumulated_recompile_limit" else 8)
+        fast.allow_recompiles(4)
+        assert all(getattr(dynamo, n) == (1024 if n == "accumulated_recompile_limit" else 32) for n in names)
+        fast.allow_recompiles(1)    # a later, smaller group keeps what is already allowed
+        assert all(getattr(dynamo, n) == (1024 if n == "accumulated_recompile_limit" else 32) for n in names)
+    finally:
+        for n, v in saved.items():
+            setattr(dynamo, n, v)
