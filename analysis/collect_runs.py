@@ -35,11 +35,13 @@ def _identity(config: dict | None) -> tuple:
 
 
 def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: bool = False,
-            card: str | None = None, runs_at_once: int | None = None) -> dict:
+            card: str | None = None, runs_at_once: int | None = None, group_members: int | None = None) -> dict:
     """Copy the small files of the runs under ``roots`` to ``to``; returns what was done. ``card``:
     the card the runs ran on, written to ``card.json`` beside those whose config.json predates
     ``device_name`` (a run that names another card is an error); ``runs_at_once``: how many runs
-    shared that card, for runs whose summary.json does not count it (``card_processes``)."""
+    shared that card, for runs whose summary.json does not count it (``card_processes``);
+    ``group_members``: how many members of a train/group.py process really stepped together, for
+    members whose summary.json does not count it (``group.members_stepping_mean``)."""
     to = pathlib.Path(to)
     done = {"copied": [], "skipped_incomplete": [], "unchanged": []}
     to_resolved = to.resolve()
@@ -66,8 +68,12 @@ def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: 
                 stated["device_name"] = card
         if runs_at_once is not None and run.card_processes_recorded is None:
             stated["processes_max"] = int(runs_at_once)
+        if (group_members is not None and run.config.get("group")
+                and ((run.summary or {}).get("group") or {}).get("members_stepping_mean") is None):
+            stated["group_members"] = int(group_members)
         if stated:
-            stated["stated"] = ("given to collect_runs.py (--card, --runs-at-once) when the run was collected; "
+            stated["stated"] = ("given to collect_runs.py (--card, --runs-at-once, --group-members) when the run "
+                                "was collected; "
                                 "the run's own files do not record it")
         else:
             stated = None
@@ -98,9 +104,15 @@ def main(argv=None) -> dict:
     p.add_argument("--runs-at-once", type=int, default=None,
                    help="how many runs shared the card, for runs whose summary.json does not count it "
                         "(card_processes, runs since 2026-12-24): written to card.json")
+    p.add_argument("--group-members", type=int, default=None,
+                   help="for members of a train/group.py process whose summary.json does not count the members "
+                        "that stepped beside them (group.members_stepping_mean, runs since 2026-12-24b): how many "
+                        "did, e.g. 1 when the others failed at once; written to card.json")
     args = p.parse_args(argv)
+    if args.group_members is not None and args.group_members < 1:
+        p.error("--group-members counts the run itself: 1 or more")
     done = collect(args.roots, pathlib.Path(args.to), args.include_incomplete, args.dry_run, args.card,
-                   args.runs_at_once)
+                   args.runs_at_once, args.group_members)
     verb = "would copy" if args.dry_run else "copied"
     for line in done["copied"]:
         print(f"{verb} {line}")

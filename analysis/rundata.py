@@ -234,7 +234,15 @@ class Run:
 
     @property
     def group_size(self) -> int:
-        """How many runs made up the run's process (train/group.py: config.json ``group``), else 1."""
+        """How many runs made up the run's process (train/group.py), else 1: the members that
+        stepped beside it on average (summary.json ``group.members_stepping_mean``, rounded; less
+        than the group's size once members left; or as stated when collected, card.json
+        ``group_members``), else the group's size (config.json ``group``)."""
+        share = _number(((self.summary or {}).get("group") or {}).get("members_stepping_mean"))
+        if share is None:      # stated when collected (collect_runs.py --group-members)
+            share = _number((self.card or {}).get("group_members"))
+        if share is not None:
+            return max(1, int(share + 0.5))
         size = _number((self.config.get("group") or {}).get("size"))
         return int(size) if size is not None else 1
 

@@ -965,6 +965,24 @@ def test_collect_runs_states_the_card_of_older_runs(runs_root, tmp_path):
     (to / "a-s0" / "config.json").write_text(json.dumps(dict(conf, group={"size": 3, "index": 0})))
     grouped = rundata.load_run(to / "a-s0")
     assert grouped.group_size == 3 and grouped.runs_on_card == 3
+    # ... whose summary counts who stepped beside it: the others left early (one at once), so it
+    # mostly ran alone; the measured share wins over the group's size
+    summ = json.loads((to / "a-s0" / "summary.json").read_text())
+    for share, runs in ((1.337, 1), (2.01, 2), (3.0, 3)):
+        (to / "a-s0" / "summary.json").write_text(json.dumps(dict(summ, group={
+            "size": 3, "index": 0, "batch_calls": 303, "members_stepping_mean": share})))
+        assert rundata.load_run(to / "a-s0").runs_on_card == runs
+    # a member whose summary predates that count: stated when collected (its partners failed at once)
+    src_conf = json.loads((src / "a-s0" / "config.json").read_text())
+    (src / "a-s0" / "config.json").write_text(json.dumps(dict(src_conf, group={"size": 2, "index": 0})))
+    (src / "a-s0" / "summary.json").write_text(json.dumps(dict(summ, card_processes={"samples": 9, "max": 1})))
+    collect_runs.main([str(src), "--to", str(tmp_path / "g"), "--card", "NVIDIA H100 80GB HBM3"])
+    assert rundata.load_run(tmp_path / "g" / "a-s0").runs_on_card == 2      # the group's size
+    collect_runs.main([str(src), "--to", str(tmp_path / "g"), "--card", "NVIDIA H100 80GB HBM3", "--group-members", "1"])
+    assert json.loads((tmp_path / "g" / "a-s0" / "card.json").read_text())["group_members"] == 1
+    assert rundata.load_run(tmp_path / "g" / "a-s0").runs_on_card == 1
+    with pytest.raises(SystemExit):
+        collect_runs.main([str(src), "--to", str(tmp_path / "g"), "--group-members", "0"])
 
 
 def test_wall_clock_figures_name_the_card(runs_root, tmp_path):

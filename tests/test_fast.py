@@ -235,3 +235,46 @@ def test_allow_recompiles_scales_dynamos_limits_and_never_lowers_them():
     finally:
         for n, v in saved.items():
             setattr(dynamo, n, v)
+
+
+def test_prepare_thread_gives_a_thread_its_own_cuda_graph_managers(monkeypatch):
+    """Torch before 2.12 found inductor's CUDA-graph managers only in the thread that imported
+    them: a compiled optimiser step in a group member's thread failed an assertion (H200, torch
+    2.11). Here that older lookup stands in for torch's own: without prepare_thread a new thread
+    fails it, with it the thread gets managers of its own (not the main thread's), and a thread
+    that has them already is left alone."""
+    import threading
+
+    from torch._inductor import cudagraph_trees as trees
+
+    def lookup_without_set_up(local, name):     # the pre-2.12 rule: the attribute or the C TLS key
+        if hasattr(local, name):
+            return getattr(local, name)
+        assert torch._C._is_key_in_tls(name)
+        return torch._C._get_obj_in_tls(name)
+
+    monkeypatch.setattr(trees, "get_obj", lookup_without_set_up)
+    main_containers = lookup_without_set_up(trees.local, "tree_manager_containers")
+    seen = {}
+
+    def member(prepare: bool):
+        try:
+            seen["prepared"] = fast.prepare_thread() if prepare else None
+            seen["containers"] = trees.get_obj(trees.local, "tree_manager_containers")
+            seen["lock"] = trees.get_obj(trees.local, "tree_manager_locks")[0]
+            seen["again"] = fast.prepare_thread()
+        except AssertionError as exc:
+            seen["error"] = exc
+
+    for prepare in (False, True):
+        seen.clear()
+        th = threading.Thread(target=member, args=(prepare,))
+        th.start()
+        th.join()
+        if not prepare:
+            assert "error" in seen          # what a member's thread met before the fix
+        else:
+            assert "error" not in seen and seen["prepared"] is True and seen["again"] is False
+            assert seen["containers"] is not main_containers and seen["containers"] == {}
+            assert hasattr(seen["lock"], "acquire")
+    assert fast.prepare_thread() is False   # the main thread has them from the import

@@ -106,6 +106,14 @@ def test_a_member_that_ends_early_leaves_and_the_others_go_on(tmp_path):
     assert [r["exit_code"] for r in results] == [0, 0, 3] and group.group_exit_code(results) == 3
     assert records(tmp_path / "long") == records(tmp_path / "alone")
     assert (tmp_path / "stopped" / "checkpoint.pt").exists()
+    # summary.json counts who really stepped beside each member: all three at the first call (the
+    # reset), then two until the short one left, then the long one alone
+    share = [json.loads((tmp_path / d / "summary.json").read_text())["group"] for d in ("long", "short", "stopped")]
+    c_long, c_short, c_stop = (g["batch_calls"] for g in share)
+    assert c_stop == 1 and c_stop < c_short < c_long
+    expect = lambda c: round((3 * c_stop + 2 * (min(c, c_short) - c_stop) + max(c - c_short, 0)) / c, 3)  # noqa: E731
+    assert [g["members_stepping_mean"] for g in share] == [expect(c_long), expect(c_short), 3.0]
+    assert all(g["size"] == 3 for g in share)
 
     results = group.main(["--run", f"--resume {tmp_path / 'stopped'} --max-wall-s 600",
                           "--run", " ".join(PRIVILEGED) + f" --seed 6 --run-dir {tmp_path / 'fresh'}"])

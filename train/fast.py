@@ -33,6 +33,7 @@ import contextlib
 import dataclasses
 import gzip
 import shutil
+import threading
 import time
 
 import torch
@@ -274,6 +275,31 @@ def allow_recompiles(copies: int) -> None:
     for name, default in (("recompile_limit", 8), ("cache_size_limit", 8), ("accumulated_recompile_limit", 256)):
         if hasattr(dynamo, name):
             setattr(dynamo, name, max(int(getattr(dynamo, name)), default * int(copies)))
+
+
+def prepare_thread() -> bool:
+    """Make torch.compile usable on CUDA in the calling thread (``train/group.py`` runs each
+    member's loop in a thread of its own). Inductor keeps its CUDA-graph tree managers in
+    thread-local storage; torch releases before 2.12 set that storage up only in the thread that
+    first imported ``torch._inductor.cudagraph_trees`` (and the autograd threads it starts), so a
+    compiled optimiser step in any other thread failed an assertion on its first call (seen on
+    an H200 with torch 2.11, 2026-12-24: the second member of a group died at its first SAC
+    update). This gives the calling thread managers of its own, as newer torch does by itself
+    and as a process of its own would have. Returns whether it set anything up (False: the
+    thread had them already, or inductor is not available)."""
+    try:
+        from torch._inductor import cudagraph_trees as trees
+    except Exception:  # noqa: BLE001 -- a torch without inductor: nothing to prepare
+        return False
+    local = trees.local
+    if hasattr(local, "tree_manager_containers") or torch._C._is_key_in_tls("tree_manager_containers"):
+        return False
+    local.tree_manager_containers = {}
+    local.tree_manager_locks = collections.defaultdict(threading.Lock)
+    # what the thread's autograd threads copy from it
+    torch._C._stash_obj_in_tls("tree_manager_containers", local.tree_manager_containers)
+    torch._C._stash_obj_in_tls("tree_manager_locks", local.tree_manager_locks)
+    return True
 
 
 def adam(params, lr: float, device: torch.device | str, compiled_step: bool = False) -> torch.optim.Adam:

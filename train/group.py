@@ -30,7 +30,9 @@ What a group needs of its members (checked before anything starts): the same tas
 counts, lengths, configurations and stops may differ: a member whose loop ends (its last step,
 ``--max-wall-s``, a labeller that stopped it, an error) stops waiting for the others and the others
 go on without it (its worlds are then stepped with zero actions). ``config.json`` records the group
-(``group``: size, this member's index, the members' run directories). ``wall_s`` and the timers of
+(``group``: size, this member's index, the members' run directories); ``summary.json``'s ``group``
+adds ``members_stepping_mean``, how many members took part in this member's batch steps on average
+(the size while none has left; analysis/ counts it as the runs that shared the card). ``wall_s`` and the timers of
 a member count the group's wall clock: K runs were made in that time.
 
 The exit code is 0 when every member reached its last step, else the first non-zero exit code of
@@ -202,6 +204,9 @@ class SharedEnv:
         self.result_event = None
         self.fill = None           # the actions of members that left: zeros
         self.once: dict = {}       # per step: frames, visible state
+        # per member: the batch calls it took part in, and the members taking part summed over them
+        self.calls = [0] * self.members
+        self.company = [0] * self.members
 
     def rows(self, k: int, value):
         return _rows(value, k * self.per_member, (k + 1) * self.per_member, self.total)
@@ -221,6 +226,14 @@ class SharedEnv:
             result, event = self.result, self.result_event
         _wait(event)                  # the copies of this member's rows: after the batch's step
         return self.rows(k, result)
+
+    def stats(self, k: int) -> dict:
+        """Member ``k``'s share of the batch so far: ``batch_calls`` (resets and steps it took
+        part in) and ``members_stepping_mean``, how many members (itself included) took part in
+        them on average: the runs that really shared the card with it, which is less than the
+        group's size once members have left (ended early or failed)."""
+        n = self.calls[k]
+        return {"batch_calls": n, "members_stepping_mean": round(self.company[k] / n, 3) if n else None}
 
     def detach(self, k: int) -> None:
         """Member ``k`` takes no more part (its loop ended): the others no longer wait for it.
@@ -249,6 +262,9 @@ class SharedEnv:
             self.result = self.env.step(self._actions())
         self.result_event = _event(self.cuda)
         self.served += 1
+        for k in self.taking_part:
+            self.calls[k] += 1
+            self.company[k] += len(self.taking_part)
         self.pending.clear()
         self.once.clear()
 
@@ -325,6 +341,11 @@ class EnvSlice:
     def release(self) -> None:
         with self.shared.turns.cond:
             self.shared.detach(self.k)
+
+    def group_stats(self) -> dict:
+        """What the member's summary.json adds to its ``group`` record (``SharedEnv.stats``)."""
+        with self.shared.turns.cond:
+            return self.shared.stats(self.k)
 
     def close(self) -> None:
         pass
@@ -406,6 +427,7 @@ class Group:
             try:
                 # torch's thread count is a setting of each thread (OpenMP): the member's own
                 common.set_threads(self.trainers[i].args.threads)
+                fast.prepare_thread()   # torch.compile's CUDA-graph managers for this thread (CUDA)
                 self.turns.start(i)
                 out[i] = self.trainers[i].train()
             except BaseException as exc:   # noqa: BLE001 -- reported with the member's index

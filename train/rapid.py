@@ -714,6 +714,12 @@ class Trainer:
             self.logger.close()
         return self.end()
 
+    def group_record(self) -> dict:
+        """A group member's ``group`` record (train/group.py) with its share of the batch so
+        far (``batch_calls``, ``members_stepping_mean``)."""
+        stats = getattr(self.env, "group_stats", None)
+        return {**self.group, **(stats() if stats is not None else {})}
+
     def release_env(self) -> None:
         """The loop steps the training envs no more: a member of a group (train/group.py) tells
         its shared batch, so that the others stop waiting for it."""
@@ -916,7 +922,7 @@ class Trainer:
             # CUDA: loop iterations the GPU was behind the host at (null on the CPU; see QueueDepth)
             "gpu_queue": self.gpu_queue.stats(),
             "card_processes": None if self.card_share is None else self.card_share.stats(),
-            **({"group": self.group} if self.group else {}),
+            **({"group": self.group_record()} if self.group else {}),
             "labeler_stats": self.labeler.stats(),
         }
 
