@@ -131,6 +131,8 @@ def test_members_must_share_the_batch(tmp_path):
     with pytest.raises(SystemExit, match="share a run directory"):
         group.main(["--run", f"--run-dir {tmp_path / 'x'}", "--run", f"--seed 1 --run-dir {tmp_path / 'x'}",
                     "--", *PRIVILEGED])
+    with pytest.raises(SystemExit, match="--fast-numerics"):
+        group.main(["--run=--fast-numerics", "--run", "", "--", *PRIVILEGED])
     with pytest.raises(SystemExit, match="--root goes with --seeds"):
         group.main(["--root", str(tmp_path)])
 

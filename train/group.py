@@ -27,7 +27,8 @@ anyway: there a member is a sample of its configuration, as every GPU run is.
 
 What a group needs of its members (checked before anything starts): the same task, scene,
 ``--num-envs``, device and backend; fresh runs and resumed runs may be mixed, and their step
-counts, lengths, configurations and stops may differ: a member whose loop ends (its last step,
+counts, lengths, configurations and stops may differ (but not ``--fast-numerics``, whose TF32
+products are a setting of the process): a member whose loop ends (its last step,
 ``--max-wall-s``, a labeller that stopped it, an error) stops waiting for the others and the others
 go on without it (its worlds are then stepped with zero actions). ``config.json`` records the group
 (``group``: size, this member's index, the members' run directories); ``summary.json``'s ``group``
@@ -370,6 +371,9 @@ def check_members(members: list[argparse.Namespace]) -> None:
             raise SystemExit(f"group.py: member {i} runs on {dev_a}, member 0 on {dev_0}")
         if common.resolve_backend(a.backend, dev_a) != common.resolve_backend(first.backend, dev_0):
             raise SystemExit(f"group.py: member {i} and member 0 use different physics backends")
+        if bool(a.fast_numerics) != bool(first.fast_numerics):
+            raise SystemExit(f"group.py: member {i} and member 0 differ in --fast-numerics: its TF32 matrix "
+                             "products are a setting of the whole process, so the members of a group must agree on it")
     dirs = [str(pathlib.Path(a.run_dir).resolve()) for a in members if a.run_dir]
     if len(set(dirs)) != len(dirs):
         raise SystemExit("group.py: two members share a run directory")
