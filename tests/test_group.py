@@ -210,3 +210,28 @@ def test_a_batch_that_stands_still_exits_with_the_threads_stacks(tmp_path):
     assert proc.returncode == group.EXIT_STALLED, proc.stderr[-2000:]
     assert "not stepped for 3 s" in proc.stderr and "member-0" not in proc.stdout
     assert "Thread 0x" in proc.stderr and "in label" in proc.stderr
+
+
+def test_compiled_members_on_the_fast_schedule(tmp_path, monkeypatch):
+    """Members whose SAC updates are compiled (torch.compile in each member's thread, as on
+    CUDA; here the CPU's aot_eager backend) and overlapped (``--fast-schedule``): each thread is
+    prepared for inductor's thread-local state before its loop starts, every frame dynamo tried
+    compiled, and both runs finish."""
+    import fast
+    from torch._dynamo.utils import counters
+
+    prepared = []
+    real = fast.prepare_thread
+    monkeypatch.setattr(fast, "prepare_thread", lambda: prepared.append(threading.current_thread().name) or real())
+    before = dict(counters["frames"])
+    speed = {"compile": True, "compile_backend": "aot_eager", "compile_optimizer": True}
+    results = group.main(["--run", f"--seed 0 --run-dir {tmp_path / 'a'}", "--run", f"--seed 1 --run-dir {tmp_path / 'b'}",
+                          "--", *TINY, "--fast-schedule", "--total-steps", "400"], speed=speed)
+    assert [(r["complete"], r["env_steps"]) for r in results] == [(True, 400), (True, 400)]
+    assert all(r["sac_updates"] > 0 for r in results)
+    assert sorted(prepared) == ["member-0", "member-1"]
+    tried = counters["frames"]["total"] - before.get("total", 0)
+    assert tried > 0 and counters["frames"]["ok"] - before.get("ok", 0) == tried
+    for d in ("a", "b"):
+        rec = json.loads((tmp_path / d / "config.json").read_text())["speed"]
+        assert rec["compile"] and rec["overlap_updates"] and rec["compile_backend"] == "aot_eager"
