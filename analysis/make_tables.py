@@ -590,7 +590,7 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
         bases = {rundata.base_config(lab) for lab in labels}
         labels |= {e["config"] for e in rundata.paper_entries(paper, "stability") if e["config"] not in bases}
     cols = ["config", "task", "froze / runs", "freeze step min", "mean", "max", "dip right after the freeze",
-            "final success of frozen runs (%)"]
+            "final success of frozen runs (%)", "frozen reward's r with progress"]
     if paper is not None:
         cols.insert(2, "source")
     rows, records = [], []
@@ -606,10 +606,12 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
             frozen = [f for f in facts if f["froze"]]
             dips = [f for f in frozen if f["dip"] is not None]
             finals = [f["final"] for f in frozen if f["final"] is not None]
+            rs = [x for x in (r.frozen_reward_r for r in gg) if x is not None]
             row = [c, t, f"{fs.n} / {len(gg)}" if gg else MISSING + " (0 runs)", fmt_plain(fs.min, _steps_k),
                    fmt_plain(fs.mean, _steps_k), fmt_plain(fs.max, _steps_k),
                    f"{sum(f['dip'] for f in dips)} / {len(dips)}" if dips else MISSING,
-                   f"{100 * min(finals):.1f}-{100 * max(finals):.1f}" if finals else MISSING]
+                   f"{100 * min(finals):.1f}-{100 * max(finals):.1f}" if finals else MISSING,
+                   (f"{min(rs):.2f}" if len(rs) == 1 else f"{min(rs):.2f} to {max(rs):.2f}") if rs else MISSING]
             if paper is not None:
                 row.insert(2, "ours")
             rows.append(row)
@@ -618,7 +620,9 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
                             "dip_after_freeze": sum(f["dip"] for f in dips) if dips else None,
                             "dip_checked": len(dips),
                             "final_success_min_pct": _pct(min(finals)) if finals else None,
-                            "final_success_max_pct": _pct(max(finals)) if finals else None})
+                            "final_success_max_pct": _pct(max(finals)) if finals else None,
+                            "frozen_reward_r_min": round(min(rs), 4) if rs else None,
+                            "frozen_reward_r_max": round(max(rs), 4) if rs else None})
         base = rundata.base_config(c)
         if paper is not None and _last_of_base(ordered, c) and rundata.paper_entries(paper, "stability", config=base):
             get = lambda m: rundata.paper_value(paper, "stability", m, config=base, task="all tasks")  # noqa: E731
@@ -628,7 +632,7 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
                          fmt_paper(get("freeze_step_min"), _steps_k), fmt_paper(get("freeze_step_mean"), _steps_k),
                          fmt_paper(get("freeze_step_max"), _steps_k),
                          f"{dip['value']} / {fr['value']}" if dip and fr else NOT_PUBLISHED,
-                         f"{lo['value']:.0f}-{hi['value']:.0f}" if lo and hi else NOT_PUBLISHED])
+                         f"{lo['value']:.0f}-{hi['value']:.0f}" if lo and hi else NOT_PUBLISHED, NOT_PUBLISHED])
             records.append({"config": base, "task": "all tasks", "source": "paper", "runs": _paper_num(fr, "n"),
                             "froze": _paper_num(fr), "freeze_step_min": _paper_num(get("freeze_step_min")),
                             "freeze_step_mean": _paper_num(get("freeze_step_mean")),
@@ -638,7 +642,10 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
     notes = with_footnotes(incomplete_notes(group(stab, lambda r: (r.env, r.label)), lambda k: f"{k[0]} / {k[1]}"))
     notes.append("Freeze step: the env step at which the reward model froze (no more VLM queries). A dip: the first "
                  "evaluation after the freeze has lower success than the last one before it (out of the frozen runs "
-                 "with evaluations on both sides).")
+                 "with evaluations on both sides). The frozen reward's r: the Pearson correlation of the replay "
+                 "buffer's rewards with the env's true progress after the last reward update before the freeze "
+                 "(events.jsonl), per run (min to max); how well the reward the rest of the run trains on tracks "
+                 "the task.")
     if paper is not None:
         notes.append(PAPER_SHORT + " The paper's C5 row: all 15 frozen runs end at 92-100% success.")
     return Table("stability", "Stability stopping: runs whose reward model froze, the freeze step (env steps) and "

@@ -346,6 +346,22 @@ class Run:
         return None
 
     @property
+    def frozen_reward_r(self) -> float | None:
+        """How well the frozen reward tracked the task: the Pearson r of the replay buffer's
+        rewards with the env's progress after the last reward update at or before the freeze
+        (events.jsonl ``reward_update`` ``buffer_reward.pearson_progress``), or None (no freeze,
+        or runs that do not record it)."""
+        fs = self.freeze_step
+        if fs is None:
+            return None
+        r = None
+        for e in self.events:
+            if e.get("event") == "reward_update" and (_number(e.get("env_steps")) or 0) <= fs:
+                value = _number((e.get("buffer_reward") or {}).get("pearson_progress"))
+                r = value if value is not None else r
+        return r
+
+    @property
     def complete(self) -> bool:
         return bool(self.summary is not None and self.summary.get("complete") is True)
 
