@@ -218,7 +218,12 @@ def test_compiled_members_on_the_fast_schedule(tmp_path, monkeypatch):
     prepared for inductor's thread-local state before its loop starts, every frame dynamo tried
     compiled, and both runs finish."""
     import fast
+    import torch
     from torch._dynamo.utils import counters
+
+    # a fresh process's compile caches: earlier tests' SAC instances (same code objects) would count
+    # toward dynamo's recompile limit, which group.py raises for its own K members only
+    torch._dynamo.reset()
 
     prepared = []
     real = fast.prepare_thread
