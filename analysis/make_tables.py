@@ -590,7 +590,8 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
         bases = {rundata.base_config(lab) for lab in labels}
         labels |= {e["config"] for e in rundata.paper_entries(paper, "stability") if e["config"] not in bases}
     cols = ["config", "task", "froze / runs", "freeze step min", "mean", "max", "dip right after the freeze",
-            "final success of frozen runs (%)", "frozen reward's r with progress"]
+            "final success of frozen runs (%)", "frozen reward's r with progress",
+            "frozen reward's agreement with new labels (%)"]
     if paper is not None:
         cols.insert(2, "source")
     rows, records = [], []
@@ -607,11 +608,14 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
             dips = [f for f in frozen if f["dip"] is not None]
             finals = [f["final"] for f in frozen if f["final"] is not None]
             rs = [x for x in (r.frozen_reward_r for r in gg) if x is not None]
+            accs = [x for x in (r.frozen_reward_heldout_acc for r in gg) if x is not None]
             row = [c, t, f"{fs.n} / {len(gg)}" if gg else MISSING + " (0 runs)", fmt_plain(fs.min, _steps_k),
                    fmt_plain(fs.mean, _steps_k), fmt_plain(fs.max, _steps_k),
                    f"{sum(f['dip'] for f in dips)} / {len(dips)}" if dips else MISSING,
                    f"{100 * min(finals):.1f}-{100 * max(finals):.1f}" if finals else MISSING,
-                   (f"{min(rs):.2f}" if len(rs) == 1 else f"{min(rs):.2f} to {max(rs):.2f}") if rs else MISSING]
+                   (f"{min(rs):.2f}" if len(rs) == 1 else f"{min(rs):.2f} to {max(rs):.2f}") if rs else MISSING,
+                   (f"{100 * min(accs):.0f}" if len(accs) == 1 else f"{100 * min(accs):.0f}-{100 * max(accs):.0f}")
+                   if accs else MISSING]
             if paper is not None:
                 row.insert(2, "ours")
             rows.append(row)
@@ -622,7 +626,9 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
                             "final_success_min_pct": _pct(min(finals)) if finals else None,
                             "final_success_max_pct": _pct(max(finals)) if finals else None,
                             "frozen_reward_r_min": round(min(rs), 4) if rs else None,
-                            "frozen_reward_r_max": round(max(rs), 4) if rs else None})
+                            "frozen_reward_r_max": round(max(rs), 4) if rs else None,
+                            "frozen_reward_new_labels_acc_min_pct": _pct(min(accs)) if accs else None,
+                            "frozen_reward_new_labels_acc_max_pct": _pct(max(accs)) if accs else None})
         base = rundata.base_config(c)
         if paper is not None and _last_of_base(ordered, c) and rundata.paper_entries(paper, "stability", config=base):
             get = lambda m: rundata.paper_value(paper, "stability", m, config=base, task="all tasks")  # noqa: E731
@@ -632,7 +638,8 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
                          fmt_paper(get("freeze_step_min"), _steps_k), fmt_paper(get("freeze_step_mean"), _steps_k),
                          fmt_paper(get("freeze_step_max"), _steps_k),
                          f"{dip['value']} / {fr['value']}" if dip and fr else NOT_PUBLISHED,
-                         f"{lo['value']:.0f}-{hi['value']:.0f}" if lo and hi else NOT_PUBLISHED, NOT_PUBLISHED])
+                         f"{lo['value']:.0f}-{hi['value']:.0f}" if lo and hi else NOT_PUBLISHED, NOT_PUBLISHED,
+                         NOT_PUBLISHED])
             records.append({"config": base, "task": "all tasks", "source": "paper", "runs": _paper_num(fr, "n"),
                             "froze": _paper_num(fr), "freeze_step_min": _paper_num(get("freeze_step_min")),
                             "freeze_step_mean": _paper_num(get("freeze_step_mean")),
@@ -645,7 +652,10 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
                  "with evaluations on both sides). The frozen reward's r: the Pearson correlation of the replay "
                  "buffer's rewards with the env's true progress after the last reward update before the freeze "
                  "(events.jsonl), per run (min to max); how well the reward the rest of the run trains on tracks "
-                 "the task.")
+                 "the task. Its agreement with new labels: how often the reward before the last update before the freeze "
+                 "ordered that round's labelled pairs as the labeller did (labels it had not trained on; chance is "
+                 "50%, the ceiling the labeller's own agreement with the task), per run; it needs no privileged "
+                 "progress.")
     if paper is not None:
         notes.append(PAPER_SHORT + " The paper's C5 row: all 15 frozen runs end at 92-100% success.")
     return Table("stability", "Stability stopping: runs whose reward model froze, the freeze step (env steps) and "

@@ -351,13 +351,25 @@ class Run:
         rewards with the env's progress after the last reward update at or before the freeze
         (events.jsonl ``reward_update`` ``buffer_reward.pearson_progress``), or None (no freeze,
         or runs that do not record it)."""
+        return self._last_update_before_freeze(lambda e: (e.get("buffer_reward") or {}).get("pearson_progress"))
+
+    @property
+    def frozen_reward_heldout_acc(self) -> float | None:
+        """How well the frozen reward agreed with the labeller on labels it had not trained on:
+        events.jsonl ``reward_update`` ``new_labels.acc`` (the reward before a round's update,
+        scored on that round's answers) at the last update at or before the freeze; None (no
+        freeze, or runs from before it was recorded). Unlike :attr:`frozen_reward_r` it needs
+        no privileged progress."""
+        return self._last_update_before_freeze(lambda e: (e.get("new_labels") or {}).get("acc"))
+
+    def _last_update_before_freeze(self, read) -> float | None:
         fs = self.freeze_step
         if fs is None:
             return None
         r = None
         for e in self.events:
             if e.get("event") == "reward_update" and (_number(e.get("env_steps")) or 0) <= fs:
-                value = _number((e.get("buffer_reward") or {}).get("pearson_progress"))
+                value = _number(read(e))
                 r = value if value is not None else r
         return r
 

@@ -181,6 +181,10 @@ def own_runs(root):
                                   if e.get("event") == "reward_update" and e["env_steps"] <= freeze[0]
                                   and (e.get("buffer_reward") or {}).get("pearson_progress") is not None]
                                  or [None])[-1] if freeze else None,
+                    # the reward's agreement with the new labels of the last round it saw before the freeze
+                    "frozen_acc": ([e["new_labels"]["acc"] for e in events
+                                    if e.get("event") == "reward_update" and e["env_steps"] <= freeze[0]
+                                    and "new_labels" in e] or [None])[-1] if freeze else None,
                     "n_metrics": len(metrics)})
     return out
 
@@ -426,7 +430,8 @@ def test_features_and_stability_cells(runs_root, tables_out):
 
     header, rows, _ = md_table(text, "Stability stopping")
     assert header == ["config", "task", "source", "froze / runs", "freeze step min", "mean", "max",
-                      "dip right after the freeze", "final success of frozen runs (%)", "frozen reward's r with progress"]
+                      "dip right after the freeze", "final success of frozen runs (%)", "frozen reward's r with progress",
+                      "frozen reward's agreement with new labels (%)"]
     stab = [o for o in own if o["config"].get("stability") is True or o["freeze"] is not None]
     assert {r[0] for r in rows if r[2] == "ours"} == {o["label"] for o in stab} | {"C4"}
 
@@ -440,7 +445,7 @@ def test_features_and_stability_cells(runs_root, tables_out):
             assert row[5] == (k(get("freeze_step_mean")["value"]) if get("freeze_step_mean") else "n/p")
             if row[0] == "C5":
                 assert row[7] == "11 / 15" and row[8] == "92-100"
-            assert row[9] == "n/p"
+            assert row[9] == row[10] == "n/p"
             continue
         g = [o for o in stab if o["label"] == row[0] and (row[1] == "all tasks" or o["env"] == row[1])]
         if not g:
@@ -456,7 +461,11 @@ def test_features_and_stability_cells(runs_root, tables_out):
         assert row[8] == (f"{100 * min(finals):.1f}-{100 * max(finals):.1f}" if finals else "-")
         rs = [o["frozen_r"] for o in g if o["frozen_r"] is not None]
         assert row[9] == ("-" if not rs else f"{rs[0]:.2f}" if len(rs) == 1 else f"{min(rs):.2f} to {max(rs):.2f}")
+        accs = [100 * o["frozen_acc"] for o in g if o["frozen_acc"] is not None]
+        assert row[10] == ("-" if not accs else f"{accs[0]:.0f}" if len(accs) == 1 else
+                           f"{min(accs):.0f}-{max(accs):.0f}")
     assert any(o["frozen_r"] is not None for o in stab)       # the cell is tested on a real value
+    assert any(o["frozen_acc"] is not None for o in stab)
     assert any(o["freeze"] is not None for o in stab)                   # the permissive C5 froze
     # the paper's row of a preset follows our rows of it (and of its variants)
     i = next(i for i, r in enumerate(rows) if r[0] == "C5" and r[2] == "paper")

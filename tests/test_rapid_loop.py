@@ -82,6 +82,14 @@ def test_tiny_run_writes_every_file(tmp_path, monkeypatch):
     assert events[-1]["event"] == "finish"
 
     labels = _jsonl(run / "labels.jsonl")
+    # the reward's agreement with each round's answers before training on them: from the third
+    # round on (round 0 waits for round 1, which trains the first model)
+    assert ["new_labels" in u for u in updates] == [False, False, True, True, True]
+    for u in updates[2:]:
+        valid = sum(1 for x in labels if x["round"] == u["round"] and x["label"] >= 0)
+        held = u["new_labels"]
+        assert held["pairs"] == valid and 0.0 <= held["acc"] <= 1.0
+        assert held["acc"] * valid == pytest.approx(round(held["acc"] * valid), abs=2e-3)   # k of valid
     assert len(labels) == 36 and {r["label"] for r in labels} <= {0, 1, -1}
     for r in labels:                                 # the oracle's rule: more progress wins
         if abs(r["progress_a"] - r["progress_b"]) > 1e-6 and r["success_a"] == r["success_b"]:

@@ -506,16 +506,35 @@ class Trainer:
         t = time.time()
         overlap = bool(self.speed.overlap_reward and self.labeled_once)
         train = None
+        heldout = None
         if self.labeled_once or a.train_first_round:
             self.prime_stability()
             ia, ib, y = self.labels.dataset(range(self.rounds_done))
+            heldout = self.new_labels_accuracy(r, ia, ib, y)
             train = self.ensemble.start_round(ia, ib, y, epochs=a.reward_epochs, batch_size=a.reward_batch,
                                               early_stop_acc=a.reward_early_stop, rng=self.rng,
                                               stream=self.streams.reward if overlap else None)
         self.reward_job = {"round": r, "train": train, "phase": "train", "t0": t, "started_at_steps": self.env_steps,
-                           "overlap": overlap}
+                           "overlap": overlap, "heldout": heldout}
         self.timers.totals["reward_train"] += time.time() - t
         self.advance_reward()
+
+    def new_labels_accuracy(self, r: int, ia, ib, y) -> dict | None:
+        """How often the reward as it is (trained on the rounds before ``r``) agrees with round
+        ``r``'s answers, before it trains on them: a held-out check of the learned reward that
+        needs nothing but the labeller (the ``buffer_reward`` r needs the env's privileged
+        progress, which a real task does not have). ``ia, ib, y``: every answered pair so far,
+        round ``r``'s last. None before the first trained round or without a valid label; the
+        ceiling is the labeller's own agreement with the task (about 65 % under
+        ``--oracle-like gemma-3-12b``), chance is 50 %."""
+        n = len(self.labels.answers.get(r, {}))
+        if self.ensemble.rounds_trained == 0 or n == 0:
+            return None
+        labels = np.asarray(y[-n:])
+        valid = int(np.sum(labels >= 0))
+        if valid == 0:
+            return None
+        return {"acc": round(self.ensemble.accuracy(ia[-n:], ib[-n:], labels), 4), "pairs": valid}
 
     def advance_reward(self, wait: bool = False) -> None:
         """Move the reward update in flight on as far as it goes without waiting for the GPU
@@ -573,8 +592,9 @@ class Trainer:
         overlap = {} if not job["overlap"] else {"overlap": {
             "started_at_steps": job["started_at_steps"], "trained_at_steps": job["trained_at_steps"],
             "applied_at_steps": self.env_steps, "rescored": rescored}}
+        heldout = {} if job.get("heldout") is None else {"new_labels": job["heldout"]}
         self.reward_updated(job["round"], job["stats"], len(job["values"]), job["train_s"],
-                            time.time() - job["t1"], **overlap)
+                            time.time() - job["t1"], **heldout, **overlap)
 
     def join_reward(self) -> None:
         """Finish the reward update in flight (``overlap_reward``), waiting for the GPU."""
