@@ -6,8 +6,10 @@
 
 Per run directory (found as make_tables.py finds them: a config.json beside metrics.jsonl or
 summary.json) it copies ``config.json``, ``metrics.jsonl``, ``events.jsonl`` and ``summary.json``
-to ``<to>/<run directory name>/``: what analysis/ reads, a few hundred KB at most. Checkpoints,
-replay buffers, label images, the label cache and TensorBoard files stay where they are.
+to ``<to>/<run directory name>/``, and ``labels.jsonl`` (the labelled pairs with the env's progress
+of each side, what the labels table reads) gzip-compressed as ``labels.jsonl.gz``: what analysis/
+reads, a few hundred KB at most. Checkpoints, replay buffers, label images, the label cache and
+TensorBoard files stay where they are.
 
 A run without ``summary.json`` ``complete: true`` is left out unless ``--include-incomplete`` (it
 would be copied again, whole, once it has finished). A destination that already holds a
@@ -18,6 +20,7 @@ same run is brought up to date.
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import pathlib
 import shutil
@@ -27,6 +30,13 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import rundata  # noqa: E402
 
 SMALL_FILES = ("config.json", "metrics.jsonl", "events.jsonl", "summary.json")
+LABELS_FILE = "labels.jsonl"     # copied compressed, as LABELS_FILE + ".gz"
+
+
+def _labels_gz(src: pathlib.Path) -> bytes:
+    """``labels.jsonl`` gzip-compressed with no timestamp or name in the header, so the same file
+    always gives the same bytes (an unchanged run is recognised as such)."""
+    return gzip.compress(src.read_bytes(), compresslevel=9, mtime=0)
 
 
 def _identity(config: dict | None) -> tuple:
@@ -59,6 +69,8 @@ def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: 
                 raise SystemExit(f"{dst} already holds another run ({_identity(theirs)}) than {src} "
                                  f"({_identity(run.config)}); rename one of them")
         files = [f for f in SMALL_FILES if (src / f).exists()]
+        labels = (_labels_gz(src / LABELS_FILE) if (src / LABELS_FILE).exists()
+                  else (src / (LABELS_FILE + ".gz")).read_bytes() if (src / (LABELS_FILE + ".gz")).exists() else None)
         stated = {}
         if card:
             recorded = run.config.get("device_name")
@@ -78,6 +90,8 @@ def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: 
         else:
             stated = None
         same = all((dst / f).exists() and (dst / f).read_bytes() == (src / f).read_bytes() for f in files)
+        gz = dst / (LABELS_FILE + ".gz")
+        same = same and (labels is None or (gz.exists() and gz.read_bytes() == labels))
         if same and (stated is None or rundata.read_json(dst / rundata.CARD_FILE) == stated):
             done["unchanged"].append(str(dst))
             continue
@@ -85,9 +99,12 @@ def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: 
             dst.mkdir(parents=True, exist_ok=True)
             for f in files:
                 shutil.copy2(src / f, dst / f)
+            if labels is not None:
+                gz.write_bytes(labels)
             if stated is not None:
                 (dst / rundata.CARD_FILE).write_text(json.dumps(stated, indent=1) + "\n")
-        done["copied"].append(f"{src} -> {dst} ({', '.join(files + ([rundata.CARD_FILE] if stated else []))})")
+        names = files + ([gz.name] if labels is not None else []) + ([rundata.CARD_FILE] if stated else [])
+        done["copied"].append(f"{src} -> {dst} ({', '.join(names)})")
     return done
 
 

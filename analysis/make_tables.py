@@ -662,6 +662,47 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
                  "success around it", cols, rows, records, notes)
 
 
+def table_labels(runs: list[Run]) -> Table:
+    """Per run with labels.jsonl: what its labeller was asked up to the freeze and how that went.
+
+    The runs of one configuration can end far apart (one seed at 95 %, the next at 0); this table
+    sets each run's outcome beside its labels: how many of the asked pairs were near ties (the two
+    images hardly differ in the task, so a label on them teaches little and a wrong one a lot), and
+    how often the answers followed the env's progress."""
+    cols = ["config", "task", "seed", "final success (%)", "freeze step", "frozen reward's r with progress",
+            "agreement with new labels (%)", "pairs", "answered", "answers following progress (%)",
+            f"near ties, progress gap < {rundata.NEAR_TIE:g} (%)", "median progress gap"]
+    rows, records = [], []
+    facts = [(r, r.label_facts()) for r in runs if not r.privileged]
+    facts = [(r, f) for r, f in facts if f is not None]
+    order = {lab: i for i, lab in enumerate(rundata.label_order({r.label for r, _ in facts}))}
+    tasks = {t: i for i, t in enumerate(rundata.TASKS)}
+    facts.sort(key=lambda rf: (order[rf[0].label], tasks.get(rf[0].env, len(tasks)), str(rf[0].env),
+                               str(rf[0].seed)))
+    for r, f in facts:
+        final, frozen_r, acc = r.final_success, r.frozen_reward_r, r.frozen_reward_heldout_acc
+        rows.append([r.label, r.env, str(r.seed), fmt_plain(_pct(final), _pct1),
+                     fmt_plain(r.freeze_step, _steps_k) if r.freeze_step is not None else "no freeze",
+                     fmt_plain(frozen_r, lambda x: f"{x:.2f}"), fmt_plain(_pct(acc), lambda x: f"{x:.0f}"),
+                     str(f["pairs"]), str(f["answered"]), fmt_plain(_pct(f["agree"]), _pct1),
+                     f"{100 * f['near_ties']:.0f}", f"{f['median_gap']:.3f}"])
+        records.append({"config": r.label, "task": r.env, "seed": r.seed, "final_success_pct": _pct(final),
+                        "freeze_step": r.freeze_step, "frozen_reward_r": frozen_r,
+                        "frozen_reward_new_labels_acc_pct": _pct(acc), "pairs": f["pairs"], "answered": f["answered"],
+                        "answers_following_progress_pct": _pct(f["agree"]),
+                        "near_ties_pct": round(100 * f["near_ties"], 2), "median_progress_gap": round(f["median_gap"], 4)})
+    notes = ["Per run whose labels.jsonl is here (collect_runs.py copies it as labels.jsonl.gz; runs collected "
+             "before 2026-12-24 lack it), its labelled pairs up to the freeze (all of them when it never froze), "
+             "read against the env's progress of each side, which the labeller's records carry and a VLM would "
+             "not see: pairs asked, pairs answered (0 or 1, not -1), the share of the answered pairs of unequal "
+             "progress whose label names the side further along, the share of pairs whose two sides' progress "
+             f"differ by less than {rundata.NEAR_TIE:g} (near ties: the images hardly differ in the task), and the "
+             "median progress difference. The frozen reward's r and its agreement with new labels are those of "
+             "the stability table."]
+    return Table("labels", "The labels of each run up to its freeze: how far apart the asked pairs were, and the "
+                 "outcome", cols, rows, records, notes)
+
+
 def _bench_family(b: dict, paper: dict | None) -> str:
     return rundata.labeller_family(b["model"], paper) or ""
 
@@ -859,7 +900,8 @@ def make_all(runs: list[Run], bench: list[dict], paper: dict | None = None,
              calibrations: list[dict] | None = None, study_labeller: str | None = STUDY_LABELLER) -> list[Table]:
     at_steps = table_success_at_steps(runs, paper)
     tables = [table_coverage(runs, study_labeller), table_success_by_task(runs, paper)] + ([at_steps] if at_steps else []) + [
-        table_components(runs, paper), table_features(runs, paper), table_stability(runs, paper),
+        table_components(runs, paper), table_features(runs, paper), table_stability(runs, paper)] + (
+        [labels] if (labels := table_labels(runs)).rows else []) + [
         table_vlm_benchmark(bench, paper, calibrations)]
     if paper is not None:
         tables.append(table_differences(runs, paper))

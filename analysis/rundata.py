@@ -46,6 +46,9 @@ TASKS = ("FrankaOpenDrawer-v0", "FrankaOpenWindow-v0", "FrankaPushButton-v0", "F
 TASK_SHORT = {"FrankaOpenDrawer-v0": "Open Drawer", "FrankaOpenWindow-v0": "Open Window",
               "FrankaPushButton-v0": "Push Button", "FrankaSoccer-v0": "Soccer",
               "FrankaSweepInto-v0": "Sweep Into"}
+# a labelled pair whose two sides' env progress differ by less than this is a near tie (the threshold
+# of the oracle's --oracle-equal that docs/study.md uses): the two images hardly differ in the task
+NEAR_TIE = 0.02
 # the representative-sampling features of the paper's sampling ablation (the first is C5's default)
 FEATURE_VARIANTS = ("16 px", "32 px", "64 px", "encoder")
 DEFAULT_FEATURE = "16 px"
@@ -139,6 +142,7 @@ class Run:
     notes: list[str] = field(default_factory=list)   # warnings met reading the run
     card: dict | None = None                         # card.json: the card stated for a run that predates device_name
     label: str = ""                                  # the group name in tables (see assign_labels)
+    _labels: list[dict] | None = field(default=None, repr=False)   # labels.jsonl, read on first use
 
     # -- what the run is
     def _get(self, key):
@@ -361,6 +365,39 @@ class Run:
         freeze, or runs from before it was recorded). Unlike :attr:`frozen_reward_r` it needs
         no privileged progress."""
         return self._last_update_before_freeze(lambda e: (e.get("new_labels") or {}).get("acc"))
+
+    @property
+    def labels(self) -> list[dict]:
+        """The labelled pairs (labels.jsonl, or labels.jsonl.gz as committed results keep it), read on
+        first use; [] when the run directory has none."""
+        if self._labels is None:
+            records, notes = read_jsonl(self.path / "labels.jsonl")
+            self._labels = records
+            self.notes.extend(notes)
+        return self._labels
+
+    def label_facts(self) -> dict | None:
+        """What the labeller was asked and answered up to the freeze (all rounds when the run never
+        froze), from the env's progress of each side that labels.jsonl records: ``pairs``, ``answered``
+        (0 or 1, not -1), ``agree`` (the share of the answered pairs of unequal progress whose label
+        names the side of higher progress), ``near_ties`` (the share of the pairs whose two sides'
+        progress differ by less than ``NEAR_TIE``) and ``median_gap`` (the median progress difference).
+        None when the run has no labels with progress (an older run, or one not collected with them)."""
+        fs = self.freeze_step
+        recs = [r for r in self.labels
+                if _number(r.get("progress_a")) is not None and _number(r.get("progress_b")) is not None
+                and (fs is None or (_number(r.get("env_steps")) or 0) <= fs)]
+        if not recs:
+            return None
+        gaps = sorted(abs(float(r["progress_a"]) - float(r["progress_b"])) for r in recs)
+        answered = [r for r in recs if r.get("label") in (0, 1)]
+        ordered = [r for r in answered if float(r["progress_a"]) != float(r["progress_b"])]
+        agree = [(r["label"] == 0) == (float(r["progress_a"]) > float(r["progress_b"])) for r in ordered]
+        mid = len(gaps) // 2
+        return {"pairs": len(recs), "answered": len(answered),
+                "agree": sum(agree) / len(agree) if agree else None,
+                "near_ties": sum(g < NEAR_TIE for g in gaps) / len(gaps),
+                "median_gap": gaps[mid] if len(gaps) % 2 else 0.5 * (gaps[mid - 1] + gaps[mid])}
 
     def _last_update_before_freeze(self, read) -> float | None:
         fs = self.freeze_step

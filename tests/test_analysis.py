@@ -10,6 +10,7 @@ from metrics.jsonl, summary.json and events.jsonl with plain json, and every pap
 analysis/paper_numbers.json.
 """
 
+import gzip
 import json
 import math
 import os
@@ -472,6 +473,42 @@ def test_features_and_stability_cells(runs_root, tables_out):
     assert all(base(r[0]) != "C5" for r in rows[i + 1:])
 
 
+def test_labels_table_every_cell(runs_root, tables_out):
+    """The per-run labels table against the test's own reading of labels.jsonl: the pairs up to the
+    freeze, their answers against the env's progress order, and the near ties (gap < 0.02)."""
+    out, tables = tables_out
+    header, rows, notes = md_table((out / "tables.md").read_text(), "The labels of each run")
+    assert header == ["config", "task", "seed", "final success (%)", "freeze step", "frozen reward's r with progress",
+                      "agreement with new labels (%)", "pairs", "answered", "answers following progress (%)",
+                      "near ties, progress gap < 0.02 (%)", "median progress gap"]
+    own = [o for o in own_runs(runs_root) if (o["dir"] / "labels.jsonl").exists()]
+    assert len(rows) == len(own) >= 6
+    seen = set()
+    for row in rows:
+        o = next(o for o in own if o["label"] == row[0] and o["env"] == row[1] and str(o["seed"]) == row[2])
+        seen.add(o["dir"])
+        recs = [r for r in _jsonl(o["dir"] / "labels.jsonl") if o["freeze"] is None or r["env_steps"] <= o["freeze"]]
+        gaps = [abs(r["progress_a"] - r["progress_b"]) for r in recs]
+        answered = [r for r in recs if r["label"] in (0, 1)]
+        ordered = [r for r in answered if r["progress_a"] != r["progress_b"]]
+        right = sum((r["label"] == 0) == (r["progress_a"] > r["progress_b"]) for r in ordered)
+        assert row[3] == pct(100 * o["final"])
+        assert row[4] == ("no freeze" if o["freeze"] is None else
+                          f"{o['freeze'] / 1000:.1f}K" if o["freeze"] >= 1000 else str(o["freeze"]))
+        assert row[5] == ("-" if o["frozen_r"] is None else f"{o['frozen_r']:.2f}")
+        assert row[6] == ("-" if o["frozen_acc"] is None else f"{100 * o['frozen_acc']:.0f}")
+        assert row[7:9] == [str(len(recs)), str(len(answered))]
+        assert row[9] == (pct(100 * right / len(ordered)) if ordered else "-")
+        assert row[10] == f"{100 * sum(g < 0.02 for g in gaps) / len(gaps):.0f}"
+        assert row[11] == f"{statistics.median(gaps):.3f}"
+    assert len(seen) == len(own)
+    assert any(r[4] != "no freeze" for r in rows) and any(r[4] == "no freeze" for r in rows)   # both cases met
+    # the stand-in's flips: some answers go against the progress order, most follow it (pooled over runs)
+    scored = [(float(r[9]), int(r[8])) for r in rows if r[9] != "-"]
+    pooled = sum(a * n for a, n in scored) / sum(n for _, n in scored)
+    assert 50 < pooled < 100 and min(a for a, _ in scored) < 100, scored
+
+
 def test_vlm_benchmark_cells(runs_root, tables_out):
     out, _ = tables_out
     header, rows, notes = md_table((out / "tables.md").read_text(), "Offline VLM benchmark")
@@ -538,8 +575,9 @@ def test_differences_beyond_spread(runs_root, tables_out):
 def test_formats_written(tables_out):
     out, tables = tables_out
     tex = (out / "tables.tex").read_text()
-    # seven tables, and the success at the shortest run length (the fixture's runs differ in length)
-    assert tex.count("\\toprule") == 8 and tex.count("\\bottomrule") == 8 and "$\\pm$" in tex
+    # eight tables (the labels one: the fixture's runs keep labels.jsonl), and the success at the
+    # shortest run length (the fixture's runs differ in length)
+    assert tex.count("\\toprule") == 9 and tex.count("\\bottomrule") == 9 and "$\\pm$" in tex
     assert "±" not in tex and "success (\\%)" in tex and "paper\\_numbers.json" in tex
     for name in tables:
         csv_text = (out / f"{name}.csv").read_text()
@@ -926,9 +964,12 @@ def test_collect_runs_copies_the_small_files_only(runs_root, tmp_path):
     done = collect_runs.main([str(src), "--to", str(to)])
     assert len(done["copied"]) == 6 and done["skipped_incomplete"] == [str((src / "unfinished").resolve())]
     for d in to.iterdir():
-        assert sorted(p.name for p in d.iterdir()) == sorted(collect_runs.SMALL_FILES)
+        assert sorted(p.name for p in d.iterdir()) == sorted(collect_runs.SMALL_FILES + ("labels.jsonl.gz",))
         for f in collect_runs.SMALL_FILES:
             assert (d / f).read_bytes() == (src / d.name / f).read_bytes()
+        # the labelled pairs, compressed: the same records, read by the analysis under either name
+        assert gzip.decompress((d / "labels.jsonl.gz").read_bytes()) == (src / d.name / "labels.jsonl").read_bytes()
+        assert rundata.load_run(d).labels == _jsonl(src / d.name / "labels.jsonl")
     assert any((src / "a-s0").glob("checkpoint.pt"))                  # what stays behind
     assert collect_runs.main([str(src), "--to", str(to)])["unchanged"] and not collect_runs.main(
         [str(src), "--to", str(to)])["copied"]
@@ -937,6 +978,7 @@ def test_collect_runs_copies_the_small_files_only(runs_root, tmp_path):
     t2 = {t.name: t.rows for t in make_tables.main(["--runs", str(runs_root), "--bench", str(to), "--out",
                                                     str(tmp_path / "o2"), "--quiet"])}
     assert t1["success_by_task"] == t2["success_by_task"] and t1["stability"] == t2["stability"]
+    assert t1["labels"] == t2["labels"]
     # another run under a name already taken is refused
     cfg = json.loads((to / "a-s1" / "config.json").read_text())
     (to / "a-s1" / "config.json").write_text(json.dumps(dict(cfg, seed=99)))
