@@ -30,6 +30,11 @@ Figures (PNG and PDF by default, ``--formats``; the numbers drawn are in a CSV b
                     a VLM would have made in the oracle's place; two per comparison under the two-stage
                     prompt), mean +- sample std over task-seed runs, beside the paper's API calls;
                     (b) VLM API calls vs env steps, mean over the runs of a configuration.
+  label_gaps        what each run's labeller was asked (runs whose labels.jsonl is kept): (a) the share of
+                    near ties (progress gap < 0.02) per label round vs env steps, a line per run, blue when
+                    the run's final success reached 50%, red when not; (b) per run, its frozen reward's r
+                    with progress vs the near-tie share of its pairs up to the freeze. CSVs: per round and
+                    per run.
   summary_vs_paper  success, wall time and VLM API calls per configuration, ours (mean +- sample std over
                     task-seed runs) beside the paper's published numbers.
   vlm_benchmark     the offline VLM benchmark: accuracy on clear pairs (ours and the paper's), p50
@@ -483,6 +488,72 @@ def fig_freeze(runs: list[Run], save: Saver, paper: dict | None = None) -> list[
     return paths
 
 
+LEARNED = 0.5     # label_gaps: a run whose final success reaches this counts as having learned
+
+
+def fig_label_gaps(runs: list[Run], save: Saver) -> list[pathlib.Path]:
+    """What each run's labeller was asked: (a) the share of near ties (progress gap < NEAR_TIE) per
+    label round vs env steps, a line per run, by whether the run learned; (b) per run, its frozen
+    reward's r with progress vs the near-tie share of its pairs up to the freeze."""
+    items = [(r, r.label_rounds(), r.label_facts()) for r in runs if not r.privileged]
+    items = [(r, rounds, facts) for r, rounds, facts in items if rounds and facts is not None]
+    items.sort(key=lambda x: (x[0].label, rundata.task_order([x[0].env]), str(x[0].seed)))
+    labels = rundata.label_order({r.label for r, _, _ in items})
+    markers = {c: "osD^v<>"[i % 7] for i, c in enumerate(labels)}
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 3.8))
+    round_rows, run_rows = [], []
+    for r, rounds, facts in items:
+        final = r.final_success
+        learned = final is not None and final >= LEARNED
+        color = "tab:blue" if learned else "tab:red"
+        x = [d["env_steps"] / 1000 for d in rounds if d["env_steps"] is not None]
+        y = [100 * d["near_ties"] for d in rounds if d["env_steps"] is not None]
+        ax1.plot(x, y, color=color, alpha=0.6, lw=1, marker=markers[r.label], ms=2.5)
+        if r.freeze_step is not None:
+            ax1.plot([r.freeze_step / 1000], [y[-1] if y else 0], "|", color=color, ms=9)
+        frozen_r = r.frozen_reward_r
+        if frozen_r is not None:
+            ax2.scatter(100 * facts["near_ties"], frozen_r, color=color, marker=markers[r.label], s=28)
+            ax2.annotate(f"{rundata.TASK_SHORT.get(r.env, r.env)} s{r.seed}", (100 * facts["near_ties"], frozen_r),
+                         fontsize=6, xytext=(3, 2), textcoords="offset points")
+        for d in rounds:
+            round_rows.append({"task": r.env, "config": r.label, "seed": r.seed, "round": d["round"],
+                               "env_steps": d["env_steps"], "pairs": d["pairs"], "answered": d["answered"],
+                               "near_ties": d["near_ties"], "agree": d["agree"], "median_gap": d["median_gap"]})
+        run_rows.append({"task": r.env, "config": r.label, "seed": r.seed, "final_success": final,
+                         "freeze_step": r.freeze_step, "frozen_reward_r": frozen_r, "pairs": facts["pairs"],
+                         "near_ties": facts["near_ties"], "agree": facts["agree"], "median_gap": facts["median_gap"]})
+    if items:
+        from matplotlib.lines import Line2D
+        handles = [Line2D([], [], color="tab:blue", label=f"final success >= {100 * LEARNED:.0f}%"),
+                   Line2D([], [], color="tab:red", label=f"final success < {100 * LEARNED:.0f}%")]
+        handles += [Line2D([], [], color="0.3", marker=markers[c], ls="", label=c) for c in labels]
+        ax1.legend(handles=handles, fontsize=6)
+        ax1.set_xlabel("env steps (K); | = the freeze")
+        ax1.set_ylabel(f"near ties among the round's pairs (%)")
+        ax1.set_ylim(-3, 103)
+        ax1.grid(alpha=0.3)
+        ax2.set_xlabel(f"near ties among the pairs up to the freeze (%)")
+        ax2.set_ylabel("frozen reward's r with progress")
+        ax2.grid(alpha=0.3)
+        if not run_rows or all(x["frozen_reward_r"] is None for x in run_rows):
+            _empty(ax2, "no run with labels froze")
+    else:
+        _empty(ax1, f"no run with labels.jsonl ({len(runs)} runs found)")
+        _empty(ax2, "")
+    ax1.set_title(f"Near ties (progress gap < {rundata.NEAR_TIE:g}) per label round", fontsize=10)
+    ax2.set_title("The frozen reward vs the near ties it was taught on", fontsize=10)
+    fig.tight_layout()
+    paths = save(fig, "label_gaps")
+    paths.append(_write_csv(save.out / "label_gaps_rounds.csv", round_rows,
+                            ["task", "config", "seed", "round", "env_steps", "pairs", "answered", "near_ties", "agree",
+                             "median_gap"]))
+    paths.append(_write_csv(save.out / "label_gaps.csv", run_rows,
+                            ["task", "config", "seed", "final_success", "freeze_step", "frozen_reward_r", "pairs",
+                             "near_ties", "agree", "median_gap"]))
+    return paths
+
+
 def fig_calls(runs: list[Run], save: Saver, paper: dict | None = None) -> list[pathlib.Path]:
     labels = _labels(runs, paper)
     colors = _colors(labels)
@@ -696,6 +767,7 @@ def main(argv=None) -> list[pathlib.Path]:
     paths += fig_success_vs_calls(runs, save, paper)
     paths += fig_freeze(runs, save, paper)
     paths += fig_calls(runs, save, paper)
+    paths += fig_label_gaps(runs, save)
     calibrations = rundata.load_calibrations(rundata.find_calibration_files(args.runs if args.bench is None else args.bench))
     paths += fig_vlm_benchmark(bench, save, paper, calibrations)
     if paper is not None:

@@ -945,6 +945,9 @@ FIGURES = (
     ("calls_per_config", "API calls per configuration: the labeller's own calls and the VLM API calls (made, or "
                          "that a VLM would have made in the oracle's place) beside the paper's, and VLM API calls "
                          "over env steps"),
+    ("label_gaps", "What each run's labeller was asked: near ties (progress gap < 0.02) among each label round's "
+                   "pairs, a line per run (red: final success below 50%), and the frozen reward's r with progress "
+                   "vs the near ties among the pairs it was taught on"),
     ("summary_vs_paper", "Success, wall time and VLM API calls per configuration, ours beside the paper's"),
     ("vlm_benchmark", "The offline VLM benchmark: accuracy on clear pairs (ours and the paper's), latency and cost "
                       "per comparison"),

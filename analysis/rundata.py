@@ -132,6 +132,23 @@ def _number(value) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def pair_facts(recs: list[dict]) -> dict:
+    """Labelled pairs (labels.jsonl records with ``progress_a``, ``progress_b`` and ``label``) read
+    against the env's progress: ``pairs``; ``answered`` (0 or 1, not -1); ``agree``, the share of the
+    answered pairs of unequal progress whose label names the side of higher progress (label 0: the
+    first), None when there is none; ``near_ties``, the share of pairs whose two sides' progress differ
+    by less than ``NEAR_TIE``; ``median_gap``, the median progress difference."""
+    gaps = sorted(abs(float(r["progress_a"]) - float(r["progress_b"])) for r in recs)
+    answered = [r for r in recs if r.get("label") in (0, 1)]
+    ordered = [r for r in answered if float(r["progress_a"]) != float(r["progress_b"])]
+    agree = [(r["label"] == 0) == (float(r["progress_a"]) > float(r["progress_b"])) for r in ordered]
+    mid = len(gaps) // 2
+    return {"pairs": len(recs), "answered": len(answered),
+            "agree": sum(agree) / len(agree) if agree else None,
+            "near_ties": sum(g < NEAR_TIE for g in gaps) / len(gaps) if gaps else None,
+            "median_gap": (gaps[mid] if len(gaps) % 2 else 0.5 * (gaps[mid - 1] + gaps[mid])) if gaps else None}
+
+
 @dataclass
 class Run:
     path: pathlib.Path
@@ -376,28 +393,30 @@ class Run:
             self.notes.extend(notes)
         return self._labels
 
-    def label_facts(self) -> dict | None:
-        """What the labeller was asked and answered up to the freeze (all rounds when the run never
-        froze), from the env's progress of each side that labels.jsonl records: ``pairs``, ``answered``
-        (0 or 1, not -1), ``agree`` (the share of the answered pairs of unequal progress whose label
-        names the side of higher progress), ``near_ties`` (the share of the pairs whose two sides'
-        progress differ by less than ``NEAR_TIE``) and ``median_gap`` (the median progress difference).
-        None when the run has no labels with progress (an older run, or one not collected with them)."""
-        fs = self.freeze_step
-        recs = [r for r in self.labels
+    def _labels_with_progress(self, up_to_freeze: bool = True) -> list[dict]:
+        fs = self.freeze_step if up_to_freeze else None
+        return [r for r in self.labels
                 if _number(r.get("progress_a")) is not None and _number(r.get("progress_b")) is not None
                 and (fs is None or (_number(r.get("env_steps")) or 0) <= fs)]
-        if not recs:
-            return None
-        gaps = sorted(abs(float(r["progress_a"]) - float(r["progress_b"])) for r in recs)
-        answered = [r for r in recs if r.get("label") in (0, 1)]
-        ordered = [r for r in answered if float(r["progress_a"]) != float(r["progress_b"])]
-        agree = [(r["label"] == 0) == (float(r["progress_a"]) > float(r["progress_b"])) for r in ordered]
-        mid = len(gaps) // 2
-        return {"pairs": len(recs), "answered": len(answered),
-                "agree": sum(agree) / len(agree) if agree else None,
-                "near_ties": sum(g < NEAR_TIE for g in gaps) / len(gaps),
-                "median_gap": gaps[mid] if len(gaps) % 2 else 0.5 * (gaps[mid - 1] + gaps[mid])}
+
+    def label_facts(self) -> dict | None:
+        """What the labeller was asked and answered up to the freeze (all rounds when the run never
+        froze), from the env's progress of each side that labels.jsonl records (:func:`pair_facts`).
+        None when the run has no labels with progress (an older run, or one not collected with them)."""
+        recs = self._labels_with_progress()
+        return pair_facts(recs) if recs else None
+
+    def label_rounds(self) -> list[dict]:
+        """:func:`pair_facts` per label round, every round of the run (after the freeze too, where
+        a run asked on), each with its ``round`` and ``env_steps``; [] without labels."""
+        by_round: dict = {}
+        for r in self._labels_with_progress(up_to_freeze=False):
+            by_round.setdefault(r.get("round"), []).append(r)
+        out = []
+        for k, recs in by_round.items():
+            steps = [s for s in (_number(r.get("env_steps")) for r in recs) if s is not None]
+            out.append({"round": k, "env_steps": max(steps) if steps else None, **pair_facts(recs)})
+        return sorted(out, key=lambda x: (x["env_steps"] is None, x["env_steps"] or 0))
 
     def _last_update_before_freeze(self, read) -> float | None:
         fs = self.freeze_step

@@ -807,6 +807,24 @@ def test_figures_written_and_their_numbers(runs_root, tmp_path):
     assert np.allclose([float(r["t_s"]) for r in mine], grid)
     assert np.allclose([float(r["success_mean"]) for r in mine], ys.mean(0))
     assert np.allclose([float(r["success_std"]) for r in mine], ys.std(0, ddof=1))
+    # label_gaps: per run and per round, the near ties of its labels.jsonl (gap < 0.02), read here
+    with_labels = [o for o in own if (o["dir"] / "labels.jsonl").exists()]
+    per_run = list(csv.DictReader(open(out / "label_gaps.csv")))
+    per_round = list(csv.DictReader(open(out / "label_gaps_rounds.csv")))
+    assert len(per_run) == len(with_labels) and with_labels
+    for o in with_labels:
+        recs = _jsonl(o["dir"] / "labels.jsonl")
+        row = next(r for r in per_run if r["config"] == o["label"] and r["task"] == o["env"] and r["seed"] == str(o["seed"]))
+        upto = [x for x in recs if o["freeze"] is None or x["env_steps"] <= o["freeze"]]
+        near = lambda xs: sum(abs(x["progress_a"] - x["progress_b"]) < 0.02 for x in xs) / len(xs)  # noqa: E731
+        assert float(row["near_ties"]) == pytest.approx(near(upto)) and int(row["pairs"]) == len(upto)
+        mine = [r for r in per_round if r["config"] == o["label"] and r["task"] == o["env"] and r["seed"] == str(o["seed"])]
+        rounds = sorted({x["round"] for x in recs})
+        assert [int(r["round"]) for r in mine] == rounds
+        for r in mine:
+            g = [x for x in recs if x["round"] == int(r["round"])]
+            assert int(r["pairs"]) == len(g) and float(r["near_ties"]) == pytest.approx(near(g))
+            assert float(r["env_steps"]) == max(x["env_steps"] for x in g)
     # the paper's markers: its final success on the task at its mean run time of the configuration
     prow = [r for r in csv.DictReader(open(out / "success_vs_time.csv")) if r["source"] == "paper"]
     for r in prow:
