@@ -506,7 +506,8 @@ def _paper_component_record(paper: dict, c: str) -> dict:
 
 
 def table_features(runs: list[Run], paper: dict | None = None) -> Table:
-    rep = [r for r in runs if r.sampling == "representative"]
+    rep = [r for r in runs if r.sampling == "representative" and r.variant is None]
+    variants = sum(r.sampling == "representative" and r.variant is not None for r in runs)
     # runs of different labellers are never pooled: with more than one, each group names its labeller
     several = len({r.labeller for r in rep if r.feature is not None}) > 1
     by_feat = group([r for r in rep if r.feature is not None],
@@ -556,6 +557,9 @@ def table_features(runs: list[Run], paper: dict | None = None) -> Table:
     notes = with_footnotes(incomplete_notes(by_feat, str, compare_counts=False)) + coverage_note(by_feat)
     if unknown:
         notes.append(f"{len(unknown)} representative-sampling run(s) do not record their features and are left out.")
+    if variants:
+        notes.append(f"{variants} run(s) of a variant beyond the paper (--freeze-guard) are left out: they are not "
+                     "the paper's method.")
     if paper is not None:
         notes.append(PAPER_SHORT + " Features: 16/32/64 px = grayscale thumbnails of that side (16 px is C5's "
                      "default); encoder = the reward ensemble's conv features (6,144 dims in the paper).")
@@ -857,6 +861,8 @@ def _study_key(run: Run, labeller: str | None = STUDY_LABELLER) -> str:
     study's labeller (or by no one: the privileged bound) gets a row of its own, 'C5 [oracle]'."""
     feat = run.feature
     key = run.config_name if feat in (None, rundata.DEFAULT_FEATURE) else f"{run.config_name} ({feat})"
+    if run.variant is not None:
+        key = f"{key} ({run.variant})"
     return key if labeller is None or run.labeller == labeller else f"{key} [{run.labeller}]"
 
 

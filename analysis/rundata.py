@@ -215,6 +215,13 @@ class Run:
             return f"{res} px" if res is not None else None
         return None
 
+    @property
+    def variant(self) -> str | None:
+        """A change of the paper's method beyond it that the run makes ('freeze guard 0.55':
+        ``--freeze-guard``), or None; such runs are never pooled with the paper's configuration."""
+        guard = _number(self.config.get("freeze_guard"))
+        return f"freeze guard {guard:g}" if guard is not None and not self.privileged else None
+
     # -- what the run says
     @property
     def successes(self) -> list[float]:
@@ -507,7 +514,8 @@ def assign_labels(runs: list[Run]) -> None:
     ("baseline", "custom", ...) keeps its name, with its component flags appended when runs of the
     same name differ in them. Runs of one name with different labellers are never pooled: each
     gets its labeller appended ("C5 [oracle]", "C5 [oracle-like gemma-3-12b]"); so does the
-    privileged bound always ("C5 [privileged progress]")."""
+    privileged bound always ("C5 [privileged progress]"). A run with ``--freeze-guard A`` (beyond the
+    paper) gets "(freeze guard A)"."""
     by_name: dict[str, set] = {}
     labellers: dict[str, set] = {}
     for r in runs:
@@ -522,6 +530,8 @@ def assign_labels(runs: list[Run]) -> None:
         feat = r.feature
         if feat is not None and feat != DEFAULT_FEATURE:
             name = f"{name} ({feat})"
+        if r.variant is not None:      # beyond the paper: never pooled with the paper's rule
+            name = f"{name} ({r.variant})"
         r.label = name
 
 

@@ -744,6 +744,25 @@ def test_the_feature_ablation_never_pools_labellers(tmp_path):
     assert [(r[0], r[1]) for r in alone[:2]] == [("16 px", "ours"), ("16 px", "paper")]
 
 
+def test_a_freeze_guard_run_is_never_pooled_with_the_papers_rule(tmp_path):
+    """--freeze-guard (beyond the paper) makes a row of its own in every table, a cell of its own in
+    the coverage grid, and stays out of the paper's sampling-feature ablation."""
+    m = [{"env_steps": 100, "wall_s": 10.0, "success": 1.0}]
+    rep = {"env": DRAWER, "config": "C5", "seed": 0, "labeler": "oracle", "oracle_like": "gemma-3-12b",
+           "num_envs": 50, "sampling": "representative", "sample_features": "pixels", "feature_res": 16,
+           "stability": True}
+    _hand_run(tmp_path / "paper_rule", rep, m, {"complete": True})
+    _hand_run(tmp_path / "guarded", {**rep, "freeze_guard": 0.55}, [{**m[0], "success": 0.0}], {"complete": True})
+    tables = {t.name: t for t in make_tables.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet"])}
+    comp = {r[0]: r for r in tables["components"].rows if r[1] == "ours"}
+    assert comp["C5"][8] == "100.0 (n=1)" and comp["C5 (freeze guard 0.55)"][8] == "0.0 (n=1)"
+    cov = {r[0]: r for r in tables["coverage"].rows}
+    assert cov["C5"][1] == "s0" and cov["C5 (freeze guard 0.55)"][1] == "s0"
+    feats = [r for r in tables["features"].rows if r[1] == "ours" and r[0] == "16 px"]
+    assert len(feats) == 1 and feats[0][3] == "1" and feats[0][4] == "100.0 (n=1)"
+    assert any("variant beyond the paper" in n for n in tables["features"].notes)
+
+
 def test_empty_results_directory_shows_the_paper(tmp_path):
     """What is committed before any study run: every table with the paper's numbers and our cells
     missing, every figure, and a README section that shows the figures."""

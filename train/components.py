@@ -261,6 +261,65 @@ def make_stability(args: argparse.Namespace) -> StabilityMonitor | None:
                             scale_free=getattr(args, "reward_output", "tanh") == "linear")
 
 
+class FreezeGuard:
+    """Beyond the paper, opt-in (``--freeze-guard A``): the stability check's freeze must also find
+    that the reward agrees with the labeller on labels it has not been trained on.
+
+    Each reward update records how often the reward as it was before the update ordered that
+    round's new answers as the labeller did (``new_labels`` in events.jsonl: ``acc`` over ``pairs``
+    valid answers). When the stability monitor says freeze, the guard pools the last ``rounds`` such
+    records (weighted by their pairs) and lets the freeze happen only if the pooled agreement is at
+    least ``min_agreement``; with fewer records than ``rounds`` it holds. A held freeze leaves the
+    monitor's streak as it is, so the next stable check with enough agreement freezes. The freeze
+    rule of the paper asks only whether the reward stopped changing, and a reward can settle on a
+    rule that fits noisy labels without following the task (docs/study.md: the failed stand-in
+    runs read 47-51 % pooled, those that learned 53-59 %, chance being 50 % and the stand-in's own
+    ceiling ~65 %)."""
+
+    def __init__(self, min_agreement: float, rounds: int = 5):
+        if not 0.0 < float(min_agreement) <= 1.0:
+            raise ValueError(f"--freeze-guard must be in (0, 1], got {min_agreement}")
+        if int(rounds) < 1:
+            raise ValueError(f"--freeze-guard-rounds must be >= 1, got {rounds}")
+        self.min_agreement, self.rounds = float(min_agreement), int(rounds)
+        self.history: list[tuple[int, float, int]] = []     # (round, agreement, valid pairs)
+        self.held = 0                                       # freezes held so far
+
+    def observe(self, round_: int, new_labels: dict | None) -> None:
+        """Record one reward update's agreement with its round's new labels (None: nothing to
+        score, e.g. the first trained round or a round without a valid answer)."""
+        if new_labels and int(new_labels.get("pairs", 0)) > 0 and new_labels.get("acc") is not None:
+            self.history.append((int(round_), float(new_labels["acc"]), int(new_labels["pairs"])))
+
+    def check(self) -> dict:
+        """Whether a freeze may happen now, and what that rests on (for the stability event)."""
+        last = self.history[-self.rounds:]
+        pairs = sum(n for _, _, n in last)
+        pooled = sum(a * n for _, a, n in last) / pairs if pairs else None
+        allows = len(last) >= self.rounds and pooled is not None and pooled >= self.min_agreement
+        if not allows:
+            self.held += 1
+        return {"pooled": None if pooled is None else round(pooled, 4), "pairs": pairs, "rounds": len(last),
+                "min_agreement": self.min_agreement, "allows": bool(allows), "held_so_far": self.held}
+
+    def state_dict(self) -> dict:
+        return {"history": [list(h) for h in self.history], "held": self.held}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.history = [(int(r), float(a), int(n)) for r, a, n in state["history"]]
+        self.held = int(state["held"])
+
+
+def make_freeze_guard(args: argparse.Namespace) -> FreezeGuard | None:
+    guard = getattr(args, "freeze_guard", None)
+    if guard is None:
+        return None
+    if not args.stability:
+        raise ValueError("--freeze-guard guards the stability check's freeze: it needs --stability "
+                         "(C4, C5 or --stability)")
+    return FreezeGuard(guard, getattr(args, "freeze_guard_rounds", 5))
+
+
 def drop_replay_images(buffer: ReplayBuffer) -> int:
     """After the freeze nothing reads the stored images (no pool, no relabelling, the reward of a
     new transition is computed once before it is stored): free them. Later ``add`` calls ignore

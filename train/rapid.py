@@ -73,8 +73,8 @@ import common  # noqa: E402
 import fast  # noqa: E402
 import labelers  # noqa: E402
 from components import (IMAGE_SIZE, SCALE_FRAMES, LabelStore, check_reward_options,  # noqa: E402
-                        drop_replay_images, evenly_spaced, make_pool, make_schedule, make_stability, pair_view,
-                        privileged_source)
+                        drop_replay_images, evenly_spaced, make_freeze_guard, make_pool, make_schedule,
+                        make_stability, pair_view, privileged_source)
 from replay import VIEW_FIELDS, ReplayBuffer, TransitionStage  # noqa: E402
 from fast import SpeedConfig  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
@@ -183,6 +183,7 @@ class Trainer:
         # the three seams of the RAPID components
         self.schedule = make_schedule(args)        # component 1
         self.stability = make_stability(args)      # component 3
+        self.freeze_guard = make_freeze_guard(args)   # beyond the paper: --freeze-guard (None: off)
         # --reward-centre anchors: the frames the reward is centred on (the anchors when stability is on)
         self.centre_images: torch.Tensor | None = None
         self.pool = make_pool(args)                # component 4
@@ -244,6 +245,7 @@ class Trainer:
             "sac": self.agent.state_dict(), "reward": self.ensemble.state_dict(),
             "schedule": self.schedule.state_dict(),
             "stability": None if self.stability is None else self.stability.state_dict(),
+            "freeze_guard": None if self.freeze_guard is None else self.freeze_guard.state_dict(),
             "centre_images": (None if self.centre_images is None or self.stability is not None
                               else self.centre_images.cpu()),
             "counters": {k: getattr(self, k) for k in ("env_steps", "rounds_done", "pairs_asked", "labeled_once",
@@ -273,6 +275,8 @@ class Trainer:
         self.schedule.load_state_dict(state["schedule"])
         if self.stability is not None and state.get("stability") is not None:
             self.stability.load_state_dict(state["stability"], self.device)
+        if self.freeze_guard is not None and state.get("freeze_guard") is not None:
+            self.freeze_guard.load_state_dict(state["freeze_guard"])
         if self.args.reward_centre == "anchors":
             saved = state.get("centre_images")
             self.centre_images = (saved.to(self.device) if saved is not None
@@ -481,6 +485,8 @@ class Trainer:
             "labels_total": pairs_total, "labels_valid_total": valid_total, "reward_train": train,
             "relabelled": relabelled, "train_s": round(train_s, 3), "relabel_s": round(relabel_s, 3),
             "buffer_reward": self.buffer.reward_summary(), **extra})   # its Pearson r with the privileged progress
+        if self.freeze_guard is not None and not self.frozen:
+            self.freeze_guard.observe(r, extra.get("new_labels"))
         if self.stability is not None and not self.frozen:
             _, valid_round = self.labels.count(range(r, r + 1))
             if not train.get("trained", True) or valid_round == 0:
@@ -490,8 +496,12 @@ class Trainer:
                                                        **self.stability.last})
                 return
             freeze = self.stability.update(self.ensemble, self.buffer, self.labelled_frames())
+            guard = {}
+            if freeze and self.freeze_guard is not None:
+                guard = {"guard": self.freeze_guard.check()}
+                freeze = guard["guard"]["allows"]
             self.run.append_jsonl("events.jsonl", {"event": "stability", "round": r, "env_steps": self.env_steps,
-                                                   **self.stability.last})
+                                                   **self.stability.last, **guard})
             if freeze:
                 self.freeze()
 
@@ -934,6 +944,8 @@ class Trainer:
             "labeler_calls": self.labeler_calls(), "vlm_calls": self.vlm_calls(),
             "labels": pairs_total, "labels_valid": valid_total,
             "label_rounds": self.rounds_done, "freeze_step": self.freeze_step,
+            **({"freeze_guard": {"min_agreement": self.freeze_guard.min_agreement, "rounds": self.freeze_guard.rounds,
+                                 "held": self.freeze_guard.held}} if self.freeze_guard is not None else {}),
             "sac_updates": self.agent.num_updates, "evaluations": len(metrics),
             "timers_s": self.timers.rounded(),
             "sync_timers": bool(self.speed.sync_timers),

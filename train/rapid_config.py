@@ -132,6 +132,13 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
                    help="what the check scores: the anchors (the paper's), also every labelled image (in the presets), "
                         "also each round's new frames before the update")
 
+    g.add_argument("--freeze-guard", type=float, default=None, metavar="A",
+                   help="beyond the paper: freeze only when the reward also agrees with the labeller on the last "
+                        "rounds' new labels (before training on them) at least this often, pooled (e.g. 0.55; "
+                        "chance 0.5; default: off, the paper's rule)")
+    g.add_argument("--freeze-guard-rounds", type=int, default=5, metavar="N",
+                   help="--freeze-guard: the label rounds pooled (default 5: 200 pairs at 40 a round)")
+
     g = p.add_argument_group("query sampling (component 4)")
     g.add_argument("--sampling", choices=["fifo", "representative"], default="fifo",
                    help="pairs from the most recent images (RL-VLM-F) or from a farthest-point pool (RAPID)")
@@ -158,7 +165,7 @@ def parse_args(argv=None, parser: argparse.ArgumentParser | None = None) -> argp
     parser = parser or build_parser()
     args = parser.parse_args(argv)
     if args.resume is None:
-        return apply_preset(args, _explicit_flags(parser, argv))
+        return _check_guard(parser, apply_preset(args, _explicit_flags(parser, argv)))
     if args.config is not None:
         parser.error("--config cannot be combined with --resume (the run keeps its configuration)")
     stored = json.loads((pathlib.Path(args.resume) / "config.json").read_text())
@@ -171,7 +178,20 @@ def parse_args(argv=None, parser: argparse.ArgumentParser | None = None) -> argp
     merged["debug_kill_after_round"] = args.debug_kill_after_round   # never inherited
     merged["run_dir"] = args.resume
     merged["preset_overrides"] = stored.get("preset_overrides", [])
-    return argparse.Namespace(**merged)
+    return _check_guard(parser, argparse.Namespace(**merged))
+
+
+def _check_guard(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.Namespace:
+    """``--freeze-guard`` needs the stability check it guards, an agreement in (0, 1] and >= 1 round."""
+    guard = getattr(args, "freeze_guard", None)
+    if guard is not None:
+        if not args.stability:
+            parser.error("--freeze-guard guards the stability check's freeze: it needs --stability (C4, C5)")
+        if not 0.0 < guard <= 1.0:
+            parser.error(f"--freeze-guard is an agreement in (0, 1], got {guard}")
+        if args.freeze_guard_rounds < 1:
+            parser.error(f"--freeze-guard-rounds must be >= 1, got {args.freeze_guard_rounds}")
+    return args
 
 
 def _explicit_flags(parser: argparse.ArgumentParser, argv) -> set:
