@@ -39,9 +39,15 @@ def _labels_gz(src: pathlib.Path) -> bytes:
     return gzip.compress(src.read_bytes(), compresslevel=9, mtime=0)
 
 
+# what makes two run directories the same run: a destination holding the same name but other values
+# is another run (a variant beyond the paper, another labeller or reward), never overwritten
+IDENTITY_KEYS = ("env", "config", "seed", "oracle_like", "prompt", "labeler", "vlm_model", "oracle_mistake",
+                 "oracle_equal", "reward", "success_bonus", "freeze_guard", "freeze_guard_rounds")
+
+
 def _identity(config: dict | None) -> tuple:
     config = config or {}
-    return (config.get("env"), config.get("config"), config.get("seed"), config.get("oracle_like"), config.get("prompt"))
+    return tuple(config.get(k) for k in IDENTITY_KEYS)
 
 
 def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: bool = False,

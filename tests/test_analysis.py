@@ -1016,11 +1016,12 @@ def test_collect_runs_copies_the_small_files_only(runs_root, tmp_path):
                                                     str(tmp_path / "o2"), "--quiet"])}
     assert t1["success_by_task"] == t2["success_by_task"] and t1["stability"] == t2["stability"]
     assert t1["labels"] == t2["labels"]
-    # another run under a name already taken is refused
+    # another run under a name already taken is refused: another seed, or a variant of the same seed
     cfg = json.loads((to / "a-s1" / "config.json").read_text())
-    (to / "a-s1" / "config.json").write_text(json.dumps(dict(cfg, seed=99)))
-    with pytest.raises(SystemExit, match="another run"):
-        collect_runs.main([str(src), "--to", str(to)])
+    for other in (dict(cfg, seed=99), dict(cfg, freeze_guard=0.55), dict(cfg, oracle_equal=0.02)):
+        (to / "a-s1" / "config.json").write_text(json.dumps(other))
+        with pytest.raises(SystemExit, match="another run"):
+            collect_runs.main([str(src), "--to", str(to)])
 
 
 def test_collect_runs_states_the_card_of_older_runs(runs_root, tmp_path):
