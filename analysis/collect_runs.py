@@ -27,7 +27,9 @@ import shutil
 import sys
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+sys.path.insert(1, str(pathlib.Path(__file__).resolve().parents[1] / "train"))
 import rundata  # noqa: E402
+from sweep import RUN_IDENTITY  # noqa: E402  (standard library only at import)
 
 SMALL_FILES = ("config.json", "metrics.jsonl", "events.jsonl", "summary.json")
 LABELS_FILE = "labels.jsonl"     # copied compressed, as LABELS_FILE + ".gz"
@@ -39,15 +41,12 @@ def _labels_gz(src: pathlib.Path) -> bytes:
     return gzip.compress(src.read_bytes(), compresslevel=9, mtime=0)
 
 
-# what makes two run directories the same run: a destination holding the same name but other values
-# is another run (a variant beyond the paper, another labeller or reward), never overwritten
-IDENTITY_KEYS = ("env", "config", "seed", "oracle_like", "prompt", "labeler", "vlm_model", "oracle_mistake",
-                 "oracle_equal", "reward", "success_bonus", "freeze_guard", "freeze_guard_rounds")
-
-
 def _identity(config: dict | None) -> tuple:
+    """What makes two run directories the same run (train/sweep.py's ``RUN_IDENTITY``): a destination
+    holding the same name but other values is another run (a variant beyond the paper, another
+    labeller or reward), never overwritten."""
     config = config or {}
-    return tuple(config.get(k) for k in IDENTITY_KEYS)
+    return tuple(config.get(k) for k in RUN_IDENTITY)
 
 
 def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: bool = False,

@@ -141,3 +141,46 @@ def test_early_stops_are_told_apart_from_failures(tmp_path, capsys):
     assert sweep.sweep_exit_code(sweep.run_queue(runs, tmp_path / "c", [], jobs=1, gpus=[],
                                                  runner=CodesRunner([0, 0]))) == 0
     assert sweep.sweep_exit_code(["line"]) == 0 and sweep.sweep_exit_code({"sbatch": "x", "runs": 2}) == 0
+
+
+def test_tag_names_a_variant_and_a_directory_of_another_run_is_refused(tmp_path):
+    """--tag puts a variant's runs under names of their own; a directory whose config.json says
+    another run (here: the grid's seed without the variant's flag, or with another labeller) is
+    refused by the dry run, the single run and the group alike, never counted as done or resumed."""
+    study = ["--oracle-like", "gemma-3-12b"]
+    variant = study + ["--freeze-guard", "0.55"]
+    sel = ["--root", str(tmp_path), "--tasks", "FrankaSoccer-v0", "--configs", "C5", "--seeds", "1", "2"]
+    lines = sweep.main(sel + ["--dry-run", "--tag", "guard055", "--"] + variant)
+    assert [f"--run-dir {tmp_path}/FrankaSoccer-v0-C5-guard055-s{s}" in line for s, line in zip((1, 2), lines)] == [True] * 2
+    with pytest.raises(SystemExit, match="--tag"):
+        sweep.main(sel + ["--dry-run", "--tag", "a/b"])
+    # the grid's seed 1, finished, as rapid.py records it (an older run: no freeze-guard keys at all)
+    r1 = sweep.Run("FrankaSoccer-v0", "C5", 1)
+    cfg = vars(rapid.parse_args(sweep.command(r1, tmp_path, study)[2:]))
+    for k in ("freeze_guard", "freeze_guard_rounds"):
+        cfg.pop(k)
+    d = sweep.run_dir(tmp_path, r1)
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps(cfg))
+    (d / "summary.json").write_text(json.dumps({"complete": True}))
+    assert sweep.main(sel + ["--dry-run", "--"] + study)[0].startswith("[done] ")
+    for flags, what in ((variant, "freeze_guard: None there, 0.55 asked"), ([], "oracle_like: 'gemma-3-12b' there")):
+        with pytest.raises(SystemExit, match=what):
+            sweep.main(sel + ["--dry-run", "--"] + flags)
+    ran = []
+
+    def runner(cmd, **kw):
+        ran.append(cmd)
+        return subprocess.CompletedProcess(cmd, 0)
+    with pytest.raises(SystemExit, match="holds another run"):
+        sweep.execute(r1, tmp_path, variant, runner=runner)
+    with pytest.raises(SystemExit, match="holds another run"):
+        sweep.execute_group([r1, sweep.Run("FrankaSoccer-v0", "C5", 2)], tmp_path, variant, runner=runner)
+    (d / "checkpoint.pt").write_bytes(b"x")                       # interrupted: not resumed with other flags
+    (d / "summary.json").write_text(json.dumps({"complete": False}))
+    with pytest.raises(SystemExit, match="holds another run"):
+        sweep.execute(r1, tmp_path, variant, runner=runner)
+    assert not ran
+    # the variant under its tag runs beside it
+    state, rc = sweep.execute(sweep.Run("FrankaSoccer-v0", "C5", 1, "guard055"), tmp_path, variant, runner=runner)
+    assert (state, rc) == ("new", 0) and "FrankaSoccer-v0-C5-guard055-s1" in " ".join(ran[0])

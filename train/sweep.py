@@ -12,8 +12,11 @@ rapid.py (C1, C2, C3, C4, C5, C3-two) and three variants of C5 with other pool f
 C5-px32 (32 x 32 grayscale), C5-px64 (64 x 64) and C5-encoder (the reward ensemble's features).
 
 Each run has a fixed directory ``<root>/<task>-<name>-s<seed>`` (the run-dir contract of rapid.py;
-a variant's config.json says config "C5" with its feature flags), so the sweep can be stopped and
-started again at any time:
+a variant's config.json says config "C5" with its feature flags; ``--tag NAME`` makes it
+``<task>-<name>-NAME-s<seed>``, for runs with other flags after ``--``), so the sweep can be stopped and
+started again at any time. A directory that holds another run than the one asked for (its
+config.json differs in the seed, the labeller's noise, the reward or a variant flag such as
+``--freeze-guard``: ``RUN_IDENTITY``) is refused, never skipped as done or resumed:
 
 * summary.json with ``complete: true``  -> finished, skipped
 * checkpoint.pt                          -> interrupted, continued with ``rapid.py --resume DIR``
@@ -75,18 +78,26 @@ CONFIGS: dict[str, tuple[str, list[str]]] = {
 }
 
 
+# what makes a run directory the run asked for: an existing directory whose config.json differs in
+# one of these (another seed, labeller noise, reward, a variant beyond the paper) is another run, which
+# the sweep neither skips as done nor resumes (analysis/collect_runs.py keeps results apart by them too)
+RUN_IDENTITY = ("env", "config", "seed", "oracle_like", "prompt", "labeler", "vlm_model", "oracle_mistake",
+                "oracle_equal", "reward", "success_bonus", "freeze_guard", "freeze_guard_rounds")
+
+
 @dataclasses.dataclass(frozen=True)
 class Run:
     task: str
     name: str
     seed: int
+    tag: str = ""      # --tag: names a variant's runs apart from the grid's ("<task>-C5-guard-s1")
 
     @property
     def label(self) -> str:
-        return f"{self.task}-{self.name}-s{self.seed}"
+        return f"{self.task}-{self.name}" + (f"-{self.tag}" if self.tag else "") + f"-s{self.seed}"
 
 
-def grid(tasks=None, configs=None, seeds=None) -> list[Run]:
+def grid(tasks=None, configs=None, seeds=None, tag: str = "") -> list[Run]:
     """The selected runs, in a fixed order (seed, then task, then configuration: a partial sweep
     first covers every task and configuration once)."""
     tasks = list(tasks or TASKS)
@@ -98,7 +109,28 @@ def grid(tasks=None, configs=None, seeds=None) -> list[Run]:
     for task in tasks:
         if task not in TASKS:
             raise SystemExit(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
-    return [Run(t, c, s) for s in seeds for t in tasks for c in configs]
+    return [Run(t, c, s, tag) for s in seeds for t in tasks for c in configs]
+
+
+def check_same_run(run: Run, root: pathlib.Path, extra: list[str]) -> None:
+    """Refuse a run directory that holds another run than ``run`` with ``extra`` would make (see
+    ``RUN_IDENTITY``): a variant swept into the root of the grid would otherwise count the grid's
+    finished runs as its own, or resume them with its flags."""
+    cfg = run_dir(root, run) / "config.json"
+    if not cfg.exists():
+        return
+    import rapid_config   # the resolved flags of the command (imports torch, so only here)
+    try:
+        stored = json.loads(cfg.read_text())
+    except (OSError, json.JSONDecodeError):
+        return            # unreadable: the resume or restart rules deal with it
+    wanted = vars(rapid_config.parse_args(member_argv(run, root, extra, "new")))
+    defaults = vars(rapid_config.build_parser().parse_args([]))     # keys newer than the stored run
+    diff = [f"{k}: {stored.get(k, defaults.get(k))!r} there, {wanted.get(k)!r} asked" for k in RUN_IDENTITY
+            if k in wanted and stored.get(k, defaults.get(k)) != wanted.get(k)]
+    if diff:
+        raise SystemExit(f"{cfg.parent} holds another run than the one asked for ({'; '.join(diff)}): "
+                         "sweep a variant into a --root of its own or name it with --tag")
 
 
 def run_dir(root: pathlib.Path, run: Run) -> pathlib.Path:
@@ -140,6 +172,8 @@ def execute(run: Run, root: pathlib.Path, extra: list[str], env: dict | None = N
     runner = runner or subprocess.run
     path = run_dir(root, run)
     state = state_of(path)
+    if state in ("done", "resume"):
+        check_same_run(run, root, extra)
     if state == "done":
         return state, None
     if state == "failed":
@@ -190,6 +224,8 @@ def execute_group(members: list[Run], root: pathlib.Path, extra: list[str], env:
     for r in members:
         path = run_dir(root, r)
         state = state_of(path)
+        if state in ("done", "resume"):
+            check_same_run(r, root, extra)
         if state == "done":
             out[r.label] = (state, None)
             continue
@@ -325,6 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", nargs="+", default=None, metavar="TASK", help=f"subset of {', '.join(TASKS)}")
     p.add_argument("--configs", nargs="+", default=None, metavar="NAME", help=f"subset of {', '.join(CONFIGS)}")
     p.add_argument("--seeds", nargs="+", type=int, default=None, metavar="SEED", help="subset of seeds (default 0 1 2)")
+    p.add_argument("--tag", default="", metavar="NAME",
+                   help="a variant's name in its run directories (<task>-<config>-NAME-s<seed>), so that it can "
+                        "share a --root with the grid's runs")
     p.add_argument("--dry-run", action="store_true", help="print the commands (with their state) and exit")
     p.add_argument("--jobs", type=int, default=None, help="runs at a time (default: one per GPU, else 1)")
     p.add_argument("--together", type=int, default=1, metavar="K",
@@ -346,8 +385,10 @@ def main(argv=None) -> dict | list:
         argv, extra = argv[:cut], argv[cut + 1:]
     args = build_parser().parse_args(argv)
     root = pathlib.Path(args.root)
-    runs = grid(args.tasks, args.configs, args.seeds)
-    filters = []
+    if args.tag and (not all(c.isalnum() or c in "._" for c in args.tag)):
+        raise SystemExit(f"--tag {args.tag!r}: letters, digits, '.' and '_' only (it goes into directory names)")
+    runs = grid(args.tasks, args.configs, args.seeds, args.tag)
+    filters = ["--tag", args.tag] if args.tag else []
     for flag, values in (("--tasks", args.tasks), ("--configs", args.configs), ("--seeds", args.seeds)):
         if values:
             filters += [flag, *map(str, values)]
@@ -358,6 +399,9 @@ def main(argv=None) -> dict | list:
         lines = []
         for members in (groups(runs, root, extra, args.together) if args.together > 1 else [[r] for r in runs]):
             states = [state_of(run_dir(root, r)) for r in members]
+            for r, st in zip(members, states):
+                if st in ("done", "resume"):
+                    check_same_run(r, root, extra)
             if len(members) == 1:
                 script = os.path.relpath(TRAIN_DIR / "rapid.py")
                 lines.append(f"[{states[0]}] " + shlex.join(command(members[0], root, extra, python="python",
