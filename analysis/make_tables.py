@@ -898,6 +898,13 @@ def table_coverage(runs: list[Run], labeller: str | None = STUDY_LABELLER) -> Ta
              "C5-px32, C5-px64 and C5-encoder)."
              + (f" The grid counts the runs labelled by {labeller} (`--study-labeller`); the rows in brackets are "
                 "runs beside it." if labeller else "")]
+    twice = {k: g for k, g in group([r for r in runs if r.complete], lambda r: (r.label, r.env, str(r.seed))).items()
+             if len(g) > 1}
+    if twice:
+        notes.append("Complete runs of one configuration, task and seed, each counted as a sample of its own in "
+                     "every mean (on a GPU two runs of a seed differ; drop a copy that should not count): "
+                     + "; ".join(f"{k[0]} / {rundata.TASK_SHORT.get(k[1], k[1])} / s{k[2]}: "
+                                 + ", ".join(r.path.name for r in g) for k, g in sorted(twice.items())) + ".")
     return Table("coverage", "Runs here: seeds with a complete run, per configuration and task",
                  ["config"] + [rundata.TASK_SHORT.get(t, t) for t in tasks], rows, records, notes)
 

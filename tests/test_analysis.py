@@ -763,6 +763,21 @@ def test_a_freeze_guard_run_is_never_pooled_with_the_papers_rule(tmp_path):
     assert any("variant beyond the paper" in n for n in tables["features"].notes)
 
 
+def test_two_runs_of_one_seed_are_named_in_the_coverage_notes(tmp_path):
+    m = [{"env_steps": 100, "wall_s": 10.0, "success": 1.0}]
+    cfg = {"env": DRAWER, "config": "C5", "seed": 0, "labeler": "oracle", "oracle_like": "gemma-3-12b"}
+    _hand_run(tmp_path / "a", cfg, m, {"complete": True})
+    _hand_run(tmp_path / "b", {**cfg, "seed": 1}, m, {"complete": True})
+    tables = {t.name: t for t in make_tables.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet"])}
+    assert not any("sample of its own" in n for n in tables["coverage"].notes)
+    _hand_run(tmp_path / "a-again", cfg, [{**m[0], "success": 0.0}], {"complete": True})
+    tables = {t.name: t for t in make_tables.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet"])}
+    note = next(n for n in tables["coverage"].notes if "sample of its own" in n)
+    assert "C5 / Open Drawer / s0: a, a-again" in note and "s1" not in note.split("drop a copy")[1]
+    comp = next(r for r in tables["components"].rows if r[0] == "C5" and r[1] == "ours")
+    assert comp[7] == "3"                                  # both copies counted, as the note says
+
+
 def test_empty_results_directory_shows_the_paper(tmp_path):
     """What is committed before any study run: every table with the paper's numbers and our cells
     missing, every figure, and a README section that shows the figures."""
