@@ -674,7 +674,7 @@ def table_labels(runs: list[Run]) -> Table:
     images hardly differ in the task, so a label on them teaches little and a wrong one a lot), and
     how often the answers followed the env's progress."""
     cols = ["config", "task", "seed", "final success (%)", "freeze step", "frozen reward's r with progress",
-            "agreement with new labels (%)", "pairs", "answered", "answers following progress (%)",
+            "agreement with new labels (%)", "... with their progress order (%)", "pairs", "answered", "answers following progress (%)",
             f"near ties, progress gap < {rundata.NEAR_TIE:g} (%)", "median progress gap"]
     rows, records = [], []
     facts = [(r, r.label_facts()) for r in runs if not r.privileged]
@@ -685,14 +685,17 @@ def table_labels(runs: list[Run]) -> Table:
                                str(rf[0].seed)))
     for r, f in facts:
         final, frozen_r, acc = r.final_success, r.frozen_reward_r, r.frozen_reward_heldout_acc
+        pacc = r.frozen_reward_progress_acc
         rows.append([r.label, r.env, str(r.seed), fmt_plain(_pct(final), _pct1),
                      fmt_plain(r.freeze_step, _steps_k) if r.freeze_step is not None else "no freeze",
                      fmt_plain(frozen_r, lambda x: f"{x:.2f}"), fmt_plain(_pct(acc), lambda x: f"{x:.0f}"),
+                     fmt_plain(_pct(pacc), lambda x: f"{x:.0f}"),
                      str(f["pairs"]), str(f["answered"]), fmt_plain(_pct(f["agree"]), _pct1),
                      f"{100 * f['near_ties']:.0f}", f"{f['median_gap']:.3f}"])
         records.append({"config": r.label, "task": r.env, "seed": r.seed, "final_success_pct": _pct(final),
                         "freeze_step": r.freeze_step, "frozen_reward_r": frozen_r,
-                        "frozen_reward_new_labels_acc_pct": _pct(acc), "pairs": f["pairs"], "answered": f["answered"],
+                        "frozen_reward_new_labels_acc_pct": _pct(acc),
+                        "frozen_reward_new_pairs_progress_acc_pct": _pct(pacc), "pairs": f["pairs"], "answered": f["answered"],
                         "answers_following_progress_pct": _pct(f["agree"]),
                         "near_ties_pct": round(100 * f["near_ties"], 2), "median_progress_gap": round(f["median_gap"], 4)})
     notes = ["Per run whose labels.jsonl is here (collect_runs.py copies it as labels.jsonl.gz; runs collected "
@@ -702,7 +705,9 @@ def table_labels(runs: list[Run]) -> Table:
              "progress whose label names the side further along, the share of pairs whose two sides' progress "
              f"differ by less than {rundata.NEAR_TIE:g} (near ties: the images hardly differ in the task), and the "
              "median progress difference. The frozen reward's r and its agreement with new labels are those of "
-             "the stability table."]
+             "the stability table; '... with their progress order': how often that reward ordered the same "
+             "new pairs as the env's progress does (near ties left out; privileged like r, but blind to what "
+             "the replay buffer holds; runs since 2026-12-24b)."]
     return Table("labels", "The labels of each run up to its freeze: how far apart the asked pairs were, and the "
                  "outcome", cols, rows, records, notes)
 

@@ -425,6 +425,13 @@ class Run:
             out.append({"round": k, "env_steps": max(steps) if steps else None, **pair_facts(recs)})
         return sorted(out, key=lambda x: (x["env_steps"] is None, x["env_steps"] or 0))
 
+    @property
+    def frozen_reward_progress_acc(self) -> float | None:
+        """Privileged, like :attr:`frozen_reward_r`: how often the frozen reward ordered the last
+        round's new pairs as the env's progress does (near ties left out; events.jsonl
+        ``new_labels.progress_acc``, runs since 2026-12-24b), at the last update up to the freeze."""
+        return self._last_update_before_freeze(lambda e: (e.get("new_labels") or {}).get("progress_acc"))
+
     def _last_update_before_freeze(self, read) -> float | None:
         fs = self.freeze_step
         if fs is None:

@@ -110,6 +110,11 @@ def speed_config(args: argparse.Namespace, device: torch.device, speed: dict | N
 # --------------------------------------------------------------------------------------------
 # the trainer
 # --------------------------------------------------------------------------------------------
+# pairs whose two sides' env progress differ by less than this are near ties: left out of the
+# progress-order agreement of ``new_labels`` (the labels table's threshold, analysis/rundata.NEAR_TIE)
+PROGRESS_TIE = 0.02
+
+
 class Trainer:
     def __init__(self, args: argparse.Namespace, speed: dict | None = None, env=None, group: dict | None = None):
         """``speed``: SpeedConfig fields to set beyond ``--fast-numerics`` / ``--fast-schedule``
@@ -536,15 +541,32 @@ class Trainer:
         progress, which a real task does not have). ``ia, ib, y``: every answered pair so far,
         round ``r``'s last. None before the first trained round or without a valid label; the
         ceiling is the labeller's own agreement with the task (about 65 % under
-        ``--oracle-like gemma-3-12b``), chance is 50 %."""
-        n = len(self.labels.answers.get(r, {}))
+        ``--oracle-like gemma-3-12b``), chance is 50 %. With the env's progress recorded for the
+        round (labels/round_NNNN.npz) it adds ``progress_acc`` over ``progress_pairs``: the same
+        reward against the progress order of those pairs, near ties (``PROGRESS_TIE``) left out."""
+        answers = self.labels.answers.get(r, {})
+        n = len(answers)
         if self.ensemble.rounds_trained == 0 or n == 0:
             return None
         labels = np.asarray(y[-n:])
         valid = int(np.sum(labels >= 0))
         if valid == 0:
             return None
-        return {"acc": round(self.ensemble.accuracy(ia[-n:], ib[-n:], labels), 4), "pairs": valid}
+        out = {"acc": round(self.ensemble.accuracy(ia[-n:], ib[-n:], labels), 4), "pairs": valid}
+        # privileged, for analysis only (as buffer_reward's r): the same reward against the env's own
+        # progress order of the round's pairs, near ties left out; unlike the buffer's r it does not
+        # depend on what the buffer holds (a buffer of solved episodes has little progress to order)
+        try:
+            with np.load(self.labels.round_path(r)) as z:
+                idx = np.array(sorted(answers), dtype=np.int64)
+                pa, pb = z["progress_a"][idx], z["progress_b"][idx]
+        except (OSError, KeyError):
+            return out
+        order = np.where(np.abs(pb - pa) < PROGRESS_TIE, -1, (pb > pa).astype(int))
+        if np.any(order >= 0):
+            out.update(progress_acc=round(self.ensemble.accuracy(ia[-n:], ib[-n:], order), 4),
+                       progress_pairs=int(np.sum(order >= 0)))
+        return out
 
     def advance_reward(self, wait: bool = False) -> None:
         """Move the reward update in flight on as far as it goes without waiting for the GPU
