@@ -140,6 +140,21 @@ def test_bench_script_reports_every_part(tmp_path):
     assert [json.loads(x)["part"] for x in out.read_text().splitlines()] == parts
 
 
+def test_bench_sac_streams_part_times_each_agent_count():
+    """sac_streams: real SAC agents with their own buffers, serial and queued per agent; on the CPU
+    queueing runs the updates inline, so both orders do the same work (and every agent trains)."""
+    import bench
+
+    rows = bench.main(["--device", "cpu", "--parts", "sac_streams", "--stream-members", "2,1",
+                       "--updates", "50", "--repeats", "1", "--batch-size", "32"])
+    got = [r for r in rows if r["part"] == "sac_streams"]
+    assert [r["agents"] for r in got] == [1, 2] and all(r["updates_per_agent"] == 2 for r in got)
+    assert all(r["serial_ms_per_round"] > 0 and r["streams_ms_per_round"] > 0 for r in got)
+    assert got[0]["streams_vs_m_alone"] > 0 and got[1]["streams_speedup"] > 0
+    with pytest.raises(SystemExit, match="agent counts"):
+        bench.main(["--device", "cpu", "--parts", "sac_streams", "--stream-members", "0"])
+
+
 def test_bench_loop_part_runs_each_flag_set(tmp_path):
     """The loop part: one real rapid.py C5 run per --loop-variants flag set, in one process, with
     bench's SpeedConfig settings and profiler window."""

@@ -8,6 +8,12 @@ Parts (``--parts``, comma separated):
   sac     ms per SAC update (batch ``--batch-size``, 256x3 nets, minibatches sampled from a
           replay buffer on the device): the eager update vs the CUDA-graph path that the loops
           use (``SAC.update_from``). Median over ``--repeats`` timed blocks of ``--updates``.
+  sac_streams  K agents' SAC updates (``--stream-members``, e.g. 1,2,3), each agent with its own
+          replay buffer, as a group's members make them: one after another on one stream
+          (``serial``) and each queued on its own CUDA stream (``SAC.queue_updates``, ``streams``);
+          ms per round of ``--updates`` updates of every agent. Whether the card runs the agents'
+          small kernels side by side (``streams`` well under ``serial`` at K > 1) or in turns
+          decides what a group of runs (train/group.py) gains without stacking their networks.
   reward  the reward ensemble's inference: scoring one step's frames (``--num-envs`` images)
           and relabelling ``--relabel-images`` stored images (images/s); float32 and bfloat16
           autocast, contiguous and channels-last (the last three on CUDA only).
@@ -134,6 +140,58 @@ def bench_sac(args, device) -> list[dict]:
         rows.append({"part": "sac", "mode": name, "batch": args.batch_size, "updates_per_block": k,
                      "setup_s": round(setup_s, 2),
                      "ms_per_update": round(ms, 4), "updates_per_s": round(1000 / ms, 1)})
+    return rows
+
+
+def bench_sac_streams(args, device) -> list[dict]:
+    """The ``sac_streams`` part (module docstring)."""
+    torch.manual_seed(0)
+    counts = sorted({int(x) for x in str(args.stream_members).split(",") if x.strip()})
+    if not counts or counts[0] < 1:
+        raise SystemExit("--stream-members: agent counts >= 1, e.g. 1,2,3")
+    speed = fast.SpeedConfig.for_device(device, fast_numerics=args.stream_fast_numerics)
+    cfg = SACConfig(batch_size=args.batch_size)
+    n = 20_000
+    agents, buffers = [], []
+    for _ in range(max(counts)):
+        buf = ReplayBuffer(n, OBS_DIM, ACT_DIM, image_shape=None, device=device)
+        buf.add(torch.randn(n, OBS_DIM, device=device), torch.rand(n, ACT_DIM, device=device) * 2 - 1,
+                torch.randn(n, device=device), torch.randn(n, OBS_DIM, device=device),
+                torch.zeros(n, dtype=torch.bool, device=device))
+        buffers.append(buf)
+        agents.append(SAC(OBS_DIM, ACT_DIM, cfg, device, speed=speed))
+    fast.allow_recompiles(len(agents))
+    fast.apply_process_settings(speed, device)
+    t = time.perf_counter()
+    for agent, buf in zip(agents, buffers):
+        agent.update_from(buf, 10)               # warm-up, captures, compiles
+    common.synchronize(device)
+    setup_s = time.perf_counter() - t
+    k = args.updates if device.type == "cuda" else max(2, args.updates // 25)
+
+    def serial(m):
+        for agent, buf in zip(agents[:m], buffers[:m]):
+            agent.update_from(buf, k)
+
+    def streams(m):
+        for agent, buf in zip(agents[:m], buffers[:m]):
+            agent.queue_updates(buf, k)
+        for agent in agents[:m]:
+            agent.join_updates()
+
+    rows = []
+    for m in counts:
+        row = {"part": "sac_streams", "agents": m, "batch": args.batch_size, "updates_per_agent": k,
+               "fast_numerics": bool(args.stream_fast_numerics), "setup_s": round(setup_s, 2)}
+        for name, fn in (("serial", serial), ("streams", streams)):
+            secs = timed(lambda: fn(m), device, args.repeats)
+            row[f"{name}_ms_per_round"] = round(1000 * statistics.median(secs), 3)
+        row["streams_speedup"] = round(row["serial_ms_per_round"] / row["streams_ms_per_round"], 3)
+        rows.append(row)
+    torch.backends.cuda.matmul.allow_tf32 = False
+    one = rows[0]["serial_ms_per_round"] / rows[0]["agents"]
+    for r in rows:       # a round of m agents against m times one agent alone (1.0: no overlap at all)
+        r["streams_vs_m_alone"] = round(r["streams_ms_per_round"] / (r["agents"] * one), 3)
     return rows
 
 
@@ -471,6 +529,11 @@ def table(rows: list[dict]) -> str:
         if p == "sac":
             lines.append(f"SAC update ({r['mode']}, batch {r['batch']}): {r['ms_per_update']:.3f} ms "
                          f"({r['updates_per_s']:,.0f} updates/s; first 10 updates incl. capture/compile {r['setup_s']} s)")
+        elif p == "sac_streams":
+            lines.append(f"SAC updates of {r['agents']} agent(s) x {r['updates_per_agent']} (batch {r['batch']}, "
+                         f"fast numerics {r['fast_numerics']}): one after another {r['serial_ms_per_round']:.2f} ms, "
+                         f"each on its own stream {r['streams_ms_per_round']:.2f} ms ({r['streams_speedup']:.2f}x; "
+                         f"{r['streams_vs_m_alone']:.2f} of {r['agents']} x one agent alone)")
         elif p == "reward":
             lines.append(f"reward model ({r['dtype']}, cudnn.benchmark {r['cudnn_benchmark']}): scoring {r['step_images']} frames {r['score_step_ms']:.2f} ms; "
                          f"relabel {r['relabel_images_per_s']:,} images/s")
@@ -519,6 +582,9 @@ def main(argv=None) -> list[dict]:
                         "compile-autotune+cuda_graphs+tf32: compile_mode max-autotune-no-cudagraphs, minutes to tune; "
                         "a compile mode + '+fused-adam': compile_optimizer off, torch's fused Adam kernel)")
     p.add_argument("--updates", type=int, default=250, help="SAC updates per timed block")
+    p.add_argument("--stream-members", default="1,2,3", help="sac_streams part: agent counts to time")
+    p.add_argument("--stream-fast-numerics", action="store_true",
+                   help="sac_streams part: the agents with --fast-numerics' settings (TF32, compiled optimiser)")
     p.add_argument("--profile-dir", default=None,
                    help="sac and reward_train parts: after timing, one more block of each mode/variant under "
                         "torch.profiler; its kernel table goes to DIR/<part>_<mode>.txt")
@@ -574,7 +640,7 @@ def main(argv=None) -> list[dict]:
               "time": time.strftime("%Y-%m-%d %H:%M:%S")}
     print(f"device: {header['name']} ({device}), torch {torch.__version__}", flush=True)
     rows = [header]
-    parts = {"sac": bench_sac, "reward": bench_reward, "reward_train": bench_reward_train, "env": bench_env,
+    parts = {"sac": bench_sac, "sac_streams": bench_sac_streams, "reward": bench_reward, "reward_train": bench_reward_train, "env": bench_env,
              "labels": bench_labels, "pool": bench_pool, "loop": bench_loop}
     for name in [x.strip() for x in args.parts.split(",") if x.strip()]:
         if name not in parts:
