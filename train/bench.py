@@ -13,7 +13,9 @@ Parts (``--parts``, comma separated):
           (``serial``) and each queued on its own CUDA stream (``SAC.queue_updates``, ``streams``);
           ms per round of ``--updates`` updates of every agent. Whether the card runs the agents'
           small kernels side by side (``streams`` well under ``serial`` at K > 1) or in turns
-          decides what a group of runs (train/group.py) gains without stacking their networks.
+          decides what a group of runs (train/group.py) gains without stacking their networks;
+          ``one_agent_m_rows``: one agent's updates on K times the batch, what stacking the K
+          agents' networks into one set of kernels would come near.
   reward  the reward ensemble's inference: scoring one step's frames (``--num-envs`` images)
           and relabelling ``--relabel-images`` stored images (images/s); float32 and bfloat16
           autocast, contiguous and channels-last (the last three on CUDA only).
@@ -160,7 +162,7 @@ def bench_sac_streams(args, device) -> list[dict]:
                 torch.zeros(n, dtype=torch.bool, device=device))
         buffers.append(buf)
         agents.append(SAC(OBS_DIM, ACT_DIM, cfg, device, speed=speed))
-    fast.allow_recompiles(len(agents))
+    fast.allow_recompiles(2 * len(agents))
     fast.apply_process_settings(speed, device)
     t = time.perf_counter()
     for agent, buf in zip(agents, buffers):
@@ -187,6 +189,11 @@ def bench_sac_streams(args, device) -> list[dict]:
             secs = timed(lambda: fn(m), device, args.repeats)
             row[f"{name}_ms_per_round"] = round(1000 * statistics.median(secs), 3)
         row["streams_speedup"] = round(row["serial_ms_per_round"] / row["streams_ms_per_round"], 3)
+        if m > 1:    # what stacking m agents' networks would approach: one agent's kernels on m times the rows
+            wide = SAC(OBS_DIM, ACT_DIM, SACConfig(batch_size=m * args.batch_size), device, speed=speed)
+            wide.update_from(buffers[0], 10)
+            secs = timed(lambda: wide.update_from(buffers[0], k), device, args.repeats)
+            row["one_agent_m_rows_ms_per_round"] = round(1000 * statistics.median(secs), 3)
         rows.append(row)
     torch.backends.cuda.matmul.allow_tf32 = False
     one = rows[0]["serial_ms_per_round"] / rows[0]["agents"]
@@ -533,7 +540,9 @@ def table(rows: list[dict]) -> str:
             lines.append(f"SAC updates of {r['agents']} agent(s) x {r['updates_per_agent']} (batch {r['batch']}, "
                          f"fast numerics {r['fast_numerics']}): one after another {r['serial_ms_per_round']:.2f} ms, "
                          f"each on its own stream {r['streams_ms_per_round']:.2f} ms ({r['streams_speedup']:.2f}x; "
-                         f"{r['streams_vs_m_alone']:.2f} of {r['agents']} x one agent alone)")
+                         f"{r['streams_vs_m_alone']:.2f} of {r['agents']} x one agent alone)"
+                         + (f"; one agent on {r['agents']}x the rows {r['one_agent_m_rows_ms_per_round']:.2f} ms"
+                            if "one_agent_m_rows_ms_per_round" in r else ""))
         elif p == "reward":
             lines.append(f"reward model ({r['dtype']}, cudnn.benchmark {r['cudnn_benchmark']}): scoring {r['step_images']} frames {r['score_step_ms']:.2f} ms; "
                          f"relabel {r['relabel_images_per_s']:,} images/s")
