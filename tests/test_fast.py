@@ -278,3 +278,20 @@ def test_prepare_thread_gives_a_thread_its_own_cuda_graph_managers(monkeypatch):
             assert seen["containers"] is not main_containers and seen["containers"] == {}
             assert hasattr(seen["lock"], "acquire")
     assert fast.prepare_thread() is False   # the main thread has them from the import
+
+
+def test_gpu_overlap_of_a_trace():
+    """fast.gpu_overlap: work summed per stream, busy time as the union of the intervals, and the
+    concurrency between them, on a hand-made kineto trace."""
+    ev = [{"ph": "X", "cat": "kernel", "ts": 0, "dur": 10, "args": {"stream": 7}},
+          {"ph": "X", "cat": "kernel", "ts": 10, "dur": 10, "args": {"stream": 7}},
+          {"ph": "X", "cat": "kernel", "ts": 5, "dur": 10, "args": {"stream": 13}},    # beside stream 7
+          {"ph": "X", "cat": "gpu_memcpy", "ts": 30, "dur": 10, "tid": 20},            # after a 10 us gap
+          {"ph": "X", "cat": "cpu_op", "ts": 0, "dur": 100},                           # host work: not counted
+          {"ph": "i", "cat": "kernel", "ts": 50}]                                       # no duration: not counted
+    got = fast.gpu_overlap(ev)
+    assert got["gpu_events"] == 4 and got["streams"] == 3
+    assert got["work_ms"] == 0.04 and got["busy_ms"] == 0.03 and got["window_ms"] == 0.04
+    assert got["concurrency"] == round(40 / 30, 3) and got["busy_share"] == 0.75
+    assert got["per_stream_ms"] == {"7": 0.02, "13": 0.01, "20": 0.01}
+    assert fast.gpu_overlap([{"ph": "X", "cat": "cpu_op", "ts": 0, "dur": 5}]) is None

@@ -145,6 +145,23 @@ def test_seeds_and_root_name_the_members(tmp_path):
         assert config["seed"] == s and config["group"]["size"] == 2
 
 
+def test_profile_window_of_a_group_lands_in_member_zero(tmp_path):
+    """--profile-steps: one profiler for the process, driven by member 0's env steps; its files and
+    event in member 0's run only, and the members' runs still complete (on the CPU: no GPU events,
+    so no gpu_overlap)."""
+    results = group.main(["--seeds", "0", "1", "--root", str(tmp_path), "--profile-steps", "200:230", "--",
+                          *PRIVILEGED, "--total-steps", "300"])
+    assert [r["complete"] for r in results] == [True, True]
+    first, second = tmp_path / "FrankaPushButton-v0-C5-s0", tmp_path / "FrankaPushButton-v0-C5-s1"
+    assert (first / "profile.txt").exists() and (first / "profile.json.gz").exists()
+    assert not (second / "profile.txt").exists()
+    prof = [e for e in records(first, "events.jsonl") if e["event"] == "profile"]
+    assert len(prof) == 1 and 200 <= prof[0]["from_steps"] < 230 <= prof[0]["to_steps"] and "gpu_overlap" not in prof[0]
+    assert "aten::" in (first / "profile.txt").read_text()
+    with pytest.raises(SystemExit):
+        group.main(["--seeds", "0", "--profile-steps", "300:100", "--", *PRIVILEGED])
+
+
 def test_out_of_step_calls_are_an_error_not_a_hang():
     """Two members asking the batch for different things at once (reset and step) get
     ``OutOfStep``, each in its own thread, instead of waiting for ever."""

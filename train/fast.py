@@ -32,6 +32,7 @@ import collections
 import contextlib
 import dataclasses
 import gzip
+import json
 import shutil
 import threading
 import time
@@ -508,6 +509,52 @@ class Timers:
         return {k: round(v, digits) for k, v in self.totals.items()}
 
 
+GPU_TRACE_CATEGORIES = ("kernel", "gpu_memcpy", "gpu_memset")
+
+
+def gpu_overlap(trace_events: list, top_streams: int = 8) -> dict | None:
+    """How the GPU's work in a torch.profiler (kineto) trace overlapped: its kernels, copies and
+    fills (``cat`` kernel / gpu_memcpy / gpu_memset, complete events with ``ts`` and ``dur`` in
+    microseconds) per CUDA stream (``args.stream``, else ``tid``). ``work_ms``: their durations
+    summed; ``busy_ms``: the union of their intervals (the time anything ran on the card);
+    ``concurrency`` = work / busy (1.0: one thing at a time, k: k streams' work side by side on
+    average); ``busy_share``: busy over the window from the first start to the last end;
+    ``per_stream_ms``: the ``top_streams`` busiest streams' summed durations. None without GPU events
+    (a CPU run)."""
+    items = []
+    for e in trace_events:
+        if e.get("ph") != "X" or e.get("cat") not in GPU_TRACE_CATEGORIES:
+            continue
+        try:
+            start, dur = float(e["ts"]), float(e.get("dur", 0.0))
+        except (KeyError, TypeError, ValueError):
+            continue
+        stream = (e.get("args") or {}).get("stream", e.get("tid"))
+        items.append((start, start + max(dur, 0.0), stream))
+    if not items:
+        return None
+    items.sort()
+    busy, cur_s, cur_e = 0.0, items[0][0], items[0][1]
+    per_stream: dict = {}
+    for start, end, stream in items:
+        per_stream[stream] = per_stream.get(stream, 0.0) + (end - start)
+        if start > cur_e:
+            busy += cur_e - cur_s
+            cur_s, cur_e = start, end
+        else:
+            cur_e = max(cur_e, end)
+    busy += cur_e - cur_s
+    work = sum(per_stream.values())
+    window = max(e for _, e, _ in items) - items[0][0]
+    top = sorted(per_stream.items(), key=lambda kv: -kv[1])[:top_streams]
+    return {"gpu_events": len(items), "streams": len(per_stream), "window_ms": round(window / 1000, 3),
+            "busy_ms": round(busy / 1000, 3), "work_ms": round(work / 1000, 3),
+            "concurrency": round(work / busy, 3) if busy > 0 else None,
+            "busy_share": round(busy / window, 4) if window > 0 else None,
+            "mean_event_us": round(work / len(items), 3),
+            "per_stream_ms": {str(k): round(v / 1000, 3) for k, v in top}}
+
+
 class StepProfiler:
     """``profile_steps`` ``START:STOP``: torch.profiler from env step START to STOP (or the end
     of the run); then profile.txt, profile.json.gz and a ``profile`` event in ``run``. ``at``
@@ -535,15 +582,23 @@ class StepProfiler:
             self._profiler, self._profiled = None, True
             key = "self_device_time_total" if self.device.type == "cuda" else "self_cpu_time_total"
             table = prof.key_averages().table(sort_by=key, row_limit=60, max_name_column_width=90)
-            (self.run.path / "profile.txt").write_text(
-                f"env steps {self._from}..{env_steps}, device {self.device}\n{table}\n")
             trace = self.run.path / "profile.json"
             prof.export_chrome_trace(str(trace))
+            try:
+                overlap = gpu_overlap(json.loads(trace.read_text()).get("traceEvents", []))
+            except (OSError, ValueError, AttributeError):
+                overlap = None
+            head = f"env steps {self._from}..{env_steps}, device {self.device}\n"
+            if overlap is not None:
+                head += ("GPU work (kernels, copies, fills) of the whole process, every stream: " +
+                         json.dumps(overlap) + "\n")
+            (self.run.path / "profile.txt").write_text(f"{head}{table}\n")
             with open(trace, "rb") as src, gzip.open(str(trace) + ".gz", "wb") as dst:
                 shutil.copyfileobj(src, dst)
             trace.unlink()
             self.run.append_jsonl("events.jsonl", {"event": "profile", "from_steps": self._from,
-                                                   "to_steps": env_steps})
+                                                   "to_steps": env_steps,
+                                                   **({"gpu_overlap": overlap} if overlap is not None else {})})
 
 
 # --------------------------------------------------------------------------------------------

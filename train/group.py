@@ -397,7 +397,12 @@ class Group:
     """The members' trainers over one ``SharedEnv``; ``train()`` runs them and returns their
     summaries (an exception of a member stands in for its summary)."""
 
-    def __init__(self, members: list[argparse.Namespace], speed: dict | None = None):
+    def __init__(self, members: list[argparse.Namespace], speed: dict | None = None,
+                 profile_steps: str | None = None):
+        """``profile_steps`` ``START:STOP``: torch.profiler over member 0's env steps START to STOP;
+        the profiler sees the whole process, so member 0's profile.txt / profile.json.gz hold
+        every member's GPU work in that window, and its ``gpu_overlap`` (events.jsonl) how far
+        the members' streams ran side by side."""
         check_members(members)
         first = members[0]
         self.device = common.resolve_device(first.device)
@@ -417,7 +422,8 @@ class Group:
         record = {"size": k, "run_dirs": [str(a.resume or a.run_dir) for a in members],
                   "envs_in_batch": k * n}
         for i, a in enumerate(members):
-            trainer = rapid.Trainer(a, speed, env=EnvSlice(self.shared, i), group=dict(record, index=i))
+            own = dict(speed or {}, profile_steps=profile_steps) if i == 0 and profile_steps else speed
+            trainer = rapid.Trainer(a, own, env=EnvSlice(self.shared, i), group=dict(record, index=i))
             self.turns.keep_streams(i)      # its generators as its construction left them
             self.trainers.append(trainer)
 
@@ -472,6 +478,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stall-s", type=float, default=None, metavar="S",
                    help=f"exit (code {EXIT_STALLED}, the threads' stacks on stderr) when the batch was not "
                         "stepped for S seconds while a member still runs (default: never)")
+    p.add_argument("--profile-steps", default=None, metavar="START:STOP", type=fast.step_window,
+                   help="torch.profiler from member 0's env step START to STOP: every member's work in that "
+                        "window (the profiler sees the whole process) in member 0's profile.txt and "
+                        "profile.json.gz, and how far the GPU ran their streams side by side (gpu_overlap, "
+                        "its events.jsonl); keep the window short (a few thousand env steps)")
     return p
 
 
@@ -496,7 +507,7 @@ def main(argv=None, speed: dict | None = None) -> list:
     if opts.root and not opts.seeds:
         raise SystemExit("group.py: --root goes with --seeds")
     members = [rapid.parse_args(m) for m in member_argvs(opts, shared_argv)]
-    group = Group(members, speed)
+    group = Group(members, speed, profile_steps=opts.profile_steps)
     with common.StopRequests() as stops:
         results = group.train(stops, opts.stall_s)
     for i, r in enumerate(results):
