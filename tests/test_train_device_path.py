@@ -183,7 +183,7 @@ def test_bench_loop_part_runs_each_flag_set(tmp_path):
 
 def test_bench_loop_projects_a_c1_run_to_full_length(tmp_path):
     """--loop-config C1 runs the one-env preset; its row projects the run's wall clock to
-    --project-steps from the run's own files. Projected to its own length the projection gives
+    --project-steps from the run's own files (its label rounds priced at the synchronised copy's). Projected to its own length the projection gives
     back the run's wall clock; to a longer run it grows with the label rounds' quadratic training."""
     import json
 
@@ -191,10 +191,14 @@ def test_bench_loop_projects_a_c1_run_to_full_length(tmp_path):
 
     runs = tmp_path / "runs"
     rows = bench.main(["--device", "cpu", "--parts", "loop", "--loop-config", "C1", "--loop-steps", "500",
-                       "--seed-steps", "200", "--replay-capacity", "2000", "--no-loop-sync", "--project-steps", "5000",
+                       "--seed-steps", "200", "--replay-capacity", "2000", "--project-steps", "5000",
                        "--loop-variants", "--query-every 100 --batch-size 32 --eval-episodes 2 --eval-envs 2",
                        "--loop-run-dir", str(runs)])
-    (loop,) = [r for r in rows if r["part"] == "loop"]
+    loop, synced = [r for r in rows if r["part"] == "loop"]
+    # the free-running row's label rounds are priced at the synchronised run's costs, its own at its own
+    assert not loop["sync_timers"] and synced["sync_timers"] and (runs / "loop_1_sync" / "summary.json").exists()
+    assert loop["projection"]["round_costs_from"] == "the synchronised run"
+    assert synced["projection"]["round_costs_from"] == "this run"
     assert loop["config"] == "C1" and loop["num_envs"] == 1 and loop["env_steps"] == 500
     config = json.loads((runs / "loop_0" / "config.json").read_text())
     assert config["config"] == "C1" and config["num_envs"] == 1 and config["prompt"] == "two"
@@ -245,6 +249,18 @@ def test_projection_fits_a_fixed_and_a_per_pair_cost_to_the_rounds(tmp_path):
     assert linear["label_rounds_s"] == pytest.approx(sum(0.5 + 0.001 * 40 * (r + 1) for r in range(1, 10)), abs=0.05)
     flat = bench.project_full_run(run_dir("flat", lambda n: 0.6), 10_000)
     assert flat["reward_train_ms_per_pair"] == 0 and flat["label_rounds_s"] == pytest.approx(9 * 0.6, abs=0.05)
+    assert flat["round_costs_from"] == "this run"
+    # another run's round costs (the loop part passes the synchronised run's): the rounds priced at
+    # them, the steps still this run's own
+    costs = bench.round_costs(run_dir("synced", lambda n: 0.1))
+    assert costs == pytest.approx({"fixed_train_s": 0.1, "train_s_per_pair": 0.0, "relabel_s_per_image": 0.0})
+    priced = bench.project_full_run(tmp_path / "flat", 10_000, costs=costs, costs_from="the synchronised run")
+    assert priced["label_rounds_s"] == pytest.approx(9 * 0.1, abs=0.05) and priced["round_costs_from"] == "the synchronised run"
+    assert priced["steps_s"] == flat["steps_s"] and priced["first_labelling_s"] == flat["first_labelling_s"]
+    one = run_dir("one", lambda n: 0.1)
+    first = (one / "events.jsonl").read_text().splitlines()[0]
+    (one / "events.jsonl").write_text(first + "\n")            # a first round only: nothing to price with
+    assert bench.round_costs(one) is None
 
 
 def test_code_digest_follows_the_source(tmp_path):

@@ -429,7 +429,31 @@ def fit_round_cost(labels: list, seconds: list) -> tuple[float, float]:
     return my - slope * mx, slope
 
 
-def project_full_run(run_dir, total_steps: int = 1_000_000, capacity: int | None = None) -> dict:
+def _run_files(run_dir) -> tuple[dict, dict, list[dict]]:
+    run_dir = pathlib.Path(run_dir)
+    cfg = json.loads((run_dir / "config.json").read_text())
+    summ = json.loads((run_dir / "summary.json").read_text())
+    events = [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines() if x.strip()]
+    return cfg, summ, events
+
+
+def round_costs(run_dir) -> dict | None:
+    """A short run's label-round costs after its first round: reward training as a fixed cost per
+    round plus a cost per valid labelled pair (:func:`fit_round_cost`), relabelling per stored image
+    (median over the rounds). None before a second round. From a run with synchronised timers
+    (``sync_timers``) these are the rounds' own costs; in a free-running run each round's timers
+    also hold the wait for the GPU work queued before it (on a GPU, many times the relabelling)."""
+    _, _, events = _run_files(run_dir)
+    later = [e for e in events if e.get("event") == "reward_update"][1:]
+    if not later:
+        return None
+    fixed, per_pair = fit_round_cost([e["labels_valid_total"] for e in later], [e["train_s"] for e in later])
+    per_image = statistics.median(e["relabel_s"] / max(e["relabelled"], 1) for e in later)
+    return {"fixed_train_s": fixed, "train_s_per_pair": per_pair, "relabel_s_per_image": per_image}
+
+
+def project_full_run(run_dir, total_steps: int = 1_000_000, capacity: int | None = None,
+                     costs: dict | None = None, costs_from: str = "this run") -> dict:
     """The wall clock of a run's configuration at full length (``total_steps`` env steps), from
     a short run of it: what each part cost per unit in the short run, times how many units the
     full run has.
@@ -450,13 +474,13 @@ def project_full_run(run_dir, total_steps: int = 1_000_000, capacity: int | None
       (6,479 s against ~200 s measured in 1M runs). The first run of a process also pays
       compilation and captures in its rounds: ``--loop-variants 'X;X'`` and read the second;
     - evaluations: the measured seconds per evaluation, one per ``eval_every``.
+    ``costs`` (:func:`round_costs` of another run, named by ``costs_from``) prices the full run's
+    label rounds instead of this run's own: bench's loop part passes those of the same flags run
+    with synchronised timers, whose rounds cost what they cost rather than what the GPU had queued.
     With ``async_labels`` (``--fast-schedule``) the reward work partly overlaps the loop, so the
     projection is then an upper bound. ``None`` values and a ``reason`` where the short run did
     not reach a second label round."""
-    run_dir = pathlib.Path(run_dir)
-    cfg = json.loads((run_dir / "config.json").read_text())
-    summ = json.loads((run_dir / "summary.json").read_text())
-    events = [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines() if x.strip()]
+    cfg, summ, events = _run_files(run_dir)
     rounds = [e for e in events if e.get("event") == "reward_update"]
     rate = summ.get("env_steps_per_s_after_first_labelling")
     out = {"projected_steps": total_steps, "projected_s": None, "reason": None}
@@ -471,9 +495,10 @@ def project_full_run(run_dir, total_steps: int = 1_000_000, capacity: int | None
     window_s = window_steps / rate
     first_s = summ["wall_s"] - window_s
     later = rounds[1:]
-    round_s = sum(e["train_s"] + e["relabel_s"] for e in later)
-    fixed_train, per_train = fit_round_cost([e["labels_valid_total"] for e in later], [e["train_s"] for e in later])
-    per_image = statistics.median(e["relabel_s"] / max(e["relabelled"], 1) for e in later)
+    round_s = sum(e["train_s"] + e["relabel_s"] for e in later)      # this run's window held them
+    own = round_costs(run_dir)
+    use = costs if costs is not None else own
+    fixed_train, per_train, per_image = use["fixed_train_s"], use["train_s_per_pair"], use["relabel_s_per_image"]
     valid = rounds[-1]["labels_valid_total"] / max(rounds[-1]["labels_total"], 1)
     n_evals = int(summ.get("evaluations") or 0)
     eval_each = summ["timers_s"].get("eval", 0.0) / n_evals if n_evals else 0.0
@@ -489,35 +514,42 @@ def project_full_run(run_dir, total_steps: int = 1_000_000, capacity: int | None
                label_rounds_s=round(label_s, 1), reward_train_s_per_round=round(fixed_train, 4),
                reward_train_ms_per_pair=round(1000 * per_train, 4),
                relabel_us_per_image=round(1e6 * per_image, 2), eval_s=round(eval_s, 1), replay_capacity=capacity,
-               no_freeze=bool(cfg.get("stability")), async_labels=bool((cfg.get("speed") or {}).get("async_labels")))
+               no_freeze=bool(cfg.get("stability")), async_labels=bool((cfg.get("speed") or {}).get("async_labels")),
+               round_costs_from=costs_from if costs is not None else "this run")
     return out
 
 
 def bench_loop(args, device) -> list[dict]:
     import rapid
 
-    rows = []
     runs = [(flags, False) for flags in loop_variants(args.loop_variants)]
     if args.loop_sync:
         runs.append((runs[0][0], True))     # the per-phase profile, of the first variant
     speed = speed_overrides(args.speed)
     if args.profile_steps:
         speed["profile_steps"] = args.profile_steps
+    with tempfile.TemporaryDirectory() as tmp:
+        return _loop_runs(args, device, rapid, runs, speed, pathlib.Path(tmp))
+
+
+def _loop_runs(args, device, rapid, runs, speed, tmp: pathlib.Path) -> list[dict]:
+    """The loop part's runs (``runs``: (flags, synchronised timers)), their directories under
+    ``--loop-run-dir`` or ``tmp``; then the free-running rows of the synchronised run's flags
+    projected again with that run's label-round costs (:func:`round_costs`)."""
+    rows, dirs = [], []
     for i, (flags, sync) in enumerate(runs):
-        with tempfile.TemporaryDirectory() as tmp:
-            run_dir = (pathlib.Path(args.loop_run_dir) / f"loop_{i}{'_sync' if sync else ''}" if args.loop_run_dir
-                       else pathlib.Path(tmp) / "run")
-            n_envs = 1 if args.loop_config in ("C1", "C2") else args.num_envs     # their one env
-            argv = ["--env", args.env, "--config", args.loop_config, "--num-envs", str(n_envs),
-                    "--total-steps", str(args.loop_steps), "--seed-steps", str(args.seed_steps),
-                    "--eval-every", str(args.loop_eval_every or 10 * args.loop_steps), "--eval-episodes", "10",
-                    "--device", str(device), "--backend", args.backend, "--run-dir", str(run_dir),
-                    "--no-progress-bar", "--no-tensorboard", "--replay-capacity", str(args.replay_capacity),
-                    "--checkpoint-buffer-gb", "0", *flags]
-            t = time.perf_counter()
-            summary = rapid.main(argv, speed=dict(speed, sync_timers=True) if sync or args.sync_timers else speed)
-            wall = time.perf_counter() - t
-            projection = project_full_run(run_dir, args.project_steps)
+        run_dir = (pathlib.Path(args.loop_run_dir) if args.loop_run_dir else tmp) / f"loop_{i}{'_sync' if sync else ''}"
+        n_envs = 1 if args.loop_config in ("C1", "C2") else args.num_envs     # their one env
+        argv = ["--env", args.env, "--config", args.loop_config, "--num-envs", str(n_envs),
+                "--total-steps", str(args.loop_steps), "--seed-steps", str(args.seed_steps),
+                "--eval-every", str(args.loop_eval_every or 10 * args.loop_steps), "--eval-episodes", "10",
+                "--device", str(device), "--backend", args.backend, "--run-dir", str(run_dir),
+                "--no-progress-bar", "--no-tensorboard", "--replay-capacity", str(args.replay_capacity),
+                "--checkpoint-buffer-gb", "0", *flags]
+        t = time.perf_counter()
+        summary = rapid.main(argv, speed=dict(speed, sync_timers=True) if sync or args.sync_timers else speed)
+        wall = time.perf_counter() - t
+        projection = project_full_run(run_dir, args.project_steps)
         rows.append({"part": "loop", "config": args.loop_config, "flags": " ".join(flags), "speed": speed,
                      "sync_timers": bool(sync or args.sync_timers), "env": args.env,
                      "num_envs": n_envs, "env_steps": summary["env_steps"], "backend": summary["backend"],
@@ -526,6 +558,17 @@ def bench_loop(args, device) -> list[dict]:
                      "sac_updates": summary["sac_updates"], "labeler_calls": summary["labeler_calls"],
                      "gpu_queue": summary.get("gpu_queue"), "projection": projection,
                      "run_dir": str(run_dir) if args.loop_run_dir else None})
+        dirs.append(run_dir)
+    # free-running rows of the synchronised run's flags: their label rounds priced at its costs
+    synced = [(i, f) for i, (f, sync) in enumerate(runs) if sync and not args.sync_timers]
+    if synced:
+        i_sync, flags = synced[0]
+        costs = round_costs(dirs[i_sync])
+        if costs is not None:
+            for row, d, (f, sync) in zip(rows, dirs, runs):
+                if not sync and f == flags:
+                    row["projection"] = project_full_run(d, args.project_steps, costs=costs,
+                                                         costs_from="the synchronised run")
     return rows
 
 
@@ -575,7 +618,9 @@ def table(rows: list[dict]) -> str:
                              f"label rounds (training {pr['reward_train_s_per_round']} s a round + {pr['reward_train_ms_per_pair']} ms "
                              f"per labelled pair, "
                              f"{pr['relabel_us_per_image']} us per image relabelled, replay {pr['replay_capacity']:,}) "
-                             f"+ {pr['eval_s']:,.0f} s of evaluations")
+                             f"+ {pr['eval_s']:,.0f} s of evaluations"
+                             + (f"; label rounds priced from {pr['round_costs_from']}"
+                                if pr.get("round_costs_from", "this run") != "this run" else ""))
             elif pr.get("reason"):
                 lines.append(f"  no projection: {pr['reason']}")
     return "\n".join(lines)
