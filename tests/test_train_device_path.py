@@ -190,7 +190,7 @@ def test_bench_loop_projects_a_c1_run_to_full_length(tmp_path):
     import bench
 
     runs = tmp_path / "runs"
-    rows = bench.main(["--device", "cpu", "--parts", "loop", "--loop-config", "C1", "--loop-steps", "500",
+    rows = bench.main(["--device", "cpu", "--parts", "loop", "--loop-config", "C1", "--loop-steps", "400",
                        "--seed-steps", "200", "--replay-capacity", "2000", "--project-steps", "5000",
                        "--loop-variants", "--query-every 100 --batch-size 32 --eval-episodes 2 --eval-envs 2",
                        "--loop-run-dir", str(runs)])
@@ -199,15 +199,15 @@ def test_bench_loop_projects_a_c1_run_to_full_length(tmp_path):
     assert not loop["sync_timers"] and synced["sync_timers"] and (runs / "loop_1_sync" / "summary.json").exists()
     assert loop["projection"]["round_costs_from"] == "the synchronised run"
     assert synced["projection"]["round_costs_from"] == "this run"
-    assert loop["config"] == "C1" and loop["num_envs"] == 1 and loop["env_steps"] == 500
+    assert loop["config"] == "C1" and loop["num_envs"] == 1 and loop["env_steps"] == 400
     config = json.loads((runs / "loop_0" / "config.json").read_text())
     assert config["config"] == "C1" and config["num_envs"] == 1 and config["prompt"] == "two"
     pr = loop["projection"]
     assert pr["reason"] is None and pr["projected_steps"] == 5000 and pr["label_rounds"] == 49   # 200, 300, ..., 5000
     assert pr["projected_s"] == pytest.approx(pr["first_labelling_s"] + pr["steps_s"] + pr["label_rounds_s"] + pr["eval_s"], abs=0.5)
     wall = json.loads((runs / "loop_0" / "summary.json").read_text())["wall_s"]
-    own = bench.project_full_run(runs / "loop_0", 500)
-    assert own["label_rounds"] == 4 and own["projected_s"] == pytest.approx(wall, rel=0.25)
+    own = bench.project_full_run(runs / "loop_0", 400)
+    assert own["label_rounds"] == 3 and own["projected_s"] == pytest.approx(wall, rel=0.25)
     assert pr["projected_s"] > 10 * own["projected_s"] * 0.5        # ten times the steps, more rounds on more labels
     # too short for a second label round: no projection, and why
     short = bench.main(["--device", "cpu", "--parts", "loop", "--loop-config", "C2", "--loop-steps", "250",
