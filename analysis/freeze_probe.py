@@ -19,10 +19,15 @@ same frames, pairs and seeds for every labeller variant; only the labels differ:
                  once per frame), and every pair is answered by it; sigma is set so that the
                  held-out clear pairs are answered with Gemma 3 12B's 65.1%
 
+Any variant with a flip rate may end in ``+nal`` ("gemma-one+nal"): the same labels, the reward model
+trained with the noise-aware loss at that rate (``--reward-label-noise``, train/reward_model.py
+``bradley_terry_loss``) instead of the paper's plain one.
+
 Per round it writes the labels kept, train accuracy, epochs run, anchor rho / delta / streak,
-the anchors' mean reward, and the ensemble's accuracy on 500 held-out clear pairs
+the anchors' mean reward, the ensemble's accuracy on 500 held-out clear pairs
 (|progress_a - progress_b| > 0.1 or one success) and on up to 500 hard ones (neither a success,
-progress 0.01-0.1 apart). Usage (from the repository root):
+progress 0.01-0.1 apart), and the Pearson r of its reward with progress over every frame
+(``progress_r``, as the GPU runs' buffer reward's r). Usage (from the repository root):
 
   python analysis/freeze_probe.py --rounds 30 --out results/study/freeze_probe/rounds.jsonl
   python analysis/freeze_probe.py --sampling representative --variants noiseless,equal0.02 ...
@@ -83,9 +88,13 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
-    unknown = set(a.variants.split(",")) - {*VARIANTS, "image-noise", "boltzmann"}
+    known = {*VARIANTS, "image-noise", "boltzmann"}
+    unknown = {v for v in a.variants.split(",") if v.removesuffix("+nal") not in known}
+    unknown |= {v for v in a.variants.split(",")
+                if v.endswith("+nal") and not VARIANTS.get(v.removesuffix("+nal"), {}).get("mistake")}
     if unknown:
-        p.error(f"unknown --variants {sorted(unknown)}; known: {', '.join([*VARIANTS, 'image-noise', 'boltzmann'])}")
+        p.error(f"unknown --variants {sorted(unknown)}; known: {', '.join([*VARIANTS, 'image-noise', 'boltzmann'])} "
+                f"(those with a flip rate also as NAME+nal)")
 
     t0 = time.time()
     frames, progress, success, _goal, _view = collect_frames(a.task, a.num_envs, a.episodes, a.frame_every, a.seed)
@@ -146,15 +155,18 @@ def main(argv=None) -> list[dict]:
     out = open(a.out, "w") if a.out else None
     rows = []
     for name in a.variants.split(","):
+        base = name.removesuffix("+nal")
         # image-noise: the oracle's rule (no noise) on the perceived utility, success folded in
-        labeler = OracleLabeler(seed=a.seed, **variants.get(name, {}))   # image-noise: no noise of its own
-        model = RewardEnsemble(3, 128, seed=a.seed, device="cpu")
+        labeler = OracleLabeler(seed=a.seed, **variants.get(base, {}))   # image-noise: no noise of its own
+        # +nal: the loss allows for the labeller's own flip rate
+        eps = variants[base]["mistake"] if name.endswith("+nal") else 0.0
+        model = RewardEnsemble(3, 128, seed=a.seed, device="cpu", label_noise=eps)
         monitor = StabilityMonitor(a.anchors, 0.99, 0.025, 2)
         monitor.anchor_images = anchors
         ia, ib, lab = [], [], []
         freeze = None
         for r, (pa, pb) in enumerate(pairs):
-            if name == "image-noise":
+            if base == "image-noise":
                 labels = labeler.label(frames[pa], frames[pb], perceived[pa], perceived[pb], None, None)
             else:
                 labels = labeler.label(frames[pa], frames[pb], progress[pa], progress[pb], success[pa], success[pb])
@@ -178,6 +190,7 @@ def main(argv=None) -> list[dict]:
                    "anchor_mean": round(float(anchor_r.mean()), 4), "anchor_std": round(float(anchor_r.std()), 4),
                    "clear_acc": round(float(model.accuracy(frames[ta], frames[tb], tl)), 4),
                    "hard_acc": round(float(model.accuracy(frames[ha], frames[hb], hl)), 4),
+                   "progress_r": round(float(np.corrcoef(model.reward(frames).double().cpu().numpy(), progress)[0, 1]), 4),
                    "train_s": round(time.time() - t1, 2), "frozen": freeze is not None}
             rows.append(row)
             print(json.dumps(row), flush=True)

@@ -217,10 +217,19 @@ class Run:
 
     @property
     def variant(self) -> str | None:
-        """A change of the paper's method beyond it that the run makes ('freeze guard 0.55':
-        ``--freeze-guard``), or None; such runs are never pooled with the paper's configuration."""
+        """The changes of the paper's method beyond it that the run makes ('freeze guard 0.55':
+        ``--freeze-guard``; 'noise-aware loss 0.35': ``--reward-label-noise``), or None; such runs
+        are never pooled with the paper's configuration."""
+        if self.privileged:
+            return None
+        parts = []
         guard = _number(self.config.get("freeze_guard"))
-        return f"freeze guard {guard:g}" if guard is not None and not self.privileged else None
+        if guard is not None:
+            parts.append(f"freeze guard {guard:g}")
+        eps = _number(self.config.get("reward_label_noise"))
+        if eps:
+            parts.append(f"noise-aware loss {eps:g}")
+        return ", ".join(parts) or None
 
     # -- what the run says
     @property
@@ -522,7 +531,7 @@ def assign_labels(runs: list[Run]) -> None:
     same name differ in them. Runs of one name with different labellers are never pooled: each
     gets its labeller appended ("C5 [oracle]", "C5 [oracle-like gemma-3-12b]"); so does the
     privileged bound always ("C5 [privileged progress]"). A run with ``--freeze-guard A`` (beyond the
-    paper) gets "(freeze guard A)"."""
+    paper) gets "(freeze guard A)", one with ``--reward-label-noise E`` "(noise-aware loss E)"."""
     by_name: dict[str, set] = {}
     labellers: dict[str, set] = {}
     for r in runs:

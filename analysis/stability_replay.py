@@ -109,7 +109,8 @@ def replay(run_dir, seed: int = 0, modes=MODES, out=None, quiet: bool = False) -
         raise ReplayError(f"{run_dir} has {len(rounds)} label round(s) on disk; a replay needs at least 2")
     torch.manual_seed(seed)
     ens = RewardEnsemble(3, IMAGE_SIZE, lr=config.get("reward_lr", 3e-4), device="cpu", seed=seed,
-                         output=config.get("reward_output", "tanh"))
+                         output=config.get("reward_output", "tanh"),
+                         label_noise=config.get("reward_label_noise", 0.0))   # the run's loss
     monitors = {}
     for m in modes:
         mon = components.StabilityMonitor(int(config.get("anchors", 512)), config.get("stability_rho", 0.99),

@@ -776,6 +776,21 @@ def test_a_freeze_guard_run_is_never_pooled_with_the_papers_rule(tmp_path):
     assert any("variant beyond the paper" in n for n in tables["features"].notes)
 
 
+def test_a_noise_aware_loss_run_has_a_row_of_its_own(tmp_path):
+    """--reward-label-noise (beyond the paper) is never pooled with the paper's loss; 0 is the paper's."""
+    m = [{"env_steps": 100, "wall_s": 10.0, "success": 1.0}]
+    rep = {"env": DRAWER, "config": "C5", "seed": 0, "labeler": "oracle", "oracle_like": "gemma-3-12b",
+           "num_envs": 50, "sampling": "representative", "sample_features": "pixels", "feature_res": 16,
+           "stability": True, "reward_label_noise": 0.0}
+    _hand_run(tmp_path / "paper_loss", rep, m, {"complete": True})
+    _hand_run(tmp_path / "aware", {**rep, "reward_label_noise": 0.349}, [{**m[0], "success": 0.0}], {"complete": True})
+    _hand_run(tmp_path / "both", {**rep, "reward_label_noise": 0.349, "freeze_guard": 0.55}, m, {"complete": True})
+    tables = {t.name: t for t in make_tables.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet"])}
+    comp = {r[0]: r for r in tables["components"].rows if r[1] == "ours"}
+    assert comp["C5"][8] == "100.0 (n=1)" and comp["C5 (noise-aware loss 0.349)"][8] == "0.0 (n=1)"
+    assert comp["C5 (freeze guard 0.55, noise-aware loss 0.349)"][8] == "100.0 (n=1)"
+
+
 def test_two_runs_of_one_seed_are_named_in_the_coverage_notes(tmp_path):
     m = [{"env_steps": 100, "wall_s": 10.0, "success": 1.0}]
     cfg = {"env": DRAWER, "config": "C5", "seed": 0, "labeler": "oracle", "oracle_like": "gemma-3-12b"}

@@ -561,3 +561,20 @@ def test_pair_scope_episode_through_the_loop(tmp_path):
     rounds = goals(tmp_path / "any")
     assert any(not np.allclose(ga, gb) for ga, gb, _, _ in rounds)
     assert all(np.all(ea == -1) for _, _, ea, _ in rounds)  # keys are stored only where they are read
+
+
+def test_reward_label_noise_flag_reaches_the_loss_and_the_config(tmp_path):
+    """--reward-label-noise (beyond the paper, off by default) is the ensemble's loss setting through
+    the loop, recorded in config.json; a rate of 0.5 or more is refused."""
+    assert rapid.parse_args(["--config", "C5"]).reward_label_noise == 0.0
+    for bad in ("0.5", "-0.1", "x"):
+        with pytest.raises(SystemExit):
+            rapid.parse_args(["--config", "C5", "--reward-label-noise", bad])
+    run = tmp_path / "run"
+    t = _trainer(TINY + ["--total-steps", "300", "--oracle-mistake", "0.3", "--reward-label-noise", "0.3",
+                         "--run-dir", str(run)])
+    assert t.ensemble.label_noise == 0.3
+    t.train()
+    assert json.loads((run / "config.json").read_text())["reward_label_noise"] == 0.3
+    trained = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "reward_update" and e["reward_train"].get("pairs")]
+    assert trained and all(np.isfinite(e["reward_train"]["loss"]) for e in trained)

@@ -60,6 +60,57 @@ def test_bradley_terry_gradient_raises_preferred_reward(label):
         assert after < before
 
 
+def test_noise_aware_loss_with_hand_numbers():
+    """P(b) = eps + (1 - 2 eps) sigmoid(r_b - r_a): at r_b - r_a = ln 3 (sigmoid 0.75) and eps 0.35,
+    P(b) = 0.575; the loss of label 1 is -ln 0.575, of label 0 -ln 0.425."""
+    ra, rb = torch.zeros(2), torch.full((2,), float(np.log(3.0)))
+    got = bradley_terry_loss(ra, rb, torch.tensor([1, 0]), label_noise=0.35)
+    assert abs(got.item() - 0.5 * (-np.log(0.575) - np.log(0.425))) < 1e-6
+    assert abs(bradley_terry_loss(ra[:1], rb[:1], torch.tensor([1]), 0.35).item() + np.log(0.575)) < 1e-6
+    # a vanishing flip rate is the paper's loss
+    d = torch.linspace(-3, 3, 7)
+    y = torch.tensor([0, 1, 0, 1, 1, 0, 1])
+    assert abs(bradley_terry_loss(torch.zeros(7), d, y, 1e-9).item() - bradley_terry_loss(torch.zeros(7), d, y).item()) < 1e-6
+
+
+def test_noise_aware_loss_stops_pulling_on_confident_disagreements():
+    """A label the model disagrees with by a wide margin pulls with ~1 under the plain loss and with
+    ~(1 - 2 eps) sigmoid(d) / eps (nearly 0) under the noise-aware one; finite at any margin."""
+    for margin, plain_grad, aware_max in ((20.0, 1.0, 1e-6), (50.0, 1.0, 1e-12)):
+        grads = []
+        for eps in (0.0, 0.35):
+            d = torch.tensor([-margin], requires_grad=True)       # the model says a, the label says b
+            loss = bradley_terry_loss(torch.zeros(1), d, torch.tensor([1]), eps)
+            loss.backward()
+            assert torch.isfinite(loss) and torch.isfinite(d.grad).all()
+            grads.append(abs(d.grad.item()))
+        assert abs(grads[0] - plain_grad) < 1e-6 and grads[1] < aware_max
+    # on a label it agrees with, the pull is the plain one's times (1 - 2 eps), divided by P(label)
+    d = torch.tensor([0.0], requires_grad=True)
+    bradley_terry_loss(torch.zeros(1), d, torch.tensor([1]), 0.35).backward()
+    assert abs(d.grad.item() + 0.3 * 0.25 / 0.5) < 1e-6
+
+
+def test_noise_aware_ensemble_learns_through_flipped_labels():
+    """The loss inside RewardEnsemble's training step (the CPU path): with 30% of the labels flipped
+    at random and the loss allowing for it, the held-out ordering is still learned."""
+    rng = np.random.default_rng(4)
+    a, b, y = _brightness_pairs(192, rng)
+    flip = rng.random(len(y)) < 0.3
+    ens = RewardEnsemble(3, 128, seed=0, label_noise=0.3)
+    for r in range(3):
+        stats = ens.train_round(a, b, np.where(flip, 1 - y, y), epochs=5, batch_size=64, rng=np.random.default_rng(r))
+    assert stats["pairs"] == 192 and np.isfinite(stats["loss"])
+    ta, tb, ty = _brightness_pairs(200, np.random.default_rng(123))
+    assert ens.accuracy(ta, tb, ty) > 0.85
+
+
+@pytest.mark.parametrize("eps", [-0.1, 0.5, 0.7])
+def test_label_noise_outside_0_to_half_is_refused(eps):
+    with pytest.raises(ValueError, match="label_noise"):
+        RewardEnsemble(3, 128, label_noise=eps)
+
+
 def _brightness_pairs(n, rng, size=128):
     """Textured images whose mean brightness is the 'progress'; brighter is better."""
     level = rng.uniform(20, 235, size=(2, n))

@@ -33,6 +33,17 @@ ADVANCED = frozenset({
     "vlm_price_completion", "vlm_app_url", "vlm_app_name", "stage_transitions", "freeze_guard_rounds"})
 
 
+def label_noise(text: str) -> float:
+    """``--reward-label-noise``: a flip probability in [0, 0.5) (an argparse type)."""
+    try:
+        eps = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a probability, got {text!r}") from None
+    if not 0.0 <= eps < 0.5:
+        raise argparse.ArgumentTypeError(f"a flip probability in [0, 0.5) (at 0.5 a label says nothing), got {eps}")
+    return eps
+
+
 def stage_size(text: str) -> int:
     """``--stage-transitions``: an integer >= 1 (an argparse type)."""
     try:
@@ -118,6 +129,10 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     g.add_argument("--reward-batch", type=int, default=64, help="pairs per reward-model minibatch")
     g.add_argument("--reward-lr", type=float, default=3e-4, help="reward-model Adam learning rate")
     g.add_argument("--reward-early-stop", type=float, default=0.97, help="stop a round above this train accuracy")
+    g.add_argument("--reward-label-noise", type=label_noise, default=0.0, metavar="EPS",
+                   help="train the reward model with a loss that allows for a labeller flipping each answer at "
+                        "random with probability EPS (forward correction), e.g. 1 - its accuracy on the offline "
+                        "benchmark; 0 (default): the paper's plain Bradley-Terry loss")
 
     g = p.add_argument_group("stability stopping (component 3)")
     g.add_argument("--stability", action=argparse.BooleanOptionalAction, default=False,

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import math
 
 import numpy as np
 import torch
@@ -85,10 +86,33 @@ def to_input(images, device) -> torch.Tensor:
     return x.permute(0, 3, 1, 2).float().div_(255.0)
 
 
-def bradley_terry_loss(r_a: torch.Tensor, r_b: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy of the 2-way softmax over (r_a, r_b) with labels in {0, 1}."""
-    logits = torch.stack([r_a, r_b], dim=-1)
-    return F.cross_entropy(logits, labels.long())
+def bradley_terry_loss(r_a: torch.Tensor, r_b: torch.Tensor, labels: torch.Tensor,
+                       label_noise: float = 0.0) -> torch.Tensor:
+    """Cross-entropy of the 2-way softmax over (r_a, r_b) with labels in {0, 1} (1: b preferred).
+
+    ``label_noise`` eps > 0: the labeller is taken to flip each answer at random with probability
+    eps, so the label's likelihood is P(b) = eps + (1 - 2 eps) sigmoid(r_b - r_a) (the standard
+    forward correction for symmetric label noise). A label the model confidently disagrees with
+    then pulls it less than under the plain loss (which eps = 0 is, exactly), so a labeller's random
+    mistakes are not memorised as fast; the ordering the model learns is unchanged in expectation."""
+    if label_noise == 0.0:
+        logits = torch.stack([r_a, r_b], dim=-1)
+        return F.cross_entropy(logits, labels.long())
+    eps = float(label_noise)
+    d = r_b - r_a
+    y = labels.to(d.dtype)
+    # log P(b) and log P(a) from log-sigmoids (stable for any margin)
+    log_pb = torch.logaddexp(torch.full_like(d, math.log(eps)), math.log1p(-2 * eps) + F.logsigmoid(d))
+    log_pa = torch.logaddexp(torch.full_like(d, math.log(eps)), math.log1p(-2 * eps) + F.logsigmoid(-d))
+    return -(y * log_pb + (1 - y) * log_pa).mean()
+
+
+def check_label_noise(eps: float) -> float:
+    """``label_noise`` must be in [0, 0.5): at 0.5 a label carries no information."""
+    eps = float(eps)
+    if not 0.0 <= eps < 0.5:
+        raise ValueError(f"label_noise is a flip probability in [0, 0.5), got {eps}")
+    return eps
 
 
 CONV_STRIDES = (3, 2, 2, 2)
@@ -204,12 +228,16 @@ class RewardEnsemble:
 
     def __init__(self, n_members: int = 3, image_size: int = 128, lr: float = 3e-4,
                  device: torch.device | str = "cpu", seed: int | None = None, output: str = "tanh",
-                 speed: SpeedConfig | None = None, **speed_fields):
+                 speed: SpeedConfig | None = None, label_noise: float = 0.0, **speed_fields):
         """``speed``: how the model runs (train/fast.py; default the device's measured best),
         ``speed_fields`` overriding its fields (``cuda_graphs``, ``reward_convs``, ``reward_bf16``,
         ``reward_bf16_training``, ``reward_channels_last``, ``reward_fused_inference``,
-        ``reward_first_layer_channels``, ``compile``, ``compile_optimizer``, ``compile_backend``)."""
+        ``reward_first_layer_channels``, ``compile``, ``compile_optimizer``, ``compile_backend``).
+        ``label_noise``: the labeller's flip rate the training loss allows for (see
+        ``bradley_terry_loss``); 0, the default, is the paper's plain Bradley-Terry loss."""
         self.device = torch.device(device)
+        # the labeller's flip rate the loss allows for (``bradley_terry_loss``); 0 = the paper's loss
+        self.label_noise = check_label_noise(label_noise)
         if output not in ("tanh", "linear"):
             raise ValueError(f"output must be 'tanh' (bounded, the paper's) or 'linear', got {output!r}")
         self.speed = speed = fast.resolve(self.device, speed, speed_fields)
@@ -386,7 +414,7 @@ class RewardEnsemble:
         ra, rb = r[:, :b], r[:, b:]
         y = labels.view(n, b)
         # the sum over members of each member's mean Bradley-Terry loss
-        loss = bradley_terry_loss(ra.reshape(-1), rb.reshape(-1), labels) * n
+        loss = bradley_terry_loss(ra.reshape(-1), rb.reshape(-1), labels, self.label_noise) * n
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self._opt_step()
