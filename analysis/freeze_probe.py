@@ -21,7 +21,9 @@ same frames, pairs and seeds for every labeller variant; only the labels differ:
 
 Any variant with a flip rate may end in ``+nal`` ("gemma-one+nal"): the same labels, the reward model
 trained with the noise-aware loss at that rate (``--reward-label-noise``, train/reward_model.py
-``bradley_terry_loss``) instead of the paper's plain one.
+``bradley_terry_loss``) instead of the paper's plain one; or in ``+es``: each round's epochs stop
+once the train accuracy passes 1 - that rate (``--reward-early-stop``; a model that orders every pair
+by progress answers that share of the labels right, so training on past it fits the flips).
 
 Per round it writes the labels kept, train accuracy, epochs run, anchor rho / delta / streak,
 the anchors' mean reward, the ensemble's accuracy on 500 held-out clear pairs
@@ -67,6 +69,14 @@ VARIANTS = {
 }
 
 
+def _base(variant: str) -> str:
+    """The labeller variant a name starts with: 'gemma-one+nal' -> 'gemma-one'."""
+    for suffix in ("+nal", "+es"):
+        if variant.endswith(suffix):
+            return variant[:-len(suffix)]
+    return variant
+
+
 def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="FrankaPushButton-v0")
@@ -89,12 +99,11 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     known = {*VARIANTS, "image-noise", "boltzmann"}
-    unknown = {v for v in a.variants.split(",") if v.removesuffix("+nal") not in known}
-    unknown |= {v for v in a.variants.split(",")
-                if v.endswith("+nal") and not VARIANTS.get(v.removesuffix("+nal"), {}).get("mistake")}
+    unknown = {v for v in a.variants.split(",") if _base(v) not in known}
+    unknown |= {v for v in a.variants.split(",") if _base(v) != v and not VARIANTS.get(_base(v), {}).get("mistake")}
     if unknown:
         p.error(f"unknown --variants {sorted(unknown)}; known: {', '.join([*VARIANTS, 'image-noise', 'boltzmann'])} "
-                f"(those with a flip rate also as NAME+nal)")
+                f"(those with a flip rate also as NAME+nal and NAME+es)")
 
     t0 = time.time()
     frames, progress, success, _goal, _view = collect_frames(a.task, a.num_envs, a.episodes, a.frame_every, a.seed)
@@ -155,11 +164,12 @@ def main(argv=None) -> list[dict]:
     out = open(a.out, "w") if a.out else None
     rows = []
     for name in a.variants.split(","):
-        base = name.removesuffix("+nal")
+        base = _base(name)
         # image-noise: the oracle's rule (no noise) on the perceived utility, success folded in
         labeler = OracleLabeler(seed=a.seed, **variants.get(base, {}))   # image-noise: no noise of its own
-        # +nal: the loss allows for the labeller's own flip rate
+        # +nal: the loss allows for the labeller's own flip rate; +es: stop at its accuracy ceiling
         eps = variants[base]["mistake"] if name.endswith("+nal") else 0.0
+        early_stop = 1.0 - variants[base]["mistake"] if name.endswith("+es") else 0.97
         model = RewardEnsemble(3, 128, seed=a.seed, device="cpu", label_noise=eps)
         monitor = StabilityMonitor(a.anchors, 0.99, 0.025, 2)
         monitor.anchor_images = anchors
@@ -174,7 +184,7 @@ def main(argv=None) -> list[dict]:
             ia.append(pa[keep]); ib.append(pb[keep]); lab.append(labels[keep])
             A, B, L = np.concatenate(ia), np.concatenate(ib), np.concatenate(lab)
             t1 = time.time()
-            stats = model.train_round(frames[A], frames[B], L, epochs=5, batch_size=64, early_stop_acc=0.97,
+            stats = model.train_round(frames[A], frames[B], L, epochs=5, batch_size=64, early_stop_acc=early_stop,
                                       rng=np.random.default_rng(a.seed + r))
             anchor_r = model.reward(anchors)
             previous = monitor.previous

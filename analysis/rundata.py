@@ -218,7 +218,8 @@ class Run:
     @property
     def variant(self) -> str | None:
         """The changes of the paper's method beyond it that the run makes ('freeze guard 0.55':
-        ``--freeze-guard``; 'noise-aware loss 0.35': ``--reward-label-noise``), or None; such runs
+        ``--freeze-guard``; 'noise-aware loss 0.35': ``--reward-label-noise``; 'early stop 0.651': a
+        ``--reward-early-stop`` other than the paper's 0.97), or None; such runs
         are never pooled with the paper's configuration."""
         if self.privileged:
             return None
@@ -229,6 +230,9 @@ class Run:
         eps = _number(self.config.get("reward_label_noise"))
         if eps:
             parts.append(f"noise-aware loss {eps:g}")
+        stop = _number(self.config.get("reward_early_stop"))
+        if stop is not None and stop != 0.97:      # the paper's round stop is at train accuracy 0.97
+            parts.append(f"early stop {stop:g}")
         return ", ".join(parts) or None
 
     # -- what the run says

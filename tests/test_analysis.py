@@ -789,6 +789,11 @@ def test_a_noise_aware_loss_run_has_a_row_of_its_own(tmp_path):
     comp = {r[0]: r for r in tables["components"].rows if r[1] == "ours"}
     assert comp["C5"][8] == "100.0 (n=1)" and comp["C5 (noise-aware loss 0.349)"][8] == "0.0 (n=1)"
     assert comp["C5 (freeze guard 0.55, noise-aware loss 0.349)"][8] == "100.0 (n=1)"
+    _hand_run(tmp_path / "stopped", {**rep, "reward_early_stop": 0.651}, m, {"complete": True})
+    _hand_run(tmp_path / "paper_stop", {**rep, "seed": 1, "reward_early_stop": 0.97}, m, {"complete": True})
+    tables = {t.name: t for t in make_tables.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet"])}
+    comp = {r[0]: r for r in tables["components"].rows if r[1] == "ours"}
+    assert comp["C5 (early stop 0.651)"][7] == "1" and comp["C5"][7] == "2"     # 0.97 is the paper's
 
 
 def test_two_runs_of_one_seed_are_named_in_the_coverage_notes(tmp_path):

@@ -34,13 +34,16 @@ def test_probe_rounds_on_real_frames(tmp_path):
 def test_nal_variant_trains_with_the_noise_aware_loss(tmp_path):
     rows = freeze_probe.main(["--num-envs", "2", "--episodes", "1", "--frame-every", "10", "--rounds", "1",
                               "--pairs", "8", "--held-out", "40", "--anchors", "32",
-                              "--variants", "gemma-one,gemma-one+nal"])
-    plain, aware = rows
+                              "--variants", "gemma-one,gemma-one+nal,gemma-one+es"])
+    plain, aware, stopped = rows
+    assert stopped["labels"] == plain["labels"] and stopped["epochs"] <= plain["epochs"]
     assert plain["labels"] == aware["labels"]                      # the same labels, another loss
     assert -1 <= plain["progress_r"] <= 1 and -1 <= aware["progress_r"] <= 1
     assert aware["anchor_mean"] != plain["anchor_mean"]           # trained another way
     with pytest.raises(SystemExit):                                 # no flip rate to allow for
         freeze_probe.main(["--variants", "noiseless+nal"])
+    with pytest.raises(SystemExit):
+        freeze_probe.main(["--variants", "noiseless+es"])
 
 
 def test_unknown_variant_is_an_error():

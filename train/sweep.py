@@ -82,7 +82,8 @@ CONFIGS: dict[str, tuple[str, list[str]]] = {
 # one of these (another seed, labeller noise, reward, a variant beyond the paper) is another run, which
 # the sweep neither skips as done nor resumes (analysis/collect_runs.py keeps results apart by them too)
 RUN_IDENTITY = ("env", "config", "seed", "oracle_like", "prompt", "labeler", "vlm_model", "oracle_mistake",
-                "oracle_equal", "reward", "success_bonus", "freeze_guard", "freeze_guard_rounds", "reward_label_noise")
+                "oracle_equal", "reward", "success_bonus", "freeze_guard", "freeze_guard_rounds", "reward_label_noise",
+                "reward_early_stop")
 
 
 @dataclasses.dataclass(frozen=True)
