@@ -95,6 +95,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--pool-size", type=int, default=50)
     p.add_argument("--held-out", type=int, default=500, help="held-out clear pairs, and at most as many hard ones")
     p.add_argument("--anchors", type=int, default=512, help="anchor frames of the stability check (rapid.py: 512)")
+    p.add_argument("--reward-output", choices=["tanh", "linear"], default="tanh",
+                   help="the reward head: tanh (the paper's) or linear (the presets' --reward-output)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
@@ -170,8 +172,8 @@ def main(argv=None) -> list[dict]:
         # +nal: the loss allows for the labeller's own flip rate; +es: stop at its accuracy ceiling
         eps = variants[base]["mistake"] if name.endswith("+nal") else 0.0
         early_stop = 1.0 - variants[base]["mistake"] if name.endswith("+es") else 0.97
-        model = RewardEnsemble(3, 128, seed=a.seed, device="cpu", label_noise=eps)
-        monitor = StabilityMonitor(a.anchors, 0.99, 0.025, 2)
+        model = RewardEnsemble(3, 128, seed=a.seed, device="cpu", label_noise=eps, output=a.reward_output)
+        monitor = StabilityMonitor(a.anchors, 0.99, 0.025, 2, scale_free=a.reward_output == "linear")   # as rapid.py
         monitor.anchor_images = anchors
         ia, ib, lab = [], [], []
         freeze = None
@@ -194,7 +196,7 @@ def main(argv=None) -> list[dict]:
             centred = None if previous is None else float(((cur - cur.mean()) - (previous - previous.mean())).abs().mean())
             if froze and freeze is None:
                 freeze = r
-            row = {"task": a.task, "sampling": a.sampling, "variant": name, "round": r, "labels": int(len(L)), "train_acc": round(float(stats["acc"]), 4),
+            row = {"task": a.task, "sampling": a.sampling, "output": a.reward_output, "variant": name, "round": r, "labels": int(len(L)), "train_acc": round(float(stats["acc"]), 4),
                    "epochs": int(stats["epochs"]), **{k: monitor.last[k] for k in ("rho", "delta", "streak")},
                    "delta_centred": None if centred is None else round(centred, 6),
                    "anchor_mean": round(float(anchor_r.mean()), 4), "anchor_std": round(float(anchor_r.std()), 4),

@@ -34,8 +34,9 @@ def test_probe_rounds_on_real_frames(tmp_path):
 def test_nal_variant_trains_with_the_noise_aware_loss(tmp_path):
     rows = freeze_probe.main(["--num-envs", "2", "--episodes", "1", "--frame-every", "10", "--rounds", "1",
                               "--pairs", "8", "--held-out", "40", "--anchors", "32",
-                              "--variants", "gemma-one,gemma-one+nal,gemma-one+es"])
+                              "--variants", "gemma-one,gemma-one+nal,gemma-one+es", "--reward-output", "linear"])
     plain, aware, stopped = rows
+    assert {r["output"] for r in rows} == {"linear"}
     assert stopped["labels"] == plain["labels"] and stopped["epochs"] <= plain["epochs"]
     assert plain["labels"] == aware["labels"]                      # the same labels, another loss
     assert -1 <= plain["progress_r"] <= 1 and -1 <= aware["progress_r"] <= 1
