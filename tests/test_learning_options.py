@@ -578,3 +578,24 @@ def test_reward_label_noise_flag_reaches_the_loss_and_the_config(tmp_path):
     assert json.loads((run / "config.json").read_text())["reward_label_noise"] == 0.3
     trained = [e for e in _jsonl(run / "events.jsonl") if e["event"] == "reward_update" and e["reward_train"].get("pairs")]
     assert trained and all(np.isfinite(e["reward_train"]["loss"]) for e in trained)
+
+
+@pytest.mark.parametrize("flags, eps", [
+    (["--oracle-like", "gemma-3-12b"], 0.349),
+    (["--oracle-like", "gemma-3-12b", "--prompt", "two"], 0.291),
+    (["--oracle-mistake", "0.2"], 0.2),
+    ([], 0.0),                                                           # the noiseless oracle: the paper's loss
+    (["--labeler", "vlm", "--vlm-model", "google/gemma-3-12b-it"], 0.349),   # 1 - the published 65.1 %
+    (["--labeler", "vlm", "--vlm-model", "openai/gpt-4.1-mini", "--prompt", "two"], 0.28),
+])
+def test_reward_label_noise_auto_is_the_labellers_rate(flags, eps):
+    args = rapid.parse_args(["--config", "C5", "--reward-label-noise", "auto", *flags])
+    assert args.reward_label_noise == pytest.approx(eps, abs=1e-9)
+
+
+def test_reward_label_noise_auto_refuses_a_vlm_without_a_published_accuracy(capsys):
+    with pytest.raises(SystemExit):
+        rapid.parse_args(["--config", "C5", "--reward-label-noise", "auto", "--labeler", "vlm",
+                          "--vlm-model", "someone/unmeasured-vl"])
+    err = capsys.readouterr().err
+    assert "no published accuracy" in err and "vlm_benchmark.py run" in err

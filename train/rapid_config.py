@@ -33,8 +33,11 @@ ADVANCED = frozenset({
     "vlm_price_completion", "vlm_app_url", "vlm_app_name", "stage_transitions", "freeze_guard_rounds"})
 
 
-def label_noise(text: str) -> float:
-    """``--reward-label-noise``: a flip probability in [0, 0.5) (an argparse type)."""
+def label_noise(text: str) -> float | str:
+    """``--reward-label-noise``: a flip probability in [0, 0.5), or 'auto' (resolved after parsing
+    from the labeller: ``resolve_label_noise``) (an argparse type)."""
+    if text == "auto":
+        return text
     try:
         eps = float(text)
     except ValueError:
@@ -132,7 +135,8 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     g.add_argument("--reward-label-noise", type=label_noise, default=0.0, metavar="EPS",
                    help="train the reward model with a loss that allows for a labeller flipping each answer at "
                         "random with probability EPS (forward correction), e.g. 1 - its accuracy on the offline "
-                        "benchmark; 0 (default): the paper's plain Bradley-Terry loss")
+                        "benchmark; 'auto': the oracle's own flip rate (--oracle-like, --oracle-mistake), or 1 - the "
+                        "published accuracy of --vlm-model for --prompt; 0 (default): the paper's plain Bradley-Terry loss")
 
     g = p.add_argument_group("stability stopping (component 3)")
     g.add_argument("--stability", action=argparse.BooleanOptionalAction, default=False,
@@ -196,8 +200,30 @@ def parse_args(argv=None, parser: argparse.ArgumentParser | None = None) -> argp
     return _check_guard(parser, argparse.Namespace(**merged))
 
 
+def resolve_label_noise(args: argparse.Namespace) -> float:
+    """``--reward-label-noise auto``: the flip rate of the labeller ``args`` ask for. The oracle: its
+    own (``labelers.oracle_mistake``: the ``--oracle-like`` preset's or ``--oracle-mistake``; 0 for
+    the noiseless one). A VLM: 1 - the published accuracy of ``--vlm-model`` for ``--prompt``
+    (``labelers.ORACLE_LIKE``; the accuracy counts a -1 as wrong and -1s are not trained on, so the
+    rate among its answered labels may be lower). ValueError for a VLM without a published accuracy."""
+    if args.labeler == "oracle":
+        return float(labelers.oracle_mistake(args))
+    for preset in labelers.ORACLE_LIKE.values():
+        if preset["model"] == args.vlm_model:
+            return round(1.0 - float(preset["accuracy"][args.prompt]), 6)
+    known = ", ".join(sorted(p["model"] for p in labelers.ORACLE_LIKE.values()))
+    raise ValueError(f"--reward-label-noise auto: no published accuracy for --vlm-model {args.vlm_model} (known: "
+                     f"{known}); give the rate, 1 - its accuracy from `python train/vlm_benchmark.py run`")
+
+
 def _check_guard(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.Namespace:
-    """``--freeze-guard`` needs the stability check it guards, an agreement in (0, 1] and >= 1 round."""
+    """``--freeze-guard`` needs the stability check it guards, an agreement in (0, 1] and >= 1 round;
+    ``--reward-label-noise auto`` is resolved to the labeller's rate (``resolve_label_noise``)."""
+    if getattr(args, "reward_label_noise", 0.0) == "auto":
+        try:
+            args.reward_label_noise = resolve_label_noise(args)
+        except ValueError as e:
+            parser.error(str(e))
     guard = getattr(args, "freeze_guard", None)
     if guard is not None:
         if not args.stability:
