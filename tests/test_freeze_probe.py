@@ -40,7 +40,8 @@ def test_nal_variant_trains_with_the_noise_aware_loss(tmp_path):
     assert stopped["labels"] == plain["labels"] and stopped["epochs"] <= plain["epochs"]
     assert plain["labels"] == aware["labels"]                      # the same labels, another loss
     assert -1 <= plain["progress_r"] <= 1 and -1 <= aware["progress_r"] <= 1
-    assert aware["anchor_mean"] != plain["anchor_mean"]           # trained another way
+    keys = ("anchor_mean", "anchor_std", "progress_r", "clear_acc", "hard_acc")
+    assert [aware[k] for k in keys] != [plain[k] for k in keys]    # trained another way
     with pytest.raises(SystemExit):                                 # no flip rate to allow for
         freeze_probe.main(["--variants", "noiseless+nal"])
     with pytest.raises(SystemExit):

@@ -30,7 +30,8 @@ ADVANCED = frozenset({
     "stability_frames", "sample_features", "feature_res", "oracle_visible_dist", "oracle_equal", "oracle_mistake",
     "oracle_beta", "oracle_skip", "oracle_latency", "vlm_timeout", "vlm_retries", "vlm_backoff", "vlm_max_wait",
     "vlm_breaker", "vlm_max_tokens", "vlm_label_tokens", "vlm_temperature", "vlm_price_prompt",
-    "vlm_price_completion", "vlm_app_url", "vlm_app_name", "stage_transitions", "freeze_guard_rounds"})
+    "vlm_price_completion", "vlm_app_url", "vlm_app_name", "stage_transitions", "freeze_guard_rounds",
+    "reward_label_noise"})
 
 
 def label_noise(text: str) -> float | str:
