@@ -24,6 +24,7 @@ trained with the noise-aware loss at that rate (``--reward-label-noise``, train/
 ``bradley_terry_loss``) instead of the paper's plain one; or in ``+es``: each round's epochs stop
 once the train accuracy passes 1 - that rate (``--reward-early-stop``; a model that orders every pair
 by progress answers that share of the labels right, so training on past it fits the flips).
+``--loss-noise EPS`` trains the ``+nal`` variants at another rate than the labeller's (a misjudged one).
 
 Per round it writes the labels kept, train accuracy, epochs run, anchor rho / delta / streak,
 the anchors' mean reward, the ensemble's accuracy on 500 held-out clear pairs
@@ -95,6 +96,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--pool-size", type=int, default=50)
     p.add_argument("--held-out", type=int, default=500, help="held-out clear pairs, and at most as many hard ones")
     p.add_argument("--anchors", type=int, default=512, help="anchor frames of the stability check (rapid.py: 512)")
+    p.add_argument("--loss-noise", type=float, default=None, metavar="EPS",
+                   help="+nal variants: the loss's flip rate, if not the labeller's own (a misjudged rate)")
     p.add_argument("--reward-output", choices=["tanh", "linear"], default="tanh",
                    help="the reward head: tanh (the paper's) or linear (the presets' --reward-output)")
     p.add_argument("--seed", type=int, default=0)
@@ -170,7 +173,7 @@ def main(argv=None) -> list[dict]:
         # image-noise: the oracle's rule (no noise) on the perceived utility, success folded in
         labeler = OracleLabeler(seed=a.seed, **variants.get(base, {}))   # image-noise: no noise of its own
         # +nal: the loss allows for the labeller's own flip rate; +es: stop at its accuracy ceiling
-        eps = variants[base]["mistake"] if name.endswith("+nal") else 0.0
+        eps = (variants[base]["mistake"] if a.loss_noise is None else a.loss_noise) if name.endswith("+nal") else 0.0
         early_stop = 1.0 - variants[base]["mistake"] if name.endswith("+es") else 0.97
         model = RewardEnsemble(3, 128, seed=a.seed, device="cpu", label_noise=eps, output=a.reward_output)
         monitor = StabilityMonitor(a.anchors, 0.99, 0.025, 2, scale_free=a.reward_output == "linear")   # as rapid.py
@@ -196,7 +199,8 @@ def main(argv=None) -> list[dict]:
             centred = None if previous is None else float(((cur - cur.mean()) - (previous - previous.mean())).abs().mean())
             if froze and freeze is None:
                 freeze = r
-            row = {"task": a.task, "sampling": a.sampling, "output": a.reward_output, "variant": name, "round": r, "labels": int(len(L)), "train_acc": round(float(stats["acc"]), 4),
+            row = {"task": a.task, "sampling": a.sampling, "output": a.reward_output, "variant": name, "loss_noise": eps,
+                   "round": r, "labels": int(len(L)), "train_acc": round(float(stats["acc"]), 4),
                    "epochs": int(stats["epochs"]), **{k: monitor.last[k] for k in ("rho", "delta", "streak")},
                    "delta_centred": None if centred is None else round(centred, 6),
                    "anchor_mean": round(float(anchor_r.mean()), 4), "anchor_std": round(float(anchor_r.std()), 4),

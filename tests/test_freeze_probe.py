@@ -42,6 +42,7 @@ def test_nal_variant_trains_with_the_noise_aware_loss(tmp_path):
     assert -1 <= plain["progress_r"] <= 1 and -1 <= aware["progress_r"] <= 1
     keys = ("anchor_mean", "anchor_std", "progress_r", "clear_acc", "hard_acc")
     assert [aware[k] for k in keys] != [plain[k] for k in keys]    # trained another way
+    assert (plain["loss_noise"], aware["loss_noise"], stopped["loss_noise"]) == (0.0, 0.349, 0.0)
     with pytest.raises(SystemExit):                                 # no flip rate to allow for
         freeze_probe.main(["--variants", "noiseless+nal"])
     with pytest.raises(SystemExit):
