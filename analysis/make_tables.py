@@ -666,6 +666,69 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
                  "success around it", cols, rows, records, notes)
 
 
+def _range(values, fmt) -> str:
+    values = [v for v in values if v is not None]
+    if not values:
+        return MISSING
+    lo, hi = min(values), max(values)
+    return fmt(lo) if len(values) == 1 or fmt(lo) == fmt(hi) else f"{fmt(lo)} to {fmt(hi)}"
+
+
+def table_reward_fit(runs: list[Run]) -> Table:
+    """Per configuration and task: how the learned reward tracked the task over the run (its best
+    and its last r with progress up to the freeze) and whether it fitted its labeller's random flips
+    (the last round's train loss against :func:`rundata.flip_loss_floor`)."""
+    fitted = [r for r in runs if r.reward_fit() is not None]
+    by_label = group(fitted, lambda r: r.label)
+    cols = ["config", "task", "runs", "flip rate", "peak r with progress", "at (env steps)",
+            "r at the last update", "last train accuracy (%)", "last train loss", "loss floor without fitting flips",
+            "runs below it"]
+    rows, records = [], []
+    for c in rundata.label_order(set(by_label)):
+        by_task = group(by_label[c], lambda r: r.env)
+        for t in rundata.task_order(by_task):
+            gg = by_task[t]
+            fits = [(r, r.reward_fit()) for r in gg]
+            rates = {r.label_flip_rate for r in gg}
+            rate = rates.pop() if len(rates) == 1 else None
+            noise = {float(r.config.get("reward_label_noise") or 0.0) for r in gg}
+            floor = rundata.flip_loss_floor(rate, max(noise)) if rate else None
+            below = [f["last_loss"] < floor - rundata.flip_loss_margin(rate, f["last_pairs"], max(noise))
+                     for _, f in fits if floor and f["last_loss"] is not None and f["last_pairs"]]
+            rows.append([c, t, str(len(gg)), MISSING if rate is None else f"{rate:.3f}",
+                         _range([f["peak_r"] for _, f in fits], lambda x: f"{x:.2f}"),
+                         _range([f["peak_steps"] for _, f in fits], _steps_k),
+                         _range([f["last_r"] for _, f in fits], lambda x: f"{x:.2f}"),
+                         _range([None if f["last_acc"] is None else 100 * f["last_acc"] for _, f in fits],
+                                lambda x: f"{x:.0f}"),
+                         _range([f["last_loss"] for _, f in fits], lambda x: f"{x:.2f}"),
+                         MISSING if not floor else f"{floor:.3f}",
+                         f"{sum(below)} / {len(below)}" if below else MISSING])
+            get = lambda key: [f[key] for _, f in fits if f[key] is not None]  # noqa: E731
+            records.append({"config": c, "task": t, "runs": len(gg), "flip_rate": rate,
+                            "peak_r_min": min(get("peak_r"), default=None), "peak_r_max": max(get("peak_r"), default=None),
+                            "peak_steps_min": min(get("peak_steps"), default=None),
+                            "peak_steps_max": max(get("peak_steps"), default=None),
+                            "last_r_min": min(get("last_r"), default=None), "last_r_max": max(get("last_r"), default=None),
+                            "last_acc_min": min(get("last_acc"), default=None),
+                            "last_acc_max": max(get("last_acc"), default=None),
+                            "last_loss_min": min(get("last_loss"), default=None),
+                            "last_loss_max": max(get("last_loss"), default=None),
+                            "loss_floor": round(floor, 4) if floor else None,
+                            "runs_below_floor": sum(below) if below else None, "runs_checked": len(below)})
+    notes = ["Per run (min to max over the runs), from events.jsonl's reward updates up to the freeze (the whole run "
+             "without one). r: the Pearson correlation of the replay buffer's rewards with the env's true progress "
+             "after an update (privileged; what the buffer holds moves it too). Last train accuracy and loss: the last "
+             "round's, on every label so far. Flip rate: the labeller's rate of random flips where known (an oracle's; "
+             "'-' for a VLM). Loss floor: with answers flipped at that rate a pair's label is a coin whatever the "
+             "reward, so a reward that has not fitted the flips themselves cannot score a mean train loss below the "
+             "coin's entropy (0.647 nats at 34.9%; for the noise-aware loss the cross-entropy with the closest "
+             "probability it allows); runs below it: the last loss under the floor by more than three standard errors "
+             "(analysis/rundata.py flip_loss_floor). docs/study.md, 'The noise-aware loss on the GPU'."]
+    return Table("reward_fit", "The learned reward over the run: how well it tracked the task, and whether it fitted "
+                 "its labeller's random flips", cols, rows, records, notes)
+
+
 def table_labels(runs: list[Run]) -> Table:
     """Per run with labels.jsonl: what its labeller was asked up to the freeze and how that went.
 
@@ -919,6 +982,7 @@ def make_all(runs: list[Run], bench: list[dict], paper: dict | None = None,
     at_steps = table_success_at_steps(runs, paper)
     tables = [table_coverage(runs, study_labeller), table_success_by_task(runs, paper)] + ([at_steps] if at_steps else []) + [
         table_components(runs, paper), table_features(runs, paper), table_stability(runs, paper)] + (
+        [fit] if (fit := table_reward_fit(runs)).rows else []) + (
         [labels] if (labels := table_labels(runs)).rows else []) + [
         table_vlm_benchmark(bench, paper, calibrations)]
     if paper is not None:

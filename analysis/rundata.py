@@ -445,6 +445,48 @@ class Run:
         ``new_labels.progress_acc``, runs since 2026-12-24b), at the last update up to the freeze."""
         return self._last_update_before_freeze(lambda e: (e.get("new_labels") or {}).get("progress_acc"))
 
+    @property
+    def label_flip_rate(self) -> float | None:
+        """The rate at which the run's labeller flips an answer at random, where that is known: an
+        oracle's (its ``--oracle-like`` preset's rate for the run's prompt, else ``--oracle-mistake``;
+        0 for the noiseless one). None for a VLM (whether its mistakes are random is not known), for
+        an oracle whose mistakes depend on the pair (``--oracle-beta``) and for the privileged bound."""
+        c = self.config
+        if c.get("reward") == "privileged" or c.get("labeler", "oracle") != "oracle" \
+                or c.get("oracle_beta") not in (None, 0, 0.0):
+            return None
+        if c.get("oracle_like"):
+            try:
+                return train_module("labelers").oracle_like_mistake(str(c["oracle_like"]), str(c.get("prompt", "one")))
+            except (ImportError, ValueError):
+                return None
+        return _number(c.get("oracle_mistake")) or 0.0
+
+    def reward_fit(self) -> dict | None:
+        """How the learned reward went over the run, up to its freeze (the whole run without one),
+        from events.jsonl's trained ``reward_update`` events: ``updates``; ``peak_r`` and
+        ``peak_steps`` (the best Pearson r of the replay buffer's rewards with the env's progress,
+        ``buffer_reward.pearson_progress``, and when); at the last update ``last_r``, ``last_acc``
+        and ``last_loss`` (the round's train accuracy and loss, ``reward_train``), ``last_pairs``
+        and ``last_steps``. None for a run without trained updates (the privileged bound, older
+        runs)."""
+        fs = self.freeze_step
+        ups = [e for e in self.events if e.get("event") == "reward_update"
+               and _number((e.get("reward_train") or {}).get("acc")) is not None
+               and (fs is None or (_number(e.get("env_steps")) or 0) <= fs)]
+        if not ups:
+            return None
+        r_of = lambda e: _number((e.get("buffer_reward") or {}).get("pearson_progress"))  # noqa: E731
+        last, train = ups[-1], ups[-1]["reward_train"]
+        out = {"updates": len(ups), "last_steps": _number(last.get("env_steps")), "last_r": r_of(last),
+               "last_acc": _number(train.get("acc")), "last_loss": _number(train.get("loss")),
+               "last_pairs": _number(train.get("pairs")), "peak_r": None, "peak_steps": None}
+        with_r = [e for e in ups if r_of(e) is not None]
+        if with_r:
+            peak = max(with_r, key=r_of)
+            out.update(peak_r=r_of(peak), peak_steps=_number(peak.get("env_steps")))
+        return out
+
     def _last_update_before_freeze(self, read) -> float | None:
         fs = self.freeze_step
         if fs is None:
@@ -664,6 +706,43 @@ def find_benchmark_files(roots) -> list[pathlib.Path]:
             if is_benchmark_result(obj):
                 out.add(p.resolve())
     return sorted(out)
+
+
+def train_module(name: str):
+    """A module of train/ (e.g. ``labelers``, for a preset's flip rate), imported with train/ on sys.path."""
+    import importlib
+    import sys
+    train = str(pathlib.Path(__file__).resolve().parents[1] / "train")
+    if train not in sys.path:
+        sys.path.insert(1, train)
+    return importlib.import_module(name)
+
+
+def flip_loss_floor(flip_rate: float, loss_noise: float = 0.0) -> float:
+    """The lowest expected training loss (nats per pair) of a reward that does not fit a labeller's
+    random flips: with answers flipped at random at rate ``flip_rate`` a pair's label is the
+    noiseless answer with probability 1 - flip_rate whatever the reward, so a prediction that does
+    not depend on which answer was drawn scores at best the cross-entropy of that coin with the
+    closest probability the loss allows: the coin's entropy for the paper's loss (any
+    probability) and for the noise-aware loss at ``loss_noise`` <= flip_rate, the cross-entropy with
+    1 - ``loss_noise`` above it (its probabilities stay within [loss_noise, 1 - loss_noise]).
+    A run's train loss below it means the reward has fitted flips, pair by pair."""
+    e = float(flip_rate)
+    if not 0.0 < e < 0.5:
+        return 0.0
+    q = max(e, float(loss_noise or 0.0))
+    return -((1.0 - e) * math.log(1.0 - q) + e * math.log(q))
+
+
+def flip_loss_margin(flip_rate: float, pairs: float, loss_noise: float = 0.0) -> float:
+    """Three standard errors of a mean train loss over ``pairs`` labels at the floor of
+    :func:`flip_loss_floor`: below floor - margin the fit of the flips is beyond chance."""
+    e = float(flip_rate)
+    if not 0.0 < e < 0.5 or not pairs:
+        return 0.0
+    q = max(e, float(loss_noise or 0.0))
+    sd = abs(math.log((1.0 - q) / q)) * math.sqrt(e * (1.0 - e))
+    return 3.0 * sd / math.sqrt(float(pairs))
 
 
 def labeller_name(config: dict) -> str:

@@ -10,6 +10,7 @@ from metrics.jsonl, summary.json and events.jsonl with plain json, and every pap
 analysis/paper_numbers.json.
 """
 
+import csv
 import gzip
 import json
 import math
@@ -588,9 +589,10 @@ def test_differences_beyond_spread(runs_root, tables_out):
 def test_formats_written(tables_out):
     out, tables = tables_out
     tex = (out / "tables.tex").read_text()
-    # eight tables (the labels one: the fixture's runs keep labels.jsonl), and the success at the
-    # shortest run length (the fixture's runs differ in length)
-    assert tex.count("\\toprule") == 9 and tex.count("\\bottomrule") == 9 and "$\\pm$" in tex
+    # eight tables (the labels one: the fixture's runs keep labels.jsonl), the success at the
+    # shortest run length (the fixture's runs differ in length) and the reward fit (their rewards trained)
+    assert "reward_fit" in tables and tables["reward_fit"].rows
+    assert tex.count("\\toprule") == 10 and tex.count("\\bottomrule") == 10 and "$\\pm$" in tex
     assert "±" not in tex and "success (\\%)" in tex and "paper\\_numbers.json" in tex
     for name in tables:
         csv_text = (out / f"{name}.csv").read_text()
@@ -1151,3 +1153,77 @@ def test_wall_clock_figures_name_the_card(runs_root, tmp_path):
     for name in ("success_vs_time", "summary_vs_paper"):
         assert all(n in titles[name] for n in names), titles[name]
     assert rundata.devices(runs) == ", ".join(sorted(names)) and rundata.devices([]) == ""
+
+
+def test_flip_loss_floor_by_hand():
+    """The coin's entropy at 34.9 % flips, 0 without flips, the noise-aware loss's clamp above the rate."""
+    h = -(0.651 * math.log(0.651) + 0.349 * math.log(0.349))
+    assert rundata.flip_loss_floor(0.349) == pytest.approx(h) == pytest.approx(0.6468, abs=1e-4)
+    assert rundata.flip_loss_floor(0.349, 0.349) == pytest.approx(h)          # the loss at the true rate
+    assert rundata.flip_loss_floor(0.2, 0.349) == pytest.approx(-(0.8 * math.log(0.651) + 0.2 * math.log(0.349)))
+    assert rundata.flip_loss_floor(0.0) == 0.0 and rundata.flip_loss_margin(0.0, 100) == 0.0
+    # three standard errors of a mean of 700 such losses: |ln(0.651/0.349)| sqrt(0.349 * 0.651) 3 / sqrt(700)
+    assert rundata.flip_loss_margin(0.349, 700) == pytest.approx(3 * 0.62347 * 0.47664 / math.sqrt(700), rel=1e-3)
+
+
+def _reward_update(steps, acc, loss, pairs, r):
+    return {"event": "reward_update", "env_steps": steps,
+            "reward_train": {"pairs": pairs, "epochs": 5, "loss": loss, "acc": acc},
+            "buffer_reward": {"mean": 0.0, "std": 1.0, "pearson_progress": r}}
+
+
+def test_reward_fit_table_peak_last_and_the_flip_floor(tmp_path):
+    """Peak and last r up to the freeze (an update after it is left out), the last round's train
+    accuracy and loss, and whether that loss lies below the flips' floor beyond three standard errors."""
+    m = [{"env_steps": 100, "wall_s": 10.0, "success": 0.5}]
+    rep = {"env": DRAWER, "config": "C5", "labeler": "oracle", "oracle_like": "gemma-3-12b", "prompt": "one",
+           "num_envs": 50, "sampling": "representative", "sample_features": "pixels", "feature_res": 16,
+           "stability": True}
+    untrained = {"event": "reward_update", "env_steps": 10000, "reward_train": {"trained": False}}
+    runs = {"fits": [_reward_update(14000, 0.70, 0.68, 80, 0.50), _reward_update(30000, 0.85, 0.40, 700, 0.20),
+                     {"event": "freeze", "env_steps": 30000}, _reward_update(34000, 0.99, 0.01, 740, 0.99)],
+            "honest": [_reward_update(14000, 0.66, 0.66, 80, 0.30), _reward_update(30000, 0.65, 0.64, 700, 0.60),
+                       {"event": "freeze", "env_steps": 30000}]}
+    for seed, (name, events) in enumerate(runs.items()):
+        _hand_run(tmp_path / name, {**rep, "seed": seed}, m, {"complete": True, "freeze_step": 30000})
+        (tmp_path / name / "events.jsonl").write_text("".join(json.dumps(e) + "\n" for e in [untrained, *events]))
+    _hand_run(tmp_path / "clean", {**rep, "oracle_like": None, "seed": 0}, m, {"complete": True})
+    (tmp_path / "clean" / "events.jsonl").write_text(json.dumps(_reward_update(20000, 0.97, 0.1, 100, 0.9)) + "\n")
+    loaded = {r.path.name: r for r in rundata.load_runs([tmp_path])}
+    assert loaded["fits"].label_flip_rate == 0.349 and loaded["clean"].label_flip_rate == 0.0
+    fit = loaded["fits"].reward_fit()
+    assert (fit["updates"], fit["peak_r"], fit["peak_steps"], fit["last_r"], fit["last_loss"]) == (2, 0.5, 14000, 0.2, 0.4)
+    tables = {t.name: t for t in make_tables.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet",
+                                                   "--no-paper"])}
+    rows = {r[0]: r for r in tables["reward_fit"].rows}
+    like = rows["C5 [oracle-like gemma-3-12b]"]
+    assert like[2:] == ["2", "0.349", "0.50 to 0.60", "14.0K to 30.0K", "0.20 to 0.60", "65 to 85", "0.40 to 0.64",
+                        "0.647", "1 / 2"]     # 0.64 > 0.647 - 0.034: within chance of the floor
+    assert rows["C5 [oracle]"][2:] == ["1", "0.000", "0.90", "20.0K", "0.90", "97", "0.10", "-", "-"]
+    csv_rows = list(csv.DictReader(open(tmp_path / "o" / "reward_fit.csv")))
+    assert {r["config"]: r["runs_below_floor"] for r in csv_rows}["C5 [oracle-like gemma-3-12b]"] == "1"
+
+
+def test_reward_fit_cells_of_real_runs(runs_root, tables_out):
+    """The fixture's real runs: each reward_fit record's peak and last r are those plain json reads
+    from events.jsonl (trained updates up to the freeze)."""
+    _, tables = tables_out
+    recs = {(r["config"], r["task"]): r for r in tables["reward_fit"].records}
+    seen = {}
+    for run in own_runs(runs_root):
+        events = _jsonl(run["dir"] / "events.jsonl")
+        fs = run["freeze"]
+        ups = [e for e in events if e.get("event") == "reward_update" and "acc" in e.get("reward_train", {})
+               and (fs is None or e["env_steps"] <= fs)]
+        if not ups:
+            continue
+        rs = [e["buffer_reward"]["pearson_progress"] for e in ups]
+        key = next(k for k in recs if k[1] == run["env"] and rundata.base_config(k[0]) == run["config"]["config"]
+                   and (k[0].endswith("px)") == run["label"].endswith("px)")))
+        seen.setdefault(key, []).append((max(rs), rs[-1], ups[-1]["reward_train"]["loss"]))
+    assert seen
+    for key, vals in seen.items():
+        r = recs[key]
+        assert r["runs"] == len(vals)
+        assert r["peak_r_max"] == max(v[0] for v in vals) and r["peak_r_min"] == min(v[0] for v in vals)
+        assert r["last_r_min"] == min(v[1] for v in vals) and r["last_loss_max"] == max(v[2] for v in vals)
