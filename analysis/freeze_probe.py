@@ -70,6 +70,13 @@ VARIANTS = {
 }
 
 
+def preset_scene() -> dict:
+    """The scene of the presets C1-C5 (train/rapid_config.py), as the env's keyword arguments."""
+    import rapid_config
+    from sac import SCENE_DEFAULTS
+    return {k: v for k, v in rapid_config.PRESETS["C5"].items() if k in SCENE_DEFAULTS}
+
+
 def _base(variant: str) -> str:
     """The labeller variant a name starts with: 'gemma-one+nal' -> 'gemma-one'."""
     for suffix in ("+nal", "+es"):
@@ -100,6 +107,10 @@ def main(argv=None) -> list[dict]:
                    help="+nal variants: the loss's flip rate, if not the labeller's own (a misjudged rate)")
     p.add_argument("--reward-output", choices=["tanh", "linear"], default="tanh",
                    help="the reward head: tanh (the paper's) or linear (the presets' --reward-output)")
+    p.add_argument("--scene", choices=["default", "presets"], default="default",
+                   help="the frames' scene: the env's defaults (robot drawn, objects random; the tables of "
+                        "2026-12-16 to 24d) or the presets' (robot hidden, gripper marker, one object pose, "
+                        "home noise 0.1 near the objects: what the labeller sees in the study's runs)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
@@ -111,7 +122,8 @@ def main(argv=None) -> list[dict]:
                 f"(those with a flip rate also as NAME+nal and NAME+es)")
 
     t0 = time.time()
-    frames, progress, success, _goal, _view = collect_frames(a.task, a.num_envs, a.episodes, a.frame_every, a.seed)
+    frames, progress, success, _goal, _view = collect_frames(a.task, a.num_envs, a.episodes, a.frame_every, a.seed,
+                                                             scene=preset_scene() if a.scene == "presets" else None)
     n = len(frames)
     print(f"{n} frames in {time.time() - t0:.0f} s; progress quantiles 10/50/90%: "
           f"{np.quantile(progress, [0.1, 0.5, 0.9]).round(3).tolist()}, success {success.mean():.2f}", flush=True)
@@ -199,7 +211,7 @@ def main(argv=None) -> list[dict]:
             centred = None if previous is None else float(((cur - cur.mean()) - (previous - previous.mean())).abs().mean())
             if froze and freeze is None:
                 freeze = r
-            row = {"task": a.task, "sampling": a.sampling, "output": a.reward_output, "variant": name, "loss_noise": eps,
+            row = {"task": a.task, "scene": a.scene, "sampling": a.sampling, "output": a.reward_output, "variant": name, "loss_noise": eps,
                    "round": r, "labels": int(len(L)), "train_acc": round(float(stats["acc"]), 4),
                    "epochs": int(stats["epochs"]), **{k: monitor.last[k] for k in ("rho", "delta", "streak")},
                    "delta_centred": None if centred is None else round(centred, 6),

@@ -52,3 +52,25 @@ def test_nal_variant_trains_with_the_noise_aware_loss(tmp_path):
 def test_unknown_variant_is_an_error():
     with pytest.raises(SystemExit):
         freeze_probe.main(["--variants", "noiseless,nope"])
+
+
+def test_presets_scene_frames(tmp_path, monkeypatch):
+    """--scene presets renders the frames in the presets' scene (robot hidden, gripper marker, one
+    object pose): the env is made with those options, and the rows record the scene."""
+    import vlm_benchmark
+    made = []
+    real = vlm_benchmark.collect_frames
+
+    def spy(*args, **kw):
+        made.append(kw.get("scene"))
+        return real(*args, **kw)
+    monkeypatch.setattr(freeze_probe, "collect_frames", spy)
+    args = ["--num-envs", "2", "--episodes", "1", "--frame-every", "10", "--rounds", "1", "--pairs", "8",
+            "--held-out", "40", "--anchors", "32", "--variants", "noiseless"]
+    hidden = freeze_probe.main(args + ["--scene", "presets"])
+    drawn = freeze_probe.main(args)
+    assert made[0] == {"hide_robot": True, "randomize_objects": False, "home_noise": 0.1, "home_pose": "near",
+                       "gripper_marker": True} and made[1] is None
+    assert hidden[0]["scene"] == "presets" and drawn[0]["scene"] == "default"
+    # another scene, other pixels: the two rewards differ on their frames
+    assert hidden[0]["anchor_mean"] != drawn[0]["anchor_mean"]

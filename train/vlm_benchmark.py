@@ -226,16 +226,17 @@ def oracle_label(pa, pb, sa, sb) -> np.ndarray:
     return lab.astype(np.int8)
 
 
-def collect_frames(task: str, num_envs: int, episodes: int, frame_every: int, seed: int):
+def collect_frames(task: str, num_envs: int, episodes: int, frame_every: int, seed: int, scene: dict | None = None):
     """Roll out the mixed policies and keep every ``frame_every``-th frame with its progress/success
-    and its view (the env's ``visible_state()``, columns ``labelers.VIEW_KEYS``)."""
+    and its view (the env's ``visible_state()``, columns ``labelers.VIEW_KEYS``). ``scene``: the
+    env's scene options (train/sac.py ``SCENE_DEFAULTS``' keys; None: the env's defaults)."""
     import gymnasium
 
     import franka_pref_envs  # noqa: F401  (registers the ids)
     from franka_pref_envs.experts import expert_action
 
     rng = np.random.default_rng(seed)
-    env = gymnasium.make_vec(task, num_envs=num_envs, render_mode="rgb_array")
+    env = gymnasium.make_vec(task, num_envs=num_envs, render_mode="rgb_array", **(scene or {}))
     goal = env.unwrapped.goal_phrase
     steps = int(env.unwrapped.max_episode_steps)
     frames, progress, success, views = [], [], [], []
