@@ -59,7 +59,7 @@ sys.path.insert(0, os.path.join(ROOT, "train"))
 from labelers import OracleLabeler, oracle_like_mistake  # noqa: E402
 from components import StabilityMonitor, farthest_point_sample, pixel_features  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
-from vlm_benchmark import collect_frames  # noqa: E402
+from vlm_benchmark import ROLLOUT_KINDS, collect_frames  # noqa: E402
 
 VARIANTS = {
     "noiseless": dict(),
@@ -111,6 +111,10 @@ def main(argv=None) -> list[dict]:
                    help="the frames' scene: the env's defaults (robot drawn, objects random; the tables of "
                         "2026-12-16 to 24d) or the presets' (robot hidden, gripper marker, one object pose, "
                         "home noise 0.1 near the objects: what the labeller sees in the study's runs)")
+    p.add_argument("--rollouts", default=",".join(ROLLOUT_KINDS),
+                   help="the rollout kinds the envs cycle through (comma-separated: expert, noisyW = the expert "
+                        "plus noise of std W, random); e.g. 'random' for frames like a run's seed phase, where "
+                        "nothing is done on purpose")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
@@ -122,8 +126,13 @@ def main(argv=None) -> list[dict]:
                 f"(those with a flip rate also as NAME+nal and NAME+es)")
 
     t0 = time.time()
-    frames, progress, success, _goal, _view = collect_frames(a.task, a.num_envs, a.episodes, a.frame_every, a.seed,
-                                                             scene=preset_scene() if a.scene == "presets" else None)
+    try:
+        collected = collect_frames(a.task, a.num_envs, a.episodes, a.frame_every, a.seed,
+                                   scene=preset_scene() if a.scene == "presets" else None,
+                                   kinds=tuple(a.rollouts.split(",")))
+    except ValueError as e:
+        p.error(f"--rollouts: {e}")
+    frames, progress, success, _goal, _view = collected
     n = len(frames)
     print(f"{n} frames in {time.time() - t0:.0f} s; progress quantiles 10/50/90%: "
           f"{np.quantile(progress, [0.1, 0.5, 0.9]).round(3).tolist()}, success {success.mean():.2f}", flush=True)
@@ -139,6 +148,9 @@ def main(argv=None) -> list[dict]:
     hard = ~success[ha] & ~success[hb] & (d > 0.01) & (d < 0.1)
     ha, hb = ha[hard][:a.held_out], hb[hard][:a.held_out]
     hl = (progress[hb] > progress[ha]).astype(np.int8)
+    if len(ta) == 0:
+        p.error(f"the {n} frames hold no clear pair (progress apart by more than 0.1, or one a success) to score "
+                "the rewards on: more --num-envs / --episodes, or --rollouts with the expert in them")
     anchors = torch.as_tensor(frames[np.linspace(0, n - 1, a.anchors).round().astype(int)])
     # image-noise: one z per frame; sigma by bisection to 65.1% on the clear pairs
     utility = progress + success
@@ -211,7 +223,8 @@ def main(argv=None) -> list[dict]:
             centred = None if previous is None else float(((cur - cur.mean()) - (previous - previous.mean())).abs().mean())
             if froze and freeze is None:
                 freeze = r
-            row = {"task": a.task, "scene": a.scene, "sampling": a.sampling, "output": a.reward_output, "variant": name, "loss_noise": eps,
+            row = {"task": a.task, "scene": a.scene, "rollouts": a.rollouts, "sampling": a.sampling,
+                   "output": a.reward_output, "variant": name, "loss_noise": eps,
                    "round": r, "labels": int(len(L)), "train_acc": round(float(stats["acc"]), 4),
                    "epochs": int(stats["epochs"]), **{k: monitor.last[k] for k in ("rho", "delta", "streak")},
                    "delta_centred": None if centred is None else round(centred, 6),

@@ -74,3 +74,18 @@ def test_presets_scene_frames(tmp_path, monkeypatch):
     assert hidden[0]["scene"] == "presets" and drawn[0]["scene"] == "default"
     # another scene, other pixels: the two rewards differ on their frames
     assert hidden[0]["anchor_mean"] != drawn[0]["anchor_mean"]
+
+
+def test_rollout_kinds(tmp_path):
+    """--rollouts picks the policies the envs cycle through; frames without a clear pair to score on
+    (two envs of random actions: the button never moves) and an unknown kind are usage errors."""
+    small = ["--num-envs", "2", "--episodes", "1", "--frame-every", "10", "--rounds", "1", "--pairs", "8",
+             "--held-out", "40", "--anchors", "32", "--variants", "noiseless"]
+    rows = freeze_probe.main(small + ["--rollouts", "random,expert"])
+    assert rows[0]["rollouts"] == "random,expert" and rows[0]["labels"] > 0 and 0 <= rows[0]["clear_acc"] <= 1
+    with pytest.raises(SystemExit):
+        freeze_probe.main(small + ["--rollouts", "random"])
+    with pytest.raises(SystemExit):
+        freeze_probe.main(["--rollouts", "expert,sloppy"])
+    with pytest.raises(SystemExit):
+        freeze_probe.main(["--rollouts", "noisyX"])

@@ -219,6 +219,14 @@ ALL_TASKS = ("FrankaOpenDrawer-v0", "FrankaOpenWindow-v0", "FrankaPushButton-v0"
 ROLLOUT_KINDS = ("expert", "noisy0.3", "noisy1.0", "random")
 
 
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def oracle_label(pa, pb, sa, sb) -> np.ndarray:
     """The privileged oracle's strict answer: success first, then progress; -1 on an exact tie."""
     pa, pb, sa, sb = map(np.asarray, (pa, pb, sa, sb))
@@ -226,10 +234,16 @@ def oracle_label(pa, pb, sa, sb) -> np.ndarray:
     return lab.astype(np.int8)
 
 
-def collect_frames(task: str, num_envs: int, episodes: int, frame_every: int, seed: int, scene: dict | None = None):
+def collect_frames(task: str, num_envs: int, episodes: int, frame_every: int, seed: int, scene: dict | None = None,
+                   kinds: tuple[str, ...] = ROLLOUT_KINDS):
     """Roll out the mixed policies and keep every ``frame_every``-th frame with its progress/success
     and its view (the env's ``visible_state()``, columns ``labelers.VIEW_KEYS``). ``scene``: the
-    env's scene options (train/sac.py ``SCENE_DEFAULTS``' keys; None: the env's defaults)."""
+    env's scene options (train/sac.py ``SCENE_DEFAULTS``' keys; None: the env's defaults).
+    ``kinds``: the rollout kinds env i cycles through (``ROLLOUT_KINDS``' names: ``expert``,
+    ``noisyW`` for the expert plus Gaussian noise of std W, ``random``)."""
+    bad = [k for k in kinds if k not in ("expert", "random") and not (k.startswith("noisy") and _is_float(k[5:]))]
+    if bad or not kinds:
+        raise ValueError(f"unknown rollout kinds {bad or kinds}: use expert, noisyW (W a number) or random")
     import gymnasium
 
     import franka_pref_envs  # noqa: F401  (registers the ids)
@@ -240,7 +254,7 @@ def collect_frames(task: str, num_envs: int, episodes: int, frame_every: int, se
     goal = env.unwrapped.goal_phrase
     steps = int(env.unwrapped.max_episode_steps)
     frames, progress, success, views = [], [], [], []
-    kinds = [ROLLOUT_KINDS[i % len(ROLLOUT_KINDS)] for i in range(num_envs)]
+    kinds = [kinds[i % len(kinds)] for i in range(num_envs)]
     noise = np.array([float(k[5:]) if k.startswith("noisy") else 0.0 for k in kinds])[:, None]
     is_random = np.array([k == "random" for k in kinds])
     try:
