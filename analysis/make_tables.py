@@ -21,6 +21,10 @@ rows of ours, and beside them the paper's published numbers (analysis/paper_numb
                    success, time, calls, runs that froze.
   stability        stability stopping: runs that froze out of runs, freeze step min / mean / max,
                    runs whose success dipped right after the freeze, final success of frozen runs.
+  reward_fit       (runs with trained reward updates) per configuration and task: the learned
+                   reward's best and last r with progress up to the freeze, the last round's train
+                   accuracy and loss, and the loss floor of a reward that has not fitted its
+                   labeller's random flips (rundata.flip_loss_floor), with the runs below it.
   vlm_benchmark    the offline VLM benchmark (``train/vlm_benchmark.py run --out FILE``): model x
                    prompt format, accuracy on clear pairs, -1 share, latency, requests and VLM API
                    calls and cost per comparison; an oracle-like labeller next to the paper's row of
