@@ -59,6 +59,7 @@ sys.path.insert(0, os.path.join(ROOT, "train"))
 from labelers import OracleLabeler, oracle_like_mistake  # noqa: E402
 from components import StabilityMonitor, farthest_point_sample, pixel_features  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
+import rapid_config  # noqa: E402
 from vlm_benchmark import ROLLOUT_KINDS, collect_frames  # noqa: E402
 
 VARIANTS = {
@@ -68,13 +69,6 @@ VARIANTS = {
     "gemma-two": dict(mistake=oracle_like_mistake("gemma-3-12b", "two")),
     "gemma-one+equal0.02": dict(mistake=oracle_like_mistake("gemma-3-12b", "one"), equal=0.02),
 }
-
-
-def preset_scene() -> dict:
-    """The scene of the presets C1-C5 (train/rapid_config.py), as the env's keyword arguments."""
-    import rapid_config
-    from sac import SCENE_DEFAULTS
-    return {k: v for k, v in rapid_config.PRESETS["C5"].items() if k in SCENE_DEFAULTS}
 
 
 def _base(variant: str) -> str:
@@ -128,7 +122,7 @@ def main(argv=None) -> list[dict]:
     t0 = time.time()
     try:
         collected = collect_frames(a.task, a.num_envs, a.episodes, a.frame_every, a.seed,
-                                   scene=preset_scene() if a.scene == "presets" else None,
+                                   scene=rapid_config.preset_scene() if a.scene == "presets" else None,
                                    kinds=tuple(a.rollouts.split(",")))
     except ValueError as e:
         p.error(f"--rollouts: {e}")

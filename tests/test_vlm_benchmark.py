@@ -136,6 +136,26 @@ def test_build_from_real_env_frames(tmp_path):
     assert json.loads(res_path.read_text())["overall"]["accuracy_clear"] == 1.0
 
 
+def test_build_in_the_presets_scene(tmp_path):
+    """--scene presets renders the pairs as a study run's labeller sees them (robot hidden, gripper
+    marker, one object pose); the pairs file records the scene, and its images are not the default's."""
+    pytest.importorskip("mujoco")
+    fpe = pytest.importorskip("franka_pref_envs")
+    task = "FrankaOpenDrawer-v0"
+    try:
+        fpe.get_task(task)
+    except Exception as e:  # the envs are being built concurrently
+        pytest.skip(f"{task} not available: {e}")
+    common = ["build", "--tasks", task, "--pairs-per-task", "8", "--num-envs", "4", "--episodes", "1",
+              "--frame-every", "4", "--seed", "3"]
+    vb.main(common + ["--out", str(tmp_path / "presets.npz"), "--scene", "presets"])
+    vb.main(common + ["--out", str(tmp_path / "default.npz")])
+    hidden, drawn = vb.load_pairs(tmp_path / "presets.npz"), vb.load_pairs(tmp_path / "default.npz")
+    assert hidden["meta"]["scene"] == "presets" and drawn["meta"]["scene"] == "default"
+    assert hidden["images_a"].shape == drawn["images_a"].shape
+    assert not np.array_equal(hidden["images_a"], drawn["images_a"])
+
+
 def _twin_task_pairs(path, n=200):
     """Two tasks with the very same pairs (images and progress), all of them clear."""
     rng = np.random.default_rng(2)

@@ -15,7 +15,7 @@ import common  # noqa: E402
 import fast  # noqa: E402
 import labelers  # noqa: E402
 from components import STABILITY_FRAMES  # noqa: E402
-from sac import add_sac_args, add_scene_args  # noqa: E402
+from sac import SCENE_DEFAULTS, add_sac_args, add_scene_args  # noqa: E402
 
 
 # --------------------------------------------------------------------------------------------
@@ -294,6 +294,12 @@ PRESETS: dict[str, dict] = {
     "C5": {**_BASELINE, **_PARALLEL, "prompt": "one", **_STABLE, **_REPRESENTATIVE},
     "C3-two": {**_BASELINE, **_PARALLEL, "prompt": "two"},
 }
+
+
+def preset_scene(config: str = "C5") -> dict:
+    """The scene options of preset ``config`` (what its camera and labeller see: every preset has
+    the same), as the env's keyword arguments (train/sac.py ``SCENE_DEFAULTS``' keys)."""
+    return {k: v for k, v in PRESETS[config].items() if k in SCENE_DEFAULTS}
 # the flags that make a run without a preset 'custom' rather than 'baseline' when changed
 _COMPONENT_DEFAULTS = dict(update_cap=0, stability=False, sampling="fifo")
 

@@ -325,11 +325,16 @@ def sample_pairs(progress, success, n_pairs: int, rng, clear_margin: float = 0.2
 
 def cmd_build(args) -> dict:
     rng = np.random.default_rng(args.seed)
+    scene = None
+    if getattr(args, "scene", "default") == "presets":
+        import rapid_config
+        scene = rapid_config.preset_scene()
     parts = {k: [] for k in ("images_a", "images_b", "progress_a", "progress_b", "success_a", "success_b",
                              "view_a", "view_b", "oracle_label", "clear", "task", "goal")}
     for t, task in enumerate(args.tasks):
         t0 = time.perf_counter()
-        frames, prog, succ, goal, view = collect_frames(task, args.num_envs, args.episodes, args.frame_every, args.seed + 17 * t)
+        frames, prog, succ, goal, view = collect_frames(task, args.num_envs, args.episodes, args.frame_every,
+                                                        args.seed + 17 * t, scene=scene)
         idx, clear = sample_pairs(prog, succ, args.pairs_per_task, rng, args.clear_margin, args.ambiguous_margin, frames)
         i, j = idx[:, 0], idx[:, 1]
         parts["images_a"].append(frames[i])
@@ -350,7 +355,7 @@ def cmd_build(args) -> dict:
     meta = {"seed": args.seed, "tasks": list(args.tasks), "pairs_per_task": args.pairs_per_task,
             "num_envs": args.num_envs, "episodes": args.episodes, "frame_every": args.frame_every,
             "clear_margin": args.clear_margin, "ambiguous_margin": args.ambiguous_margin,
-            "rollout_kinds": list(ROLLOUT_KINDS)}
+            "rollout_kinds": list(ROLLOUT_KINDS), "scene": getattr(args, "scene", "default")}
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out, meta=np.array(json.dumps(meta)), **data)
@@ -641,6 +646,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--frame-every", type=int, default=4, help="keep every k-th frame")
     b.add_argument("--clear-margin", type=float, default=0.2, help="clear: success differs or progress differs by >= this")
     b.add_argument("--ambiguous-margin", type=float, default=0.03, help="ambiguous: same success, progress within this")
+    b.add_argument("--scene", choices=["default", "presets"], default="default",
+                   help="the frames' scene: the env's defaults (robot drawn, objects random) or the presets' "
+                        "(robot hidden, gripper marker, one object pose: what a study run's labeller sees)")
     b.set_defaults(func=cmd_build)
 
     r = sub.add_parser("run", help="label the pairs and score the labeller")
