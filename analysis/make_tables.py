@@ -684,9 +684,9 @@ def table_reward_fit(runs: list[Run]) -> Table:
     (the last round's train loss against :func:`rundata.flip_loss_floor`)."""
     fitted = [r for r in runs if r.reward_fit() is not None]
     by_label = group(fitted, lambda r: r.label)
-    cols = ["config", "task", "runs", "flip rate", "peak r with progress", "at (env steps)",
-            "r at the last update", "last train accuracy (%)", "last train loss", "loss floor without fitting flips",
-            "runs below it"]
+    cols = ["config", "task", "runs", "flip rate", "labels trained on", "worth in noiseless labels",
+            "peak r with progress", "at (env steps)", "r at the last update", "last train accuracy (%)",
+            "last train loss", "loss floor without fitting flips", "runs below it"]
     rows, records = [], []
     for c in rundata.label_order(set(by_label)):
         by_task = group(by_label[c], lambda r: r.env)
@@ -699,7 +699,10 @@ def table_reward_fit(runs: list[Run]) -> Table:
             floor = rundata.flip_loss_floor(rate, max(noise)) if rate else None
             below = [f["last_loss"] < floor - rundata.flip_loss_margin(rate, f["last_pairs"], max(noise))
                      for _, f in fits if floor and f["last_loss"] is not None and f["last_pairs"]]
+            pairs = [f["last_pairs"] for _, f in fits]
+            worth = [None if p is None or rate is None else p * rundata.flip_information_ratio(rate) for p in pairs]
             rows.append([c, t, str(len(gg)), MISSING if rate is None else f"{rate:.3f}",
+                         _range(pairs, lambda x: f"{x:,.0f}"), _range(worth, lambda x: f"{x:,.0f}"),
                          _range([f["peak_r"] for _, f in fits], lambda x: f"{x:.2f}"),
                          _range([f["peak_steps"] for _, f in fits], _steps_k),
                          _range([f["last_r"] for _, f in fits], lambda x: f"{x:.2f}"),
@@ -710,6 +713,10 @@ def table_reward_fit(runs: list[Run]) -> Table:
                          f"{sum(below)} / {len(below)}" if below else MISSING])
             get = lambda key: [f[key] for _, f in fits if f[key] is not None]  # noqa: E731
             records.append({"config": c, "task": t, "runs": len(gg), "flip_rate": rate,
+                            "labels_min": min(get("last_pairs"), default=None),
+                            "labels_max": max(get("last_pairs"), default=None),
+                            "noiseless_worth_min": min([w for w in worth if w is not None], default=None),
+                            "noiseless_worth_max": max([w for w in worth if w is not None], default=None),
                             "peak_r_min": min(get("peak_r"), default=None), "peak_r_max": max(get("peak_r"), default=None),
                             "peak_steps_min": min(get("peak_steps"), default=None),
                             "peak_steps_max": max(get("peak_steps"), default=None),
@@ -721,7 +728,9 @@ def table_reward_fit(runs: list[Run]) -> Table:
                             "loss_floor": round(floor, 4) if floor else None,
                             "runs_below_floor": sum(below) if below else None, "runs_checked": len(below)})
     notes = ["Per run (min to max over the runs), from events.jsonl's reward updates up to the freeze (the whole run "
-             "without one). r: the Pearson correlation of the replay buffer's rewards with the env's true progress "
+             "without one). Labels trained on: the answered pairs of the last update. Their worth in noiseless labels: "
+             "times (1 - 2 x flip rate)^2, the most of a noiseless label's information a randomly flipped one holds "
+             "(rundata.flip_information_ratio; 9.1% at 34.9%). r: the Pearson correlation of the replay buffer's rewards with the env's true progress "
              "after an update (privileged; what the buffer holds moves it too). Last train accuracy and loss: the last "
              "round's, on every label so far. Flip rate: the labeller's rate of random flips where known (an oracle's; "
              "'-' for a VLM). Loss floor: with answers flipped at that rate a pair's label is a coin whatever the "

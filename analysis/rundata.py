@@ -734,6 +734,16 @@ def flip_loss_floor(flip_rate: float, loss_noise: float = 0.0) -> float:
     return -((1.0 - e) * math.log(1.0 - q) + e * math.log(q))
 
 
+def flip_information_ratio(flip_rate: float) -> float:
+    """How much of a noiseless label's information a label flipped at random at ``flip_rate`` holds,
+    at most: the Fisher information about the reward difference d of P = e + (1 - 2e) sigmoid(d) is
+    (1 - 2e)^2 sigmoid'(d)^2 / (P (1 - P)), a share (1 - 2e)^2 sigmoid(1 - sigmoid) / (P (1 - P)) of
+    the noiseless label's, largest, (1 - 2e)^2, at d = 0 (P is sigmoid pulled towards 1/2, so
+    P (1 - P) >= sigmoid (1 - sigmoid)). 0.091 at 34.9 %: a run's labels are worth that many noiseless ones."""
+    e = min(max(float(flip_rate), 0.0), 0.5)
+    return (1.0 - 2.0 * e) ** 2
+
+
 def flip_loss_margin(flip_rate: float, pairs: float, loss_noise: float = 0.0) -> float:
     """Three standard errors of a mean train loss over ``pairs`` labels at the floor of
     :func:`flip_loss_floor`: below floor - margin the fit of the flips is beyond chance."""

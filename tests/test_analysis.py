@@ -1164,6 +1164,9 @@ def test_flip_loss_floor_by_hand():
     assert rundata.flip_loss_floor(0.0) == 0.0 and rundata.flip_loss_margin(0.0, 100) == 0.0
     # three standard errors of a mean of 700 such losses: |ln(0.651/0.349)| sqrt(0.349 * 0.651) 3 / sqrt(700)
     assert rundata.flip_loss_margin(0.349, 700) == pytest.approx(3 * 0.62347 * 0.47664 / math.sqrt(700), rel=1e-3)
+    # a randomly flipped label's information, at most: (1 - 2 x 0.349)^2 = 0.0912; none at a coin; all at 0
+    assert rundata.flip_information_ratio(0.349) == pytest.approx(0.302 ** 2)
+    assert rundata.flip_information_ratio(0.5) == 0.0 and rundata.flip_information_ratio(0.0) == 1.0
 
 
 def _reward_update(steps, acc, loss, pairs, r):
@@ -1197,9 +1200,9 @@ def test_reward_fit_table_peak_last_and_the_flip_floor(tmp_path):
                                                    "--no-paper"])}
     rows = {r[0]: r for r in tables["reward_fit"].rows}
     like = rows["C5 [oracle-like gemma-3-12b]"]
-    assert like[2:] == ["2", "0.349", "0.50 to 0.60", "14.0K to 30.0K", "0.20 to 0.60", "65 to 85", "0.40 to 0.64",
+    assert like[2:] == ["2", "0.349", "700", "64", "0.50 to 0.60", "14.0K to 30.0K", "0.20 to 0.60", "65 to 85", "0.40 to 0.64",
                         "0.647", "1 / 2"]     # 0.64 > 0.647 - 0.034: within chance of the floor
-    assert rows["C5 [oracle]"][2:] == ["1", "0.000", "0.90", "20.0K", "0.90", "97", "0.10", "-", "-"]
+    assert rows["C5 [oracle]"][2:] == ["1", "0.000", "100", "100", "0.90", "20.0K", "0.90", "97", "0.10", "-", "-"]
     csv_rows = list(csv.DictReader(open(tmp_path / "o" / "reward_fit.csv")))
     assert {r["config"]: r["runs_below_floor"] for r in csv_rows}["C5 [oracle-like gemma-3-12b]"] == "1"
 
@@ -1227,3 +1230,17 @@ def test_reward_fit_cells_of_real_runs(runs_root, tables_out):
         assert r["runs"] == len(vals)
         assert r["peak_r_max"] == max(v[0] for v in vals) and r["peak_r_min"] == min(v[0] for v in vals)
         assert r["last_r_min"] == min(v[1] for v in vals) and r["last_loss_max"] == max(v[2] for v in vals)
+
+
+def test_flip_information_ratio_is_the_fisher_bound():
+    """The Fisher information a flipped label carries about the reward difference d, against a
+    noiseless one's, computed on a grid: at most (1 - 2e)^2, reached at d = 0."""
+    for e in (0.1, 0.291, 0.349):
+        ratios = []
+        for d in [x / 10 for x in range(-60, 61)]:
+            s = 1 / (1 + math.exp(-d))
+            ds = s * (1 - s)
+            p = e + (1 - 2 * e) * s
+            ratios.append(((1 - 2 * e) ** 2 * ds ** 2 / (p * (1 - p))) / (ds ** 2 / (s * (1 - s))))
+        assert max(ratios) == pytest.approx(rundata.flip_information_ratio(e))
+        assert ratios[60] == max(ratios) and ratios[0] < 0.1 * ratios[60]
