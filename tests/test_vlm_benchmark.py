@@ -114,7 +114,8 @@ def test_overhead_command(tmp_path):
     assert len(res["runs"]) == 2 and all(r["latency_p50_s"] > 0 for r in res["runs"])
 
 
-def test_build_from_real_env_frames(tmp_path):
+def _drawer_task() -> str:
+    """Open Drawer's id, or skip where MuJoCo or the task cannot be built."""
     pytest.importorskip("mujoco")
     fpe = pytest.importorskip("franka_pref_envs")
     task = "FrankaOpenDrawer-v0"
@@ -122,6 +123,11 @@ def test_build_from_real_env_frames(tmp_path):
         fpe.get_task(task)
     except Exception as e:  # the envs are being built concurrently
         pytest.skip(f"{task} not available: {e}")
+    return task
+
+
+def test_build_from_real_env_frames(tmp_path):
+    task = _drawer_task()
     out = tmp_path / "pairs.npz"
     vb.main(["build", "--out", str(out), "--tasks", task, "--pairs-per-task", "12", "--num-envs", "4",
              "--episodes", "1", "--frame-every", "4", "--seed", "3"])
@@ -139,13 +145,7 @@ def test_build_from_real_env_frames(tmp_path):
 def test_build_in_the_presets_scene(tmp_path):
     """--scene presets renders the pairs as a study run's labeller sees them (robot hidden, gripper
     marker, one object pose); the pairs file records the scene, and its images are not the default's."""
-    pytest.importorskip("mujoco")
-    fpe = pytest.importorskip("franka_pref_envs")
-    task = "FrankaOpenDrawer-v0"
-    try:
-        fpe.get_task(task)
-    except Exception as e:  # the envs are being built concurrently
-        pytest.skip(f"{task} not available: {e}")
+    task = _drawer_task()
     common = ["build", "--tasks", task, "--pairs-per-task", "8", "--num-envs", "4", "--episodes", "1",
               "--frame-every", "4", "--seed", "3"]
     vb.main(common + ["--out", str(tmp_path / "presets.npz"), "--scene", "presets"])
