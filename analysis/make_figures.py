@@ -266,6 +266,8 @@ def _success_panels(runs: list[Run], paper: dict | None, x_key: str, grid_step: 
     fig, axes = plt.subplots(math.ceil(n / cols), cols, figsize=(4.2 * cols, 3.2 * math.ceil(n / cols)),
                              squeeze=False)
     rows = []
+    handles: dict[str, object] = {}          # one legend for all panels: label -> a line of it
+    seeds: dict[str, set[int]] = {}          # ours: the seed counts per task, for the legend's (n=...)
     for ax, task in zip(axes.flat, tasks):
         fallback, drawn = False, 0
         for c in labels:
@@ -280,16 +282,18 @@ def _success_panels(runs: list[Run], paper: dict | None, x_key: str, grid_step: 
                     drawn += 1
                     fallback |= d["step_s"] != grid_step
                     xs = d["t"] / scale
-                    ax.plot(xs, 100 * d["mean"], color=colors[c], label=f"{c} (n={d['n']})",
-                            marker="." if len(xs) < 30 else None)
+                    (line,) = ax.plot(xs, 100 * d["mean"], color=colors[c], marker="." if len(xs) < 30 else None)
+                    handles.setdefault(c, line)
+                    seeds.setdefault(c, set()).add(d["n"])
                     if d["n"] >= 2:
                         ax.fill_between(xs, 100 * (d["mean"] - d["std"]), 100 * (d["mean"] + d["std"]),
                                         color=colors[c], alpha=0.2)
             point = paper_point(task, beside[c]) if paper is not None and c in beside else None
             if point is not None:
                 x, e = point
-                ax.plot([x / scale], [e["value"]], marker="o", mfc="none", ms=7, color=colors[c], linestyle="none",
-                        label=f"{beside[c]} paper")
+                (mark,) = ax.plot([x / scale], [e["value"]], marker="o", mfc="none", ms=7, color=colors[c],
+                                  linestyle="none")
+                handles.setdefault(f"{beside[c]} paper", mark)
                 rows.append({"task": task, "config": beside[c], "source": "paper", col: x,
                              "success_mean": e["value"] / 100.0, "success_std": (e.get("std") or 0) / 100.0,
                              "seeds": e.get("n")})
@@ -302,12 +306,27 @@ def _success_panels(runs: list[Run], paper: dict | None, x_key: str, grid_step: 
         ax.set_ylim(-3, 103)
         ax.set_xlim(left=0)
         ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=6, ncol=2)
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
     if not tasks:
         _empty(axes.flat[0], "no runs found")
+    if handles:
+        # ours first, in the configurations' order, then the paper's markers; one legend, where no
+        # panel's curves are (the grid's spare cell, else under the panels)
+        def name(label: str) -> str:
+            if label not in seeds:
+                return label
+            lo, hi = min(seeds[label]), max(seeds[label])
+            return f"{label} (n={lo})" if lo == hi else f"{label} (n={lo}-{hi} per task)"
+
+        keys = [k for k in handles if k in seeds] + [k for k in handles if k not in seeds]
+        spare = list(axes.flat)[len(tasks):]
+        where = dict(loc="center", fontsize=7, ncol=1 if len(keys) <= 12 else 2, frameon=False)
+        if spare:
+            spare[0].legend([handles[k] for k in keys], [name(k) for k in keys], **where)
+        else:
+            fig.legend([handles[k] for k in keys], [name(k) for k in keys], loc="lower center", fontsize=7,
+                       ncol=min(4, len(keys)), frameon=False, bbox_to_anchor=(0.5, -0.02 * math.ceil(len(keys) / 4)))
     return fig, rows
 
 

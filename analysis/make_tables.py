@@ -72,7 +72,8 @@ def fmt_hours(x: float) -> str:
 
 
 def fmt_int(x: float) -> str:
-    return f"{x:.0f}"
+    """A count, with thousands separators (9,920), as the paper's tables print theirs."""
+    return f"{x:,.0f}"
 
 
 def fmt_stat(st: Stat, fmt, expected: int | None = None) -> str:
@@ -258,10 +259,6 @@ def _paper_num(entry: dict | None, key: str = "value"):
 
 def _pct1(x: float) -> str:
     return f"{x:.1f}"
-
-
-def _thousands(x: float) -> str:
-    return f"{x:,.0f}"
 
 
 def _hours2(x: float) -> str:
@@ -489,7 +486,7 @@ def _card_sharing_note(runs: list[Run]) -> list[str]:
 
 def _paper_component_row(paper: dict, c: str) -> list[str]:
     get = lambda m: rundata.paper_value(paper, "components", m, config=c)  # noqa: E731
-    calls = fmt_paper(get("api_calls"), _thousands)
+    calls = fmt_paper(get("api_calls"), fmt_int)
     n = get("success_pct")
     return [c, "paper", "VLM", fmt_paper(get("envs"), str), fmt_paper(get("prompt"), str),
             fmt_paper(get("stability"), str), fmt_paper(get("representative"), str),
@@ -511,7 +508,7 @@ def _paper_component_record(paper: dict, c: str) -> dict:
 
 def table_features(runs: list[Run], paper: dict | None = None) -> Table:
     rep = [r for r in runs if r.sampling == "representative" and r.variant is None]
-    variants = sum(r.sampling == "representative" and r.variant is not None for r in runs)
+    variants = Counter(r.variant for r in runs if r.sampling == "representative" and r.variant is not None)
     # runs of different labellers are never pooled: with more than one, each group names its labeller
     several = len({r.labeller for r in rep if r.feature is not None}) > 1
     by_feat = group([r for r in rep if r.feature is not None],
@@ -542,7 +539,7 @@ def table_features(runs: list[Run], paper: dict | None = None) -> Table:
     def paper_row(f: str) -> None:
         get = lambda m: rundata.paper_value(paper, "features", m, features=f)  # noqa: E731
         fr, n = get("froze_runs"), get("success_pct")
-        calls = fmt_paper(get("api_calls"), _thousands)
+        calls = fmt_paper(get("api_calls"), fmt_int)
         rows.append([f, "paper", "C5", str(n["n"]) if n and n.get("n") else NOT_PUBLISHED,
                      fmt_paper(get("success_pct"), _pct1), fmt_paper(get("time_h"), _hours2), calls, calls,
                      f"{fr['value']} / {fr['n']}" if fr else NOT_PUBLISHED])
@@ -562,8 +559,9 @@ def table_features(runs: list[Run], paper: dict | None = None) -> Table:
     if unknown:
         notes.append(f"{len(unknown)} representative-sampling run(s) do not record their features and are left out.")
     if variants:
-        notes.append(f"{variants} run(s) of a variant beyond the paper (--freeze-guard) are left out: they are not "
-                     "the paper's method.")
+        named = "; ".join(f"{v}: {n}" for v, n in sorted(variants.items()))
+        notes.append(f"{sum(variants.values())} run(s) of variants beyond the paper ({named}) are left out: they are "
+                     "not the paper's method.")
     if paper is not None:
         notes.append(PAPER_SHORT + " Features: 16/32/64 px = grayscale thumbnails of that side (16 px is C5's "
                      "default); encoder = the reward ensemble's conv features (6,144 dims in the paper).")
@@ -806,7 +804,7 @@ def table_vlm_benchmark(rows_in: list[dict], paper: dict | None = None, calibrat
     items = []   # (sort key, row, record)
     for b in rows_in:
         vlm_per = b.get("vlm_calls_per_comparison", b.get("requests_per_comparison"))
-        row = [b["model"], b["prompt"], str(b.get("pairs", MISSING)), pct(b.get("accuracy_clear")),
+        row = [b["model"], b["prompt"], fmt_plain(b.get("pairs"), fmt_int), pct(b.get("accuracy_clear")),
                pct(b.get("accuracy_clear_answered")), pct(b.get("no_preference_share")),
                sec(b.get("latency_p50_s")), sec(b.get("latency_p95_s")),
                fmt_plain(b.get("requests_per_comparison"), lambda v: f"{v:.2f}"),
@@ -901,7 +899,7 @@ def table_differences(runs: list[Run], paper: dict | None) -> Table:
         checks.append((f"Aggregate / {label}", "success (%)",
                        stat(g, lambda r: None if r.final_success is None else 100 * r.final_success), e, _pct1))
         checks.append((f"{label}", "VLM API calls", stat(g, lambda r: r.vlm_calls),
-                       rundata.paper_value(paper, "components", "api_calls", config=base), _thousands))
+                       rundata.paper_value(paper, "components", "api_calls", config=base), fmt_int))
         checks.append((f"{label}", "time (h)", stat(g, lambda r: r.wall_h),
                        rundata.paper_value(paper, "components", "time_h", config=base), _hours2))
         frozen = [r for r in g if r.freeze_step is not None]

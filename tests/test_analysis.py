@@ -535,7 +535,7 @@ def test_vlm_benchmark_cells(runs_root, tables_out):
     assert {(r[0], r[2]) for r in ours} == set(files)
     for row in ours:
         res = json.loads((runs_root / "bench" / files[(row[0], row[2])]).read_text())["overall"]
-        assert row[3] == str(res["pairs"])
+        assert row[3] == f"{res['pairs']:,}"
         assert row[4] == pct(100 * res["accuracy_clear"]) and row[6] == pct(100 * res["no_preference_share"])
         assert row[7] == f"{res['latency_p50_s']:.2f}" and row[9] == f"{res['requests_per_comparison']:.2f}"
         assert row[10] == f"{res['vlm_calls_per_comparison']:.2f}" and row[11] == f"{res['cost_per_comparison_usd']:.6f}"
@@ -546,7 +546,7 @@ def test_vlm_benchmark_cells(runs_root, tables_out):
     assert {(r[0], r[2]) for r in paper} == {(m, p) for m in ("Gemma 3 12B", "GPT-4.1 mini") for p in ("one", "two")}
     for row in paper:
         e = paper_entry("vlm_benchmark", "accuracy_clear_pct", model=row[0], prompt=row[2])
-        assert row[4] == f"{e['value']:.1f}" and row[3] == "1000" and row[9] == ("1.00" if row[2] == "one" else "2.00")
+        assert row[4] == f"{e['value']:.1f}" and row[3] == "1,000" and row[9] == ("1.00" if row[2] == "one" else "2.00")
         assert row[5] == row[7] == row[11] == "n/p"
     # the stand-in sits right after the paper's row of the model and prompt it stands for
     i = next(i for i, r in enumerate(rows) if r[0] == "oracle-like gemma-3-12b")
@@ -775,7 +775,7 @@ def test_a_freeze_guard_run_is_never_pooled_with_the_papers_rule(tmp_path):
     assert cov["C5"][1] == "s0" and cov["C5 (freeze guard 0.55)"][1] == "s0"
     feats = [r for r in tables["features"].rows if r[1] == "ours" and r[0] == "16 px"]
     assert len(feats) == 1 and feats[0][3] == "1" and feats[0][4] == "100.0 (n=1)"
-    assert any("variant beyond the paper" in n for n in tables["features"].notes)
+    assert any("variants beyond the paper (freeze guard 0.55: 1)" in n for n in tables["features"].notes)
 
 
 def test_a_noise_aware_loss_run_has_a_row_of_its_own(tmp_path):
@@ -1153,6 +1153,32 @@ def test_wall_clock_figures_name_the_card(runs_root, tmp_path):
     for name in ("success_vs_time", "summary_vs_paper"):
         assert all(n in titles[name] for n in names), titles[name]
     assert rundata.devices(runs) == ", ".join(sorted(names)) and rundata.devices([]) == ""
+
+
+def test_learning_curves_have_one_legend_naming_every_configuration(runs_root, tmp_path):
+    """The per-task panels share one legend (in the grid's spare cell, else under them): every
+    configuration drawn once with its seed counts, then the paper's markers; no panel has its own."""
+    runs = rundata.load_runs([runs_root])
+    rundata.assign_labels(runs)
+    figs = {}
+
+    class Capture(make_figures.Saver):
+        def __call__(self, fig, name):
+            figs[name] = fig
+            return super().__call__(fig, name)
+
+    make_figures.fig_learning_curves(runs, Capture(tmp_path, ["png"], 40), 10_000.0, rundata.load_paper())
+    fig = figs["learning_curves"]
+    legends = [ax.get_legend() for ax in fig.axes if ax.get_legend() is not None] + list(fig.legends)
+    assert len(legends) == 1
+    texts = [t.get_text() for t in legends[0].get_texts()]
+    assert len(texts) == len(set(texts))
+    ours = {r.label for r in runs}
+    for label in ours:
+        assert sum(t.startswith(label + " (n=") for t in texts) == 1, (label, texts)
+    assert any(t.endswith(" paper") for t in texts)
+    first_paper = next(i for i, t in enumerate(texts) if t.endswith(" paper"))
+    assert all(not t.endswith(" paper") for t in texts[:first_paper]) and first_paper == len(ours)
 
 
 def test_flip_loss_floor_by_hand():

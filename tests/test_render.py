@@ -126,7 +126,7 @@ def _has_osmesa():
 
 
 @pytest.mark.skipif(not _has_osmesa(), reason="libOSMesa not installed (Debian: libosmesa6)")
-def test_osmesa_backend_renders_same_frames():
+def test_osmesa_backend_renders_same_frames(tmp_path):
     """MUJOCO_GL=osmesa (chosen before anything imports mujoco) gives the same picture as EGL."""
     import subprocess
     import sys
@@ -138,7 +138,7 @@ def test_osmesa_backend_renders_same_frames():
     )
     out = {}
     for backend in ("osmesa", "egl"):
-        path = f"/tmp/_fpe_{backend}_{id(out)}.npy"
+        path = str(tmp_path / f"{backend}.npy")
         env = dict(__import__("os").environ, MUJOCO_GL=backend)
         env.pop("PYOPENGL_PLATFORM", None)
         r = subprocess.run([sys.executable, "-c", "import sys;" + code, path], env=env,
