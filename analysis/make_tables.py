@@ -25,6 +25,10 @@ rows of ours, and beside them the paper's published numbers (analysis/paper_numb
                    reward's best and last r with progress up to the freeze, the last round's train
                    accuracy and loss, and the loss floor of a reward that has not fitted its
                    labeller's random flips (rundata.flip_loss_floor), with the runs below it.
+  curve            per configuration and task: success between the evaluations beside the final
+                   (last-10) value: the mean over the run and after its first 10 %, the shares of
+                   evaluations at 80 % or more and 30 % or less, and how far each relabelling moved
+                   the buffer's rewards (events.jsonl ``relabel_change``, newer runs).
   vlm_benchmark    the offline VLM benchmark (``train/vlm_benchmark.py run --out FILE``): model x
                    prompt format, accuracy on clear pairs, -1 share, latency, requests and VLM API
                    calls and cost per comparison; an oracle-like labeller next to the paper's row of
@@ -740,6 +744,52 @@ def table_reward_fit(runs: list[Run]) -> Table:
                  "its labeller's random flips", cols, rows, records, notes)
 
 
+def table_curve(runs: list[Run]) -> Table:
+    """Per configuration and task: the run's success between its evaluations, beside the final
+    (last-10) value the other tables report. A final value can sit far under what a run held for
+    most of its length (a success that comes and goes), or above it; this table says which."""
+    prof = [(r, r.success_profile()) for r in runs]
+    prof = [(r, p) for r, p in prof if p is not None]
+    by_label = group([r for r, _ in prof], lambda r: r.label)
+    of = {id(r): p for r, p in prof}
+    cols = ["config", "task", "runs", "final success (%)", "mean over the run (%)", "mean after the first 10% (%)",
+            "evaluations at 80% or more (%)", "evaluations at 30% or less (%)", "relabelling r, median (min)"]
+    rows, records = [], []
+    for c in rundata.label_order(set(by_label)):
+        by_task = group(by_label[c], lambda r: r.env)
+        for t in rundata.task_order(by_task):
+            gg = by_task[t]
+            ps = [of[id(r)] for r in gg]
+            fin = stat(gg, lambda r: r.final_success)
+            mean = stat(gg, lambda r: of[id(r)]["mean"])
+            after = stat(gg, lambda r: of[id(r)]["mean_after"])
+            high = [None if p["share_high"] is None else 100 * p["share_high"] for p in ps]
+            low = [None if p["share_low"] is None else 100 * p["share_low"] for p in ps]
+            rel = [statistics.median(v) for v in (r.relabel_pearson() for r in gg) if v]
+            rel_min = [min(v) for v in (r.relabel_pearson() for r in gg) if v]
+            rows.append([c, t, str(len(gg)), fmt_stat(fin, fmt_pct), fmt_stat(mean, fmt_pct), fmt_stat(after, fmt_pct),
+                         _range(high, lambda x: f"{x:.0f}"), _range(low, lambda x: f"{x:.0f}"),
+                         MISSING if not rel else f"{_range(rel, lambda x: f'{x:.3f}')} ({min(rel_min):.3f})"])
+            records.append({"config": c, "task": t, "runs": len(gg), "final_success_pct_mean": _pct(fin.mean),
+                            "mean_pct_mean": _pct(mean.mean), "mean_after_pct_mean": _pct(after.mean),
+                            "share_high_pct_min": min([x for x in high if x is not None], default=None),
+                            "share_high_pct_max": max([x for x in high if x is not None], default=None),
+                            "share_low_pct_min": min([x for x in low if x is not None], default=None),
+                            "share_low_pct_max": max([x for x in low if x is not None], default=None),
+                            "relabel_r_median_min": min(rel, default=None), "relabel_r_median_max": max(rel, default=None),
+                            "relabel_r_min": min(rel_min, default=None)})
+    notes = ["Per run, from metrics.jsonl (10 episodes an evaluation, every 10k env steps in the study): final = "
+             "the mean of the last 10 evaluations (as the paper, and every other table here); mean over the run = over "
+             "all of them; after the first 10% = those past a tenth of the run's length, mean ± sample std over runs; "
+             "the shares at 80% or more and at 30% or less of those evaluations, min to max over runs (a run that "
+             "learned and kept it has ~0% at 30% or less; one whose success comes and goes has both shares large). "
+             "Relabelling r: the Pearson r between the replay buffer's rewards before and after each round's "
+             "relabelling (events.jsonl relabel_change, runs since 2026-12-24f), median over the rounds after the "
+             "first 10% and up to the freeze, min to max over runs, and the lowest single round in brackets: how far "
+             "each round moves the reward SAC trains on, label-free."]
+    return Table("curve", "Success over the run, beside the final value", cols, rows, records, notes)
+
+
 def table_labels(runs: list[Run]) -> Table:
     """Per run with labels.jsonl: what its labeller was asked up to the freeze and how that went.
 
@@ -994,6 +1044,7 @@ def make_all(runs: list[Run], bench: list[dict], paper: dict | None = None,
     tables = [table_coverage(runs, study_labeller), table_success_by_task(runs, paper)] + ([at_steps] if at_steps else []) + [
         table_components(runs, paper), table_features(runs, paper), table_stability(runs, paper)] + (
         [fit] if (fit := table_reward_fit(runs)).rows else []) + (
+        [curve] if (curve := table_curve(runs)).rows else []) + (
         [labels] if (labels := table_labels(runs)).rows else []) + [
         table_vlm_benchmark(bench, paper, calibrations)]
     if paper is not None:

@@ -312,6 +312,42 @@ class Run:
                          if (_number(m.get("env_steps")) or 0) <= steps) if x is not None]
         return sum(s[-LAST_EVALS:]) / len(s[-LAST_EVALS:]) if s else None
 
+    def success_profile(self, skip: float = 0.1, high: float = 0.8, low: float = 0.3) -> dict | None:
+        """How the run's success went between evaluations, beside the final value: ``mean`` over
+        every evaluation; over those after the first ``skip`` of the run's length (``after``,
+        ``evals_after``), the ``mean_after`` and the shares at ``high`` or more (``share_high``)
+        and at ``low`` or less (``share_low``). A run that learned and keeps it has share_low ~0; one
+        whose success comes and goes (a reward that keeps moving) has both shares large. None
+        without evaluations."""
+        pts = [(s, x) for s, x in ((_number(m.get("env_steps")), _number(m.get("success"))) for m in self.metrics)
+               if s is not None and x is not None]
+        if not pts:
+            return None
+        cut = skip * (self.total_steps or max(s for s, _ in pts))
+        late = [x for s, x in pts if s > cut]
+        out = {"evals": len(pts), "mean": sum(x for _, x in pts) / len(pts), "after": cut, "evals_after": len(late),
+               "mean_after": None, "share_high": None, "share_low": None}
+        if late:
+            out.update(mean_after=sum(late) / len(late), share_high=sum(x >= high - 1e-9 for x in late) / len(late),
+                       share_low=sum(x <= low + 1e-9 for x in late) / len(late))
+        return out
+
+    def relabel_pearson(self, skip: float = 0.1) -> list[float]:
+        """The r between the buffer's rewards before and after each relabelling (``relabel_change``
+        of events.jsonl, runs since 2026-12-24f), for the updates after the first ``skip`` of the
+        run and up to the freeze: how far each round moved the reward SAC trains on."""
+        cut = skip * (self.total_steps or 0)
+        fs = self.freeze_step
+        out = []
+        for e in self.events:
+            if e.get("event") != "reward_update":
+                continue
+            steps = _number(e.get("env_steps")) or 0
+            r = _number((e.get("relabel_change") or {}).get("pearson"))
+            if r is not None and steps > cut and (fs is None or steps <= fs):
+                out.append(r)
+        return out
+
     def _last(self, key: str) -> float | None:
         """The summary's value, else the last evaluation line's."""
         if self.summary is not None and _number(self.summary.get(key)) is not None:

@@ -590,9 +590,10 @@ def test_formats_written(tables_out):
     out, tables = tables_out
     tex = (out / "tables.tex").read_text()
     # eight tables (the labels one: the fixture's runs keep labels.jsonl), the success at the
-    # shortest run length (the fixture's runs differ in length) and the reward fit (their rewards trained)
-    assert "reward_fit" in tables and tables["reward_fit"].rows
-    assert tex.count("\\toprule") == 10 and tex.count("\\bottomrule") == 10 and "$\\pm$" in tex
+    # shortest run length (the fixture's runs differ in length), the reward fit (their rewards
+    # trained) and the curve (they were evaluated)
+    assert "reward_fit" in tables and tables["reward_fit"].rows and tables["curve"].rows
+    assert tex.count("\\toprule") == 11 and tex.count("\\bottomrule") == 11 and "$\\pm$" in tex
     assert "±" not in tex and "success (\\%)" in tex and "paper\\_numbers.json" in tex
     for name in tables:
         csv_text = (out / f"{name}.csv").read_text()
@@ -1179,6 +1180,40 @@ def test_learning_curves_have_one_legend_naming_every_configuration(runs_root, t
     assert any(t.endswith(" paper") for t in texts)
     first_paper = next(i for i, t in enumerate(texts) if t.endswith(" paper"))
     assert all(not t.endswith(" paper") for t in texts[:first_paper]) and first_paper == len(ours)
+
+
+def test_curve_table_by_hand(tmp_path):
+    """The curve table: mean success over the run and after its first tenth, the shares of those
+    evaluations at >= 80 % and <= 30 %, the final (last-10) value, and the relabelling r's median
+    and lowest round after the first tenth and up to the freeze; by hand on two runs."""
+    cfg = {"env": DRAWER, "config": "C3", "labeler": "oracle", "total_steps": 200}
+    # evaluations every 10 steps; the first 2 are inside the first tenth (<= 20 steps)
+    a = [0.0, 1.0] + [1.0, 0.0, 0.9, 0.2, 0.5, 1.0, 0.8, 0.3, 0.0, 1.0, 1.0, 0.6, 0.1, 0.9, 1.0, 0.0, 0.7, 0.8]
+    b = [0.0] * 2 + [1.0] * 18
+    for seed, succ in ((0, a), (1, b)):
+        _hand_run(tmp_path / f"s{seed}", {**cfg, "seed": seed},
+                  [{"env_steps": 10 * (i + 1), "success": x} for i, x in enumerate(succ)], {"complete": True})
+    events = [{"event": "reward_update", "env_steps": st, "relabel_change": {"pearson": r, "mean_abs": 0.1}}
+              for st, r in ((10, 0.2), (40, 0.9), (80, 0.5), (120, 0.7), (160, None))]
+    (tmp_path / "s0" / "events.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    tables = {t.name: t for t in make_tables.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet",
+                                                   "--no-paper"])}
+    (row,) = tables["curve"].rows
+    late_a = a[2:]
+    means = [sum(a) / 20, sum(b) / 20]
+    after = [sum(late_a) / 18, 1.0]
+    finals = [sum(a[-10:]) / 10, 1.0]
+    assert row[:3] == ["C3", DRAWER, "2"]
+    assert row[3] == f"{100 * statistics.mean(finals):.1f} ± {100 * statistics.stdev(finals):.1f}"
+    assert row[4] == f"{100 * statistics.mean(means):.1f} ± {100 * statistics.stdev(means):.1f}"
+    assert row[5] == f"{100 * statistics.mean(after):.1f} ± {100 * statistics.stdev(after):.1f}"
+    high_a = 100 * sum(x >= 0.8 for x in late_a) / 18
+    low_a = 100 * sum(x <= 0.3 for x in late_a) / 18
+    assert row[6] == f"{high_a:.0f} to 100" and row[7] == f"0 to {low_a:.0f}"
+    # rounds after step 20 with an r: 0.9, 0.5, 0.7 (the first is inside the first tenth, the last has none)
+    assert row[8] == "0.700 (0.500)"
+    rec = tables["curve"].records[0]
+    assert rec["relabel_r_min"] == 0.5 and rec["share_low_pct_max"] == pytest.approx(low_a)
 
 
 def test_flip_loss_floor_by_hand():

@@ -79,6 +79,12 @@ def test_tiny_run_writes_every_file(tmp_path, monkeypatch):
         r = e["buffer_reward"]
         assert -1.0 <= r["mean"] <= 1.0 and r["std"] >= 0.0
         assert r["pearson_progress"] is None or -1.0 <= r["pearson_progress"] <= 1.0
+    # how far each relabelling moved the buffer's rewards: round 0 is not trained on, so the first
+    # relabelling scores with the model that scored the stored entries (no change); each later one
+    # writes a newly trained reward
+    changes = [u["relabel_change"] for u in updates]
+    assert changes[0]["pearson"] == pytest.approx(1.0, abs=1e-4) and changes[0]["mean_abs"] < 1e-4
+    assert all(-1.0 <= c["pearson"] <= 1.0 and c["mean_abs"] > 0.0 for c in changes[1:])
     assert events[-1]["event"] == "finish"
 
     labels = _jsonl(run / "labels.jsonl")

@@ -151,6 +151,27 @@ def test_reward_summary_correlates_rewards_with_progress():
     assert buf.reward_summary()["pearson_progress"] is None
 
 
+def test_relabel_change_compares_stored_and_new_rewards():
+    """relabel_change: Pearson r and mean |change| between the stored rewards and a relabelling's
+    values, over the stored entries only; None r where the stored rewards are constant."""
+    buf = ReplayBuffer(50, 3, 2, image_shape=None)
+    assert buf.relabel_change(torch.zeros(0)) == {"pearson": None, "mean_abs": None}
+    z = np.zeros((30, 3), np.float32)
+    buf.add(z, np.zeros((30, 2), np.float32), np.zeros(30, np.float32), z, np.zeros(30, bool))
+    rng = np.random.default_rng(1)
+    new = rng.normal(size=30).astype(np.float32)
+    first = buf.relabel_change(torch.as_tensor(new))
+    assert first["pearson"] is None and first["mean_abs"] == pytest.approx(float(np.abs(new).mean()), abs=1e-5)
+    buf.reward[:30] = torch.as_tensor(new)
+    assert buf.relabel_change(torch.as_tensor(2 * new + 3)) == {
+        "pearson": pytest.approx(1.0, abs=1e-5), "mean_abs": pytest.approx(float(np.abs(new + 3).mean()), abs=1e-4)}
+    other = rng.normal(size=30).astype(np.float32)
+    mixed = 0.6 * new + 0.8 * other
+    got = buf.relabel_change(torch.as_tensor(np.concatenate([mixed, np.full(20, 99.0, np.float32)])))
+    assert got["pearson"] == pytest.approx(float(np.corrcoef(new, mixed)[0, 1]), abs=1e-4)   # the 30 stored only
+    assert got["mean_abs"] == pytest.approx(float(np.abs(mixed - new).mean()), abs=1e-4)
+
+
 @pytest.mark.parametrize("chunk", [7, 16, 100])
 def test_chunked_images_grow_as_written_and_read_like_one_tensor(chunk):
     one = ReplayBuffer(40, OBS, ACT, IMG)                     # CPU default: one chunk of the whole capacity

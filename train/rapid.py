@@ -612,6 +612,7 @@ class Trainer:
                 return
             torch.cuda.current_stream(self.device).wait_event(event)
             job["values"].record_stream(torch.cuda.current_stream(self.device))
+        change = self.buffer.relabel_change(job["values"])
         rescored = self.buffer.apply_relabel(job["values"], job["total_then"],
                                              lambda im: self.ensemble.reward(im, self.speed.relabel_batch),
                                              self.speed.relabel_batch)
@@ -626,7 +627,7 @@ class Trainer:
             "applied_at_steps": self.env_steps, "rescored": rescored}}
         heldout = {} if job.get("heldout") is None else {"new_labels": job["heldout"]}
         self.reward_updated(job["round"], job["stats"], len(job["values"]), job["train_s"],
-                            time.time() - job["t1"], **heldout, **overlap)
+                            time.time() - job["t1"], relabel_change=change, **heldout, **overlap)
 
     def join_reward(self) -> None:
         """Finish the reward update in flight (``overlap_reward``), waiting for the GPU."""

@@ -320,6 +320,21 @@ class ReplayBuffer:
         return k
 
     @torch.no_grad()
+    def relabel_change(self, values: torch.Tensor) -> dict:
+        """How far a relabelling moves the rewards SAC trains on, before ``apply_relabel`` writes
+        ``values`` (``relabel_values``' result): the Pearson r between the stored rewards and the
+        new ones, and the mean absolute change, over every stored entry (reads the device once).
+        Label-free: a reward refitted to noisy labels every round shows it as an r well below 1 from
+        round to round. Entries stored while an overlapped update ran compare the previous model's
+        score with the new one of their slot; r is None where either side is constant."""
+        n = min(int(len(values)), self.size)
+        if n == 0:
+            return {"pearson": None, "mean_abs": None}
+        old, new = self.reward[:n].double(), values[:n].to(self.reward.device).double()
+        corr, mad = torch.stack([common.pearson(old, new), (new - old).abs().mean()]).tolist()
+        return {"pearson": None if math.isnan(corr) else round(corr, 5), "mean_abs": round(mad, 5)}
+
+    @torch.no_grad()
     def reward_summary(self) -> dict:
         """Mean and std of the stored rewards and their Pearson correlation with the stored
         progress, over every stored entry (reads the device once). The progress is privileged:
