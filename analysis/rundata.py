@@ -334,14 +334,14 @@ class Run:
 
     def relabel_pearson(self, skip: float = 0.1) -> list[float]:
         """The r between the buffer's rewards before and after each relabelling (``relabel_change``
-        of events.jsonl, runs since 2026-12-24f), for the updates after the first ``skip`` of the
-        run and up to the freeze: how far each round moved the reward SAC trains on."""
+        of events.jsonl, runs since 2026-12-24f), for the trained updates after the first ``skip``
+        of the run and up to the freeze: how far each round moved the reward SAC trains on."""
         cut = skip * (self.total_steps or 0)
         fs = self.freeze_step
         out = []
         for e in self.events:
-            if e.get("event") != "reward_update":
-                continue
+            if e.get("event") != "reward_update" or (e.get("reward_train") or {}).get("trained") is False:
+                continue          # an untrained round relabels with the model that scored the buffer
             steps = _number(e.get("env_steps")) or 0
             r = _number((e.get("relabel_change") or {}).get("pearson"))
             if r is not None and steps > cut and (fs is None or steps <= fs):

@@ -1193,8 +1193,10 @@ def test_curve_table_by_hand(tmp_path):
     for seed, succ in ((0, a), (1, b)):
         _hand_run(tmp_path / f"s{seed}", {**cfg, "seed": seed},
                   [{"env_steps": 10 * (i + 1), "success": x} for i, x in enumerate(succ)], {"complete": True})
-    events = [{"event": "reward_update", "env_steps": st, "relabel_change": {"pearson": r, "mean_abs": 0.1}}
-              for st, r in ((10, 0.2), (40, 0.9), (80, 0.5), (120, 0.7), (160, None))]
+    events = [{"event": "reward_update", "env_steps": st, "relabel_change": {"pearson": r, "mean_abs": 0.1},
+               "reward_train": {"acc": 0.8}} for st, r in ((10, 0.2), (40, 0.9), (80, 0.5), (120, 0.7), (160, None))]
+    events.insert(1, {"event": "reward_update", "env_steps": 30, "relabel_change": {"pearson": 0.1, "mean_abs": 0.0},
+                      "reward_train": {"trained": False}})     # not trained on: no change of the reward
     (tmp_path / "s0" / "events.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
     tables = {t.name: t for t in make_tables.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet",
                                                    "--no-paper"])}
