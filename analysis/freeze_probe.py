@@ -37,7 +37,10 @@ progress 0.01-0.1 apart), and the Pearson r of its reward with progress over eve
 
 ``--sampling`` draws the pairs from a window of recent frames that slides forward each round,
 uniformly (``fifo``) or from the 50 that farthest-point sampling picks (``representative``,
-C5's pool, with rapid.py's own feature and selection functions).
+C5's pool, with rapid.py's own feature and selection functions); ``fresh`` draws every pair from
+frames no earlier pair used (each frame labelled once, as in a run, where every pair is two new
+frames): a reward can then fit a flipped label by its two frames alone, which a frame that comes
+back in other pairs, with other labels, does not allow.
 
 The measured tables (2026-12-16) are in results/study/freeze_probe/README.md.
 """
@@ -79,6 +82,17 @@ def _base(variant: str) -> str:
     return variant
 
 
+def fresh_pairs(n: int, rounds: int, pairs: int, rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``--sampling fresh``: ``rounds`` rounds of ``pairs`` pairs over frames 0..n-1, no frame in
+    two pairs (nor twice in one); ValueError when the frames are too few."""
+    need = 2 * pairs * rounds
+    if need > n:
+        raise ValueError(f"{rounds} rounds of {pairs} pairs need {need} distinct frames and there are {n} "
+                         f"(at most {n // (2 * pairs)} rounds)")
+    order = rng.permutation(n)[:need].reshape(rounds, 2, pairs)
+    return [(o[0], o[1]) for o in order]
+
+
 def main(argv=None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="FrankaPushButton-v0")
@@ -88,11 +102,12 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--rounds", type=int, default=30)
     p.add_argument("--pairs", type=int, default=40)
     p.add_argument("--variants", default=",".join([*VARIANTS, "image-noise", "boltzmann"]))
-    p.add_argument("--sampling", choices=["uniform", "fifo", "representative"], default="uniform",
+    p.add_argument("--sampling", choices=["uniform", "fifo", "representative", "fresh"], default="uniform",
                    help="uniform: pairs from all frames; fifo / representative: from a window of the most recent "
                         "frames that slides forward each round (the frames in rollout order), uniformly (RL-VLM-F's "
                         "pool) or from the --pool-size frames farthest-point sampling picks on 16x16 grayscale "
-                        "features (RAPID's)")
+                        "features (RAPID's); fresh: each pair from two frames no pair before used (needs "
+                        "2 x --pairs x --rounds frames)")
     p.add_argument("--window", type=int, default=1000, help="fifo / representative: frames in the window")
     p.add_argument("--pool-size", type=int, default=50)
     p.add_argument("--held-out", type=int, default=500, help="held-out clear pairs, and at most as many hard ones")
@@ -172,6 +187,11 @@ def main(argv=None) -> list[dict]:
     print(f"boltzmann: beta {0.5 * (lo + hi):.4f}", flush=True)
     if a.sampling == "uniform":
         pairs = [(rng.integers(0, n, a.pairs), rng.integers(0, n, a.pairs)) for _ in range(a.rounds)]
+    elif a.sampling == "fresh":
+        try:
+            pairs = fresh_pairs(n, a.rounds, a.pairs, rng)
+        except ValueError as e:
+            p.error(f"--sampling fresh: {e}; fewer --rounds or --pairs, or more --num-envs / --episodes")
     else:
         # the window's end moves from `window` frames to the last frame over the rounds
         ends = np.linspace(min(a.window, n), n, a.rounds).round().astype(int)

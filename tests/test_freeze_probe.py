@@ -89,3 +89,22 @@ def test_rollout_kinds(tmp_path):
         freeze_probe.main(["--rollouts", "expert,sloppy"])
     with pytest.raises(SystemExit):
         freeze_probe.main(["--rollouts", "noisyX"])
+
+
+def test_fresh_pairs_use_every_frame_once():
+    """--sampling fresh: no frame in two pairs, in any round; too few frames is a usage error."""
+    import numpy as np
+    pairs = freeze_probe.fresh_pairs(100, 3, 10, np.random.default_rng(0))
+    assert len(pairs) == 3 and all(len(a) == len(b) == 10 for a, b in pairs)
+    used = np.concatenate([np.concatenate([a, b]) for a, b in pairs])
+    assert len(used) == 60 == len(set(used.tolist())) and used.min() >= 0 and used.max() < 100
+    with pytest.raises(ValueError):
+        freeze_probe.fresh_pairs(100, 6, 10, np.random.default_rng(0))
+    rows = freeze_probe.main(["--num-envs", "2", "--episodes", "1", "--frame-every", "10", "--rounds", "2",
+                              "--pairs", "4", "--held-out", "40", "--anchors", "32", "--variants", "noiseless",
+                              "--rollouts", "random,expert", "--sampling", "fresh"])
+    assert [r["sampling"] for r in rows] == ["fresh", "fresh"] and 0 < rows[0]["labels"] <= rows[1]["labels"] <= 8
+    with pytest.raises(SystemExit):
+        freeze_probe.main(["--num-envs", "2", "--episodes", "1", "--frame-every", "10", "--rounds", "500",
+                           "--pairs", "40", "--variants", "noiseless", "--rollouts", "random,expert",
+                           "--sampling", "fresh"])
