@@ -218,8 +218,9 @@ class Run:
     @property
     def variant(self) -> str | None:
         """The changes of the paper's method beyond it that the run makes ('freeze guard 0.55':
-        ``--freeze-guard``; 'noise-aware loss 0.35': ``--reward-label-noise``; 'early stop 0.651': a
-        ``--reward-early-stop`` other than the paper's 0.97), or None; such runs
+        ``--freeze-guard``; 'noise-aware loss 0.35': ``--reward-label-noise``; "freeze at 700 labels' worth":
+        ``--freeze-min-worth``; 'early stop 0.651': a ``--reward-early-stop`` other than the paper's
+        0.97), or None; such runs
         are never pooled with the paper's configuration."""
         if self.privileged:
             return None
@@ -230,6 +231,9 @@ class Run:
         eps = _number(self.config.get("reward_label_noise"))
         if eps:
             parts.append(f"noise-aware loss {eps:g}")
+        worth = _number(self.config.get("freeze_min_worth"))
+        if worth is not None:
+            parts.append(f"freeze at {worth:g} labels' worth")
         stop = _number(self.config.get("reward_early_stop"))
         if stop is not None and stop != 0.97:      # the paper's round stop is at train accuracy 0.97
             parts.append(f"early stop {stop:g}")
@@ -772,12 +776,9 @@ def flip_loss_floor(flip_rate: float, loss_noise: float = 0.0) -> float:
 
 def flip_information_ratio(flip_rate: float) -> float:
     """How much of a noiseless label's information a label flipped at random at ``flip_rate`` holds,
-    at most: the Fisher information about the reward difference d of P = e + (1 - 2e) sigmoid(d) is
-    (1 - 2e)^2 sigmoid'(d)^2 / (P (1 - P)), a share (1 - 2e)^2 sigmoid(1 - sigmoid) / (P (1 - P)) of
-    the noiseless label's, largest, (1 - 2e)^2, at d = 0 (P is sigmoid pulled towards 1/2, so
-    P (1 - P) >= sigmoid (1 - sigmoid)). 0.091 at 34.9 %: a run's labels are worth that many noiseless ones."""
-    e = min(max(float(flip_rate), 0.0), 0.5)
-    return (1.0 - 2.0 * e) ** 2
+    at most, (1 - 2 flip_rate)^2: train/components.py's ``flip_information_ratio`` (the derivation is
+    there; rapid.py's ``--freeze-min-worth`` counts labels with it). 0.091 at 34.9 %."""
+    return train_module("components").flip_information_ratio(flip_rate)
 
 
 def flip_loss_margin(flip_rate: float, pairs: float, loss_noise: float = 0.0) -> float:

@@ -310,6 +310,65 @@ class FreezeGuard:
         self.held = int(state["held"])
 
 
+def flip_information_ratio(flip_rate: float) -> float:
+    """The most of a noiseless label's information a label flipped at random with probability
+    ``flip_rate`` holds: the Fisher information about the reward difference d of
+    P = e + (1 - 2e) sigmoid(d) is (1 - 2e)^2 sigmoid'(d)^2 / (P (1 - P)), a share
+    (1 - 2e)^2 sigmoid (1 - sigmoid) / (P (1 - P)) of a noiseless label's, largest, (1 - 2e)^2, at
+    d = 0 (P being sigmoid pulled towards 1/2, P (1 - P) >= sigmoid (1 - sigmoid)). 0.0912 at 0.349
+    (Gemma 3 12B's single-prompt error): eleven such labels carry about what one noiseless one does."""
+    e = min(max(float(flip_rate), 0.0), 0.5)
+    return (1.0 - 2.0 * e) ** 2
+
+
+class InformationGuard:
+    """Beyond the paper, opt-in (``--freeze-min-worth N``): the stability check's freeze must also
+    find that the answered labels so far carry at least what ``N`` noiseless labels carry, each
+    label counting :func:`flip_information_ratio` of the labeller's flip rate (docs/study.md, "How
+    much a flipped label is worth": C5 froze the stand-in's Soccer runs on 573-760 labels, worth
+    52-69 noiseless ones, where the noiseless runs froze on 584-829). The stability rule asks only
+    whether the reward stopped changing; with a noisy labeller it stops changing on too little.
+    A held freeze leaves the monitor's streak as it is: the next stable check with enough labels
+    freezes. With flips at 0.349 and N = 700 the freeze waits for 7,676 answered labels."""
+
+    def __init__(self, min_worth: float, flip_rate: float):
+        if not float(min_worth) > 0:
+            raise ValueError(f"--freeze-min-worth must be > 0, got {min_worth}")
+        if not 0.0 <= float(flip_rate) < 0.5:
+            raise ValueError(f"the labeller's flip rate must be in [0, 0.5), got {flip_rate}")
+        self.min_worth, self.flip_rate = float(min_worth), float(flip_rate)
+        self.ratio = flip_information_ratio(self.flip_rate)
+        self.held = 0
+
+    def labels_needed(self) -> int:
+        return math.ceil(self.min_worth / self.ratio - 1e-9)
+
+    def check(self, answered: int) -> dict:
+        """Whether a freeze may happen with ``answered`` labels (valid answers) so far."""
+        worth = int(answered) * self.ratio
+        allows = worth >= self.min_worth - 1e-9
+        if not allows:
+            self.held += 1
+        return {"labels": int(answered), "worth": round(worth, 2), "min_worth": self.min_worth,
+                "flip_rate": self.flip_rate, "allows": bool(allows), "held_so_far": self.held}
+
+    def state_dict(self) -> dict:
+        return {"held": self.held}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.held = int(state["held"])
+
+
+def make_information_guard(args: argparse.Namespace) -> InformationGuard | None:
+    worth = getattr(args, "freeze_min_worth", None)
+    if worth is None:
+        return None
+    if not args.stability:
+        raise ValueError("--freeze-min-worth guards the stability check's freeze: it needs --stability "
+                         "(C4, C5 or --stability)")
+    return InformationGuard(worth, args.freeze_flip_rate)
+
+
 def make_freeze_guard(args: argparse.Namespace) -> FreezeGuard | None:
     guard = getattr(args, "freeze_guard", None)
     if guard is None:

@@ -73,7 +73,7 @@ import common  # noqa: E402
 import fast  # noqa: E402
 import labelers  # noqa: E402
 from components import (IMAGE_SIZE, SCALE_FRAMES, LabelStore, check_reward_options,  # noqa: E402
-                        drop_replay_images, evenly_spaced, make_freeze_guard, make_pool, make_schedule,
+                        drop_replay_images, evenly_spaced, make_freeze_guard, make_information_guard, make_pool, make_schedule,
                         make_stability, pair_view, privileged_source)
 from replay import VIEW_FIELDS, ReplayBuffer, TransitionStage  # noqa: E402
 from fast import SpeedConfig  # noqa: E402
@@ -189,6 +189,7 @@ class Trainer:
         self.schedule = make_schedule(args)        # component 1
         self.stability = make_stability(args)      # component 3
         self.freeze_guard = make_freeze_guard(args)   # beyond the paper: --freeze-guard (None: off)
+        self.info_guard = make_information_guard(args)   # beyond the paper: --freeze-min-worth (None: off)
         # --reward-centre anchors: the frames the reward is centred on (the anchors when stability is on)
         self.centre_images: torch.Tensor | None = None
         self.pool = make_pool(args)                # component 4
@@ -251,6 +252,7 @@ class Trainer:
             "schedule": self.schedule.state_dict(),
             "stability": None if self.stability is None else self.stability.state_dict(),
             "freeze_guard": None if self.freeze_guard is None else self.freeze_guard.state_dict(),
+            "info_guard": None if self.info_guard is None else self.info_guard.state_dict(),
             "centre_images": (None if self.centre_images is None or self.stability is not None
                               else self.centre_images.cpu()),
             "counters": {k: getattr(self, k) for k in ("env_steps", "rounds_done", "pairs_asked", "labeled_once",
@@ -282,6 +284,8 @@ class Trainer:
             self.stability.load_state_dict(state["stability"], self.device)
         if self.freeze_guard is not None and state.get("freeze_guard") is not None:
             self.freeze_guard.load_state_dict(state["freeze_guard"])
+        if self.info_guard is not None and state.get("info_guard") is not None:
+            self.info_guard.load_state_dict(state["info_guard"])
         if self.args.reward_centre == "anchors":
             saved = state.get("centre_images")
             self.centre_images = (saved.to(self.device) if saved is not None
@@ -503,8 +507,10 @@ class Trainer:
             freeze = self.stability.update(self.ensemble, self.buffer, self.labelled_frames())
             guard = {}
             if freeze and self.freeze_guard is not None:
-                guard = {"guard": self.freeze_guard.check()}
-                freeze = guard["guard"]["allows"]
+                guard["guard"] = self.freeze_guard.check()
+            if freeze and self.info_guard is not None:
+                guard["information"] = self.info_guard.check(valid_total)
+            freeze = freeze and all(g["allows"] for g in guard.values())
             self.run.append_jsonl("events.jsonl", {"event": "stability", "round": r, "env_steps": self.env_steps,
                                                    **self.stability.last, **guard})
             if freeze:
@@ -969,6 +975,9 @@ class Trainer:
             "label_rounds": self.rounds_done, "freeze_step": self.freeze_step,
             **({"freeze_guard": {"min_agreement": self.freeze_guard.min_agreement, "rounds": self.freeze_guard.rounds,
                                  "held": self.freeze_guard.held}} if self.freeze_guard is not None else {}),
+            **({"freeze_min_worth": {"min_worth": self.info_guard.min_worth, "flip_rate": self.info_guard.flip_rate,
+                                     "labels_needed": self.info_guard.labels_needed(), "held": self.info_guard.held}}
+               if self.info_guard is not None else {}),
             "sac_updates": self.agent.num_updates, "evaluations": len(metrics),
             "timers_s": self.timers.rounded(),
             "sync_timers": bool(self.speed.sync_timers),

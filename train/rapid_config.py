@@ -31,7 +31,7 @@ ADVANCED = frozenset({
     "oracle_beta", "oracle_skip", "oracle_latency", "vlm_timeout", "vlm_retries", "vlm_backoff", "vlm_max_wait",
     "vlm_breaker", "vlm_max_tokens", "vlm_label_tokens", "vlm_temperature", "vlm_price_prompt",
     "vlm_price_completion", "vlm_app_url", "vlm_app_name", "stage_transitions", "freeze_guard_rounds",
-    "reward_label_noise"})
+    "reward_label_noise", "freeze_min_worth"})
 
 
 def label_noise(text: str) -> float | str:
@@ -158,6 +158,11 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
                         "chance 0.5; default: off, the paper's rule)")
     g.add_argument("--freeze-guard-rounds", type=int, default=5, metavar="N",
                    help="--freeze-guard: the label rounds pooled (default 5: 200 pairs at 40 a round)")
+    g.add_argument("--freeze-min-worth", type=float, default=None, metavar="N",
+                   help="beyond the paper: freeze only once the answered labels carry what N noiseless ones do, "
+                        "each worth (1 - 2 eps)^2 of one, eps the labeller's flip rate (the oracle's own, or 1 - the "
+                        "published accuracy of --vlm-model, else --reward-label-noise's); e.g. 700, about what the "
+                        "noiseless oracle's C5 runs froze on (at eps 0.349: 7,676 labels); default: off")
 
     g = p.add_argument_group("query sampling (component 4)")
     g.add_argument("--sampling", choices=["fifo", "representative"], default="fifo",
@@ -219,12 +224,29 @@ def resolve_label_noise(args: argparse.Namespace) -> float:
 
 def _check_guard(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.Namespace:
     """``--freeze-guard`` needs the stability check it guards, an agreement in (0, 1] and >= 1 round;
-    ``--reward-label-noise auto`` is resolved to the labeller's rate (``resolve_label_noise``)."""
+    ``--reward-label-noise auto`` is resolved to the labeller's rate (``resolve_label_noise``);
+    ``--freeze-min-worth`` needs the stability check too, and gets the labeller's flip rate
+    (``freeze_flip_rate``, recorded in config.json)."""
     if getattr(args, "reward_label_noise", 0.0) == "auto":
         try:
             args.reward_label_noise = resolve_label_noise(args)
         except ValueError as e:
             parser.error(str(e))
+    worth = getattr(args, "freeze_min_worth", None)
+    args.freeze_flip_rate = None
+    if worth is not None:
+        if not args.stability:
+            parser.error("--freeze-min-worth guards the stability check's freeze: it needs --stability (C4, C5)")
+        if not worth > 0:
+            parser.error(f"--freeze-min-worth is a count of noiseless labels > 0, got {worth}")
+        try:
+            args.freeze_flip_rate = resolve_label_noise(args)
+        except ValueError:
+            if not getattr(args, "reward_label_noise", 0.0):
+                parser.error(f"--freeze-min-worth needs the labeller's flip rate: --vlm-model {args.vlm_model} has no "
+                             "published accuracy; give it as --reward-label-noise EPS (1 - its accuracy from "
+                             "`python train/vlm_benchmark.py run`)")
+            args.freeze_flip_rate = float(args.reward_label_noise)
     guard = getattr(args, "freeze_guard", None)
     if guard is not None:
         if not args.stability:
