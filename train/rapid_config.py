@@ -161,8 +161,8 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     g.add_argument("--freeze-min-worth", type=float, default=None, metavar="N",
                    help="beyond the paper: freeze only once the answered labels carry what N noiseless ones do, "
                         "each worth (1 - 2 eps)^2 of one, eps the labeller's flip rate (the oracle's own, or 1 - the "
-                        "published accuracy of --vlm-model, else --reward-label-noise's); e.g. 700, about what the "
-                        "noiseless oracle's C5 runs froze on (at eps 0.349: 7,676 labels); default: off")
+                        "published accuracy of --vlm-model, else --reward-label-noise's); e.g. 350 (at eps 0.349: 3,838 "
+                        "labels, ~130 rounds); default: off")
 
     g = p.add_argument_group("query sampling (component 4)")
     g.add_argument("--sampling", choices=["fifo", "representative"], default="fifo",
