@@ -174,6 +174,16 @@ def group(runs: list[Run], key) -> dict:
     return out
 
 
+def by_label_and_task(runs: list[Run]):
+    """(configuration label, task, its runs) in the tables' order: labels as rundata.label_order
+    sorts them, then tasks as rundata.task_order does."""
+    by_label = group(runs, lambda r: r.label)
+    for c in rundata.label_order(set(by_label)):
+        by_task = group(by_label[c], lambda r: r.env)
+        for t in rundata.task_order(by_task):
+            yield c, t, by_task[t]
+
+
 def expected_count(groups) -> int | None:
     """The run count most groups have (ties: the largest)."""
     counts = Counter(len(g) for g in groups if g)
@@ -685,50 +695,46 @@ def table_reward_fit(runs: list[Run]) -> Table:
     and its last r with progress up to the freeze) and whether it fitted its labeller's random flips
     (the last round's train loss against :func:`rundata.flip_loss_floor`)."""
     fitted = [r for r in runs if r.reward_fit() is not None]
-    by_label = group(fitted, lambda r: r.label)
     cols = ["config", "task", "runs", "flip rate", "labels trained on", "worth in noiseless labels",
             "peak r with progress", "at (env steps)", "r at the last update", "last train accuracy (%)",
             "last train loss", "loss floor without fitting flips", "runs below it"]
     rows, records = [], []
-    for c in rundata.label_order(set(by_label)):
-        by_task = group(by_label[c], lambda r: r.env)
-        for t in rundata.task_order(by_task):
-            gg = by_task[t]
-            fits = [(r, r.reward_fit()) for r in gg]
-            rates = {r.label_flip_rate for r in gg}
-            rate = rates.pop() if len(rates) == 1 else None
-            noise = {float(r.config.get("reward_label_noise") or 0.0) for r in gg}
-            floor = rundata.flip_loss_floor(rate, max(noise)) if rate else None
-            below = [f["last_loss"] < floor - rundata.flip_loss_margin(rate, f["last_pairs"], max(noise))
-                     for _, f in fits if floor and f["last_loss"] is not None and f["last_pairs"]]
-            pairs = [f["last_pairs"] for _, f in fits]
-            worth = [None if p is None or rate is None else p * rundata.flip_information_ratio(rate) for p in pairs]
-            rows.append([c, t, str(len(gg)), MISSING if rate is None else f"{rate:.3f}",
-                         _range(pairs, lambda x: f"{x:,.0f}"), _range(worth, lambda x: f"{x:,.0f}"),
-                         _range([f["peak_r"] for _, f in fits], lambda x: f"{x:.2f}"),
-                         _range([f["peak_steps"] for _, f in fits], _steps_k),
-                         _range([f["last_r"] for _, f in fits], lambda x: f"{x:.2f}"),
-                         _range([None if f["last_acc"] is None else 100 * f["last_acc"] for _, f in fits],
-                                lambda x: f"{x:.0f}"),
-                         _range([f["last_loss"] for _, f in fits], lambda x: f"{x:.2f}"),
-                         MISSING if not floor else f"{floor:.3f}",
-                         f"{sum(below)} / {len(below)}" if below else MISSING])
-            get = lambda key: [f[key] for _, f in fits if f[key] is not None]  # noqa: E731
-            records.append({"config": c, "task": t, "runs": len(gg), "flip_rate": rate,
-                            "labels_min": min(get("last_pairs"), default=None),
-                            "labels_max": max(get("last_pairs"), default=None),
-                            "noiseless_worth_min": min([w for w in worth if w is not None], default=None),
-                            "noiseless_worth_max": max([w for w in worth if w is not None], default=None),
-                            "peak_r_min": min(get("peak_r"), default=None), "peak_r_max": max(get("peak_r"), default=None),
-                            "peak_steps_min": min(get("peak_steps"), default=None),
-                            "peak_steps_max": max(get("peak_steps"), default=None),
-                            "last_r_min": min(get("last_r"), default=None), "last_r_max": max(get("last_r"), default=None),
-                            "last_acc_min": min(get("last_acc"), default=None),
-                            "last_acc_max": max(get("last_acc"), default=None),
-                            "last_loss_min": min(get("last_loss"), default=None),
-                            "last_loss_max": max(get("last_loss"), default=None),
-                            "loss_floor": round(floor, 4) if floor else None,
-                            "runs_below_floor": sum(below) if below else None, "runs_checked": len(below)})
+    for c, t, gg in by_label_and_task(fitted):
+        fits = [(r, r.reward_fit()) for r in gg]
+        rates = {r.label_flip_rate for r in gg}
+        rate = rates.pop() if len(rates) == 1 else None
+        noise = {float(r.config.get("reward_label_noise") or 0.0) for r in gg}
+        floor = rundata.flip_loss_floor(rate, max(noise)) if rate else None
+        below = [f["last_loss"] < floor - rundata.flip_loss_margin(rate, f["last_pairs"], max(noise))
+                 for _, f in fits if floor and f["last_loss"] is not None and f["last_pairs"]]
+        pairs = [f["last_pairs"] for _, f in fits]
+        worth = [None if p is None or rate is None else p * rundata.flip_information_ratio(rate) for p in pairs]
+        rows.append([c, t, str(len(gg)), MISSING if rate is None else f"{rate:.3f}",
+                     _range(pairs, lambda x: f"{x:,.0f}"), _range(worth, lambda x: f"{x:,.0f}"),
+                     _range([f["peak_r"] for _, f in fits], lambda x: f"{x:.2f}"),
+                     _range([f["peak_steps"] for _, f in fits], _steps_k),
+                     _range([f["last_r"] for _, f in fits], lambda x: f"{x:.2f}"),
+                     _range([None if f["last_acc"] is None else 100 * f["last_acc"] for _, f in fits],
+                            lambda x: f"{x:.0f}"),
+                     _range([f["last_loss"] for _, f in fits], lambda x: f"{x:.2f}"),
+                     MISSING if not floor else f"{floor:.3f}",
+                     f"{sum(below)} / {len(below)}" if below else MISSING])
+        get = lambda key: [f[key] for _, f in fits if f[key] is not None]  # noqa: E731
+        records.append({"config": c, "task": t, "runs": len(gg), "flip_rate": rate,
+                        "labels_min": min(get("last_pairs"), default=None),
+                        "labels_max": max(get("last_pairs"), default=None),
+                        "noiseless_worth_min": min([w for w in worth if w is not None], default=None),
+                        "noiseless_worth_max": max([w for w in worth if w is not None], default=None),
+                        "peak_r_min": min(get("peak_r"), default=None), "peak_r_max": max(get("peak_r"), default=None),
+                        "peak_steps_min": min(get("peak_steps"), default=None),
+                        "peak_steps_max": max(get("peak_steps"), default=None),
+                        "last_r_min": min(get("last_r"), default=None), "last_r_max": max(get("last_r"), default=None),
+                        "last_acc_min": min(get("last_acc"), default=None),
+                        "last_acc_max": max(get("last_acc"), default=None),
+                        "last_loss_min": min(get("last_loss"), default=None),
+                        "last_loss_max": max(get("last_loss"), default=None),
+                        "loss_floor": round(floor, 4) if floor else None,
+                        "runs_below_floor": sum(below) if below else None, "runs_checked": len(below)})
     notes = ["Per run (min to max over the runs), from events.jsonl's reward updates up to the freeze (the whole run "
              "without one). Labels trained on: the answered pairs of the last update. Their worth in noiseless labels: "
              "times (1 - 2 x flip rate)^2, the most of a noiseless label's information a randomly flipped one holds "
@@ -750,34 +756,30 @@ def table_curve(runs: list[Run]) -> Table:
     most of its length (a success that comes and goes), or above it; this table says which."""
     prof = [(r, r.success_profile()) for r in runs]
     prof = [(r, p) for r, p in prof if p is not None]
-    by_label = group([r for r, _ in prof], lambda r: r.label)
     of = {id(r): p for r, p in prof}
     cols = ["config", "task", "runs", "final success (%)", "mean over the run (%)", "mean after the first 10% (%)",
             "evaluations at 80% or more (%)", "evaluations at 30% or less (%)", "relabelling r, median (min)"]
     rows, records = [], []
-    for c in rundata.label_order(set(by_label)):
-        by_task = group(by_label[c], lambda r: r.env)
-        for t in rundata.task_order(by_task):
-            gg = by_task[t]
-            ps = [of[id(r)] for r in gg]
-            fin = stat(gg, lambda r: r.final_success)
-            mean = stat(gg, lambda r: of[id(r)]["mean"])
-            after = stat(gg, lambda r: of[id(r)]["mean_after"])
-            high = [None if p["share_high"] is None else 100 * p["share_high"] for p in ps]
-            low = [None if p["share_low"] is None else 100 * p["share_low"] for p in ps]
-            rel = [statistics.median(v) for v in (r.relabel_pearson() for r in gg) if v]
-            rel_min = [min(v) for v in (r.relabel_pearson() for r in gg) if v]
-            rows.append([c, t, str(len(gg)), fmt_stat(fin, fmt_pct), fmt_stat(mean, fmt_pct), fmt_stat(after, fmt_pct),
-                         _range(high, lambda x: f"{x:.0f}"), _range(low, lambda x: f"{x:.0f}"),
-                         MISSING if not rel else f"{_range(rel, lambda x: f'{x:.3f}')} ({min(rel_min):.3f})"])
-            records.append({"config": c, "task": t, "runs": len(gg), "final_success_pct_mean": _pct(fin.mean),
-                            "mean_pct_mean": _pct(mean.mean), "mean_after_pct_mean": _pct(after.mean),
-                            "share_high_pct_min": min([x for x in high if x is not None], default=None),
-                            "share_high_pct_max": max([x for x in high if x is not None], default=None),
-                            "share_low_pct_min": min([x for x in low if x is not None], default=None),
-                            "share_low_pct_max": max([x for x in low if x is not None], default=None),
-                            "relabel_r_median_min": min(rel, default=None), "relabel_r_median_max": max(rel, default=None),
-                            "relabel_r_min": min(rel_min, default=None)})
+    for c, t, gg in by_label_and_task([r for r, _ in prof]):
+        ps = [of[id(r)] for r in gg]
+        fin = stat(gg, lambda r: r.final_success)
+        mean = stat(gg, lambda r: of[id(r)]["mean"])
+        after = stat(gg, lambda r: of[id(r)]["mean_after"])
+        high = [None if p["share_high"] is None else 100 * p["share_high"] for p in ps]
+        low = [None if p["share_low"] is None else 100 * p["share_low"] for p in ps]
+        rel = [statistics.median(v) for v in (r.relabel_pearson() for r in gg) if v]
+        rel_min = [min(v) for v in (r.relabel_pearson() for r in gg) if v]
+        rows.append([c, t, str(len(gg)), fmt_stat(fin, fmt_pct), fmt_stat(mean, fmt_pct), fmt_stat(after, fmt_pct),
+                     _range(high, lambda x: f"{x:.0f}"), _range(low, lambda x: f"{x:.0f}"),
+                     MISSING if not rel else f"{_range(rel, lambda x: f'{x:.3f}')} ({min(rel_min):.3f})"])
+        records.append({"config": c, "task": t, "runs": len(gg), "final_success_pct_mean": _pct(fin.mean),
+                        "mean_pct_mean": _pct(mean.mean), "mean_after_pct_mean": _pct(after.mean),
+                        "share_high_pct_min": min([x for x in high if x is not None], default=None),
+                        "share_high_pct_max": max([x for x in high if x is not None], default=None),
+                        "share_low_pct_min": min([x for x in low if x is not None], default=None),
+                        "share_low_pct_max": max([x for x in low if x is not None], default=None),
+                        "relabel_r_median_min": min(rel, default=None), "relabel_r_median_max": max(rel, default=None),
+                        "relabel_r_min": min(rel_min, default=None)})
     notes = ["Per run, from metrics.jsonl (10 episodes an evaluation, every 10k env steps in the study): final = "
              "the mean of the last 10 evaluations (as the paper, and every other table here); mean over the run = over "
              "all of them; after the first 10% = those past a tenth of the run's length, mean ± sample std over runs; "

@@ -1,9 +1,12 @@
-"""Tests of ``--freeze-guard`` (beyond the paper): the stability check's freeze waits until the
-reward agrees often enough with the labeller on the last rounds' new labels (components.FreezeGuard,
-train/rapid.py). Unit tests of the pooling, then one tiny CPU run of C4 with the stand-in labeller,
-held by the guard, resumed with a guard that lets it freeze."""
+"""Tests of the two freeze guards (beyond the paper), each with unit tests and one tiny CPU run of
+C4 with the stand-in labeller: ``--freeze-guard``, the stability check's freeze waits until the
+reward agrees often enough with the labeller on the last rounds' new labels (components.FreezeGuard;
+the run is held, then resumed with a guard that lets it freeze), and ``--freeze-min-worth``, it
+waits until the answered labels carry what N noiseless labels carry, each counting (1 - 2 eps)^2 of
+one (components.InformationGuard)."""
 
 import json
+import math
 import pathlib
 import sys
 
@@ -112,3 +115,86 @@ def test_guard_holds_the_freeze_in_a_run_and_lets_it_happen_on_resume(tmp_path):
     assert last["guard"]["rounds"] == 2 and last["guard"]["held_so_far"] == 3
     assert s2["freeze_step"] == 1150 and [e["event"] for e in events].count("freeze") == 1
     assert s2["freeze_guard"]["held"] == 3
+
+
+def test_information_ratio_by_hand():
+    """(1 - 2 eps)^2: 1 without flips, 0 at a coin, 0.091204 at Gemma 3 12B's 0.349, 0.174724 at
+    its two-stage 0.291; equal to the Fisher information ratio at d = 0, computed here directly."""
+    assert components.flip_information_ratio(0.0) == 1.0 and components.flip_information_ratio(0.5) == 0.0
+    assert components.flip_information_ratio(0.349) == pytest.approx(0.091204)
+    assert components.flip_information_ratio(0.291) == pytest.approx(0.174724)
+
+    def fisher(e, d):        # of P = e + (1 - 2e) sigmoid(d) about d
+        s = 1 / (1 + math.exp(-d))
+        p = e + (1 - 2 * e) * s
+        return ((1 - 2 * e) * s * (1 - s)) ** 2 / (p * (1 - p))
+    assert fisher(0.349, 0.0) / fisher(0.0, 0.0) == pytest.approx(components.flip_information_ratio(0.349))
+    for d in (0.5, 2.0, 5.0):                            # the ratio only falls away from d = 0
+        assert fisher(0.349, d) / fisher(0.0, d) < components.flip_information_ratio(0.349)
+
+
+def test_guard_counts_labels_by_their_worth():
+    g = components.InformationGuard(700, 0.349)
+    assert g.labels_needed() == 7676                     # 700 / 0.091204 = 7675.1
+    held = g.check(7675)
+    assert held == {"labels": 7675, "worth": pytest.approx(699.99, abs=0.01), "min_worth": 700.0,
+                    "flip_rate": 0.349, "allows": False, "held_so_far": 1}
+    ok = g.check(7676)
+    assert ok["allows"] and ok["held_so_far"] == 1 and ok["worth"] == pytest.approx(700.08, abs=0.01)
+    clean = components.InformationGuard(700, 0.0)        # a noiseless labeller: a label is a label
+    assert clean.labels_needed() == 700 and clean.check(700)["allows"] and not clean.check(699)["allows"]
+    again = components.InformationGuard(700, 0.349)
+    again.load_state_dict(json.loads(json.dumps(g.state_dict())))
+    assert again.check(10)["held_so_far"] == 2
+    for bad in ((0, 0.349), (-5, 0.1), (700, 0.5), (700, -0.1)):
+        with pytest.raises(ValueError):
+            components.InformationGuard(*bad)
+
+
+def test_flag_is_checked_and_gets_the_labellers_rate(capsys):
+    with pytest.raises(SystemExit):
+        rapid.parse_args(["--config", "C3", "--freeze-min-worth", "700"])        # nothing to guard
+    assert "needs --stability" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        rapid.parse_args(["--config", "C5", "--freeze-min-worth", "0"])
+    like = rapid.parse_args(["--config", "C5", "--oracle-like", "gemma-3-12b", "--freeze-min-worth", "700"])
+    assert like.freeze_min_worth == 700 and like.freeze_flip_rate == pytest.approx(0.349)
+    two = rapid.parse_args(["--config", "C5", "--oracle-like", "gemma-3-12b", "--prompt", "two",
+                            "--freeze-min-worth", "700"])
+    assert two.freeze_flip_rate == pytest.approx(0.291)
+    assert rapid.parse_args(["--config", "C5", "--freeze-min-worth", "700"]).freeze_flip_rate == 0.0   # noiseless
+    vlm = ["--config", "C5", "--labeler", "vlm", "--vlm-model", "local/unknown", "--freeze-min-worth", "700"]
+    with pytest.raises(SystemExit):
+        rapid.parse_args(vlm)                            # no published accuracy, no rate given
+    assert "flip rate" in capsys.readouterr().err
+    assert rapid.parse_args(vlm + ["--reward-label-noise", "0.2"]).freeze_flip_rate == 0.2
+    known = rapid.parse_args(["--config", "C5", "--labeler", "vlm", "--vlm-model", "google/gemma-3-12b-it",
+                              "--freeze-min-worth", "700"])
+    assert known.freeze_flip_rate == pytest.approx(0.349)
+    assert rapid.parse_args(["--config", "C5"]).freeze_min_worth is None     # off by default: the paper's rule
+
+
+def test_guard_holds_the_freeze_until_the_labels_are_worth_enough(tmp_path):
+    """A worth of 3 noiseless labels at 0.349 needs 33 answered labels: the stability check says
+    freeze from its third check on, and the guard lets it once the answered count reaches 33."""
+    run = tmp_path / "c4"
+    s = rapid.main(TINY + ["--config", "C4", "--total-steps", "1300", "--freeze-min-worth", "3",
+                           "--run-dir", str(run)])
+    events = _jsonl(run / "events.jsonl")
+    valid = {e["round"]: e["labels_valid_total"] for e in events if e["event"] == "reward_update"}
+    checks = [e for e in events if e["event"] == "stability" and e.get("check") is not None]
+    guarded = [c for c in checks if "information" in c]
+    assert guarded and all(c["streak"] >= 2 for c in guarded)
+    for c in guarded:
+        info = c["information"]
+        assert info["labels"] == valid[c["round"]] and info["min_worth"] == 3.0
+        assert info["worth"] == pytest.approx(valid[c["round"]] * 0.091204, abs=0.01)
+        assert info["allows"] == (valid[c["round"]] >= 33)
+    assert not guarded[0]["information"]["allows"]               # held at least once
+    frozen = [e for e in events if e["event"] == "freeze"]
+    assert len(frozen) == 1 and frozen[0]["env_steps"] == s["freeze_step"]      # at the first check allowed
+    assert guarded[-1]["information"]["allows"] and not any(c["information"]["allows"] for c in guarded[:-1])
+    held = len(guarded) - 1
+    assert s["freeze_min_worth"]["labels_needed"] == 33 and s["freeze_min_worth"]["held"] == held >= 1
+    config = json.loads((run / "config.json").read_text())
+    assert config["freeze_min_worth"] == 3 and config["freeze_flip_rate"] == pytest.approx(0.349)
