@@ -35,6 +35,10 @@ Figures (PNG and PDF by default, ``--formats``; the numbers drawn are in a CSV b
                     the run's final success reached 50%, red when not; (b) per run, its frozen reward's r
                     with progress vs the near-tie share of its pairs up to the freeze. CSVs: per round and
                     per run.
+  label_worth       success vs what the labels carried: per run whose labeller's flip rate is known (an
+                    oracle's), the labels its reward last trained on (up to the freeze) times
+                    (1 - 2 x flip rate)^2 (log axis), against its final success and its mean success after
+                    the first tenth; colour: configuration, marker: task, hollow: never froze. CSV per run.
   summary_vs_paper  success, wall time and VLM API calls per configuration, ours (mean +- sample std over
                     task-seed runs) beside the paper's published numbers.
   vlm_benchmark     the offline VLM benchmark: accuracy on clear pairs (ours and the paper's), p50
@@ -573,6 +577,74 @@ def fig_label_gaps(runs: list[Run], save: Saver) -> list[pathlib.Path]:
     return paths
 
 
+def label_worth_rows(runs: list[Run]) -> list[dict]:
+    """Per run with a known worth (:attr:`rundata.Run.label_worth`): what its reward's labels carried
+    in noiseless labels, and how it did (final success, and the mean after its first tenth from
+    :meth:`rundata.Run.success_profile`), in task, configuration and seed order."""
+    rows = []
+    for r in runs:
+        worth = r.label_worth
+        if worth is None:
+            continue
+        prof = r.success_profile() or {}
+        fit = r.reward_fit() or {}
+        rows.append({"task": r.env, "config": r.label, "seed": r.seed, "run": r.path.name,
+                     "total_steps": r.total_steps, "flip_rate": r.label_flip_rate, "labels": fit.get("last_pairs"),
+                     "worth": round(worth, 2), "froze": r.freeze_step is not None, "freeze_step": r.freeze_step,
+                     "final_success_pct": None if r.final_success is None else round(100 * r.final_success, 2),
+                     "mean_after_pct": None if prof.get("mean_after") is None else round(100 * prof["mean_after"], 2)})
+    rows.sort(key=lambda x: (rundata.task_order([x["task"]]), x["config"], str(x["seed"])))
+    return rows
+
+
+def fig_label_worth(runs: list[Run], save: Saver) -> list[pathlib.Path]:
+    """Success against what the labels carried: per run, the answered labels its reward last trained
+    on (up to the freeze) counted in noiseless labels (x, log axis), against (a) its final success
+    and (b) its mean success after the first tenth of the run; colour: configuration, marker: task,
+    filled: the reward froze, hollow: it never did. Runs of a labeller whose flip rate is unknown (a
+    VLM) or without labels (the privileged bound) have no place on the axis."""
+    rows = label_worth_rows(runs)
+    labels = rundata.label_order({x["config"] for x in rows})
+    colors = _colors(labels)
+    tasks = rundata.task_order({x["task"] for x in rows})
+    markers = {t: "osD^v<>"[i % 7] for i, t in enumerate(tasks)}
+    fig, axes = plt.subplots(1, 2, figsize=(12.5, 4.0), sharey=True)
+    for ax, key, ylabel in ((axes[0], "final_success_pct", "final success (%, last 10 evaluations)"),
+                            (axes[1], "mean_after_pct", "mean success after the first tenth (%)")):
+        for x in rows:
+            if x[key] is None or not x["worth"] > 0:
+                continue
+            c = colors[x["config"]]
+            ax.plot([x["worth"]], [x[key]], ls="none", marker=markers[x["task"]], ms=6, mec=c, mew=1.3,
+                    mfc=c if x["froze"] else "none", alpha=0.85)
+        ax.set_xscale("log")
+        ax.set_xlabel("labels the reward trained on, in noiseless labels' worth (log)")
+        ax.set_ylabel(ylabel)
+        ax.set_ylim(-3, 103)
+        ax.grid(alpha=0.3, which="both")
+        if not rows:
+            ax.text(0.5, 0.5, f"no run with a known flip rate ({len(runs)} runs found)", ha="center", va="center",
+                    transform=ax.transAxes, fontsize=9, color="0.3")
+    if rows:
+        from matplotlib.lines import Line2D
+        handles = [Line2D([], [], color=colors[c], marker="o", ls="", label=c) for c in labels]
+        handles += [Line2D([], [], color="0.3", marker=markers[t], ls="", mfc="none",
+                           label=rundata.TASK_SHORT.get(t, t)) for t in tasks]
+        handles += [Line2D([], [], color="0.3", marker="o", ls="", label="froze"),
+                    Line2D([], [], color="0.3", marker="o", ls="", mfc="none", label="never froze")]
+        axes[1].legend(handles=handles, fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    lengths = sorted({x["total_steps"] for x in rows if x["total_steps"]})
+    span = ", ".join(f"{s / 1e6:g}M" if s >= 1e6 else f"{s / 1e3:g}k" for s in lengths)
+    fig.suptitle("Success vs what the labels carried (a flipped label counted at (1 - 2 x flip rate)^2 of a noiseless "
+                 "one)" + (f"; runs of {span} env steps" if span else ""), fontsize=9)
+    fig.tight_layout()
+    paths = save(fig, "label_worth")
+    paths.append(_write_csv(save.out / "label_worth.csv", rows,
+                            ["task", "config", "seed", "run", "total_steps", "flip_rate", "labels", "worth", "froze",
+                             "freeze_step", "final_success_pct", "mean_after_pct"]))
+    return paths
+
+
 def fig_calls(runs: list[Run], save: Saver, paper: dict | None = None) -> list[pathlib.Path]:
     labels = _labels(runs, paper)
     colors = _colors(labels)
@@ -787,6 +859,7 @@ def main(argv=None) -> list[pathlib.Path]:
     paths += fig_freeze(runs, save, paper)
     paths += fig_calls(runs, save, paper)
     paths += fig_label_gaps(runs, save)
+    paths += fig_label_worth(runs, save)
     calibrations = rundata.load_calibrations(rundata.find_calibration_files(args.runs if args.bench is None else args.bench))
     paths += fig_vlm_benchmark(bench, save, paper, calibrations)
     if paper is not None:

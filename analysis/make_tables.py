@@ -708,7 +708,7 @@ def table_reward_fit(runs: list[Run]) -> Table:
         below = [f["last_loss"] < floor - rundata.flip_loss_margin(rate, f["last_pairs"], max(noise))
                  for _, f in fits if floor and f["last_loss"] is not None and f["last_pairs"]]
         pairs = [f["last_pairs"] for _, f in fits]
-        worth = [None if p is None or rate is None else p * rundata.flip_information_ratio(rate) for p in pairs]
+        worth = [r.label_worth for r in gg]
         rows.append([c, t, str(len(gg)), MISSING if rate is None else f"{rate:.3f}",
                      _range(pairs, lambda x: f"{x:,.0f}"), _range(worth, lambda x: f"{x:,.0f}"),
                      _range([f["peak_r"] for _, f in fits], lambda x: f"{x:.2f}"),
@@ -1094,6 +1094,9 @@ FIGURES = (
     ("label_gaps", "What each run's labeller was asked: near ties (progress gap < 0.02) among each label round's "
                    "pairs, a line per run (red: final success below 50%), and the frozen reward's r with progress "
                    "vs the near ties among the pairs it was taught on"),
+    ("label_worth", "Success vs what the labels carried: per run, the labels its reward last trained on counted "
+                    "in noiseless labels' worth, (1 - 2 x flip rate)^2 each (log axis), against its final success "
+                    "and its mean success after the first tenth (hollow: the reward never froze)"),
     ("summary_vs_paper", "Success, wall time and VLM API calls per configuration, ours beside the paper's"),
     ("vlm_benchmark", "The offline VLM benchmark: accuracy on clear pairs (ours and the paper's), latency and cost "
                       "per comparison"),

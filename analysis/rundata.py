@@ -527,6 +527,17 @@ class Run:
             out.update(peak_r=r_of(peak), peak_steps=_number(peak.get("env_steps")))
         return out
 
+    @property
+    def label_worth(self) -> float | None:
+        """What the labels the reward last trained on (up to the freeze; :meth:`reward_fit`'s
+        ``last_pairs``) carry, counted in noiseless labels: their number times
+        :func:`flip_information_ratio` of the labeller's flip rate. None where either is unknown (a
+        VLM, the privileged bound, a run without trained updates)."""
+        rate, fit = self.label_flip_rate, self.reward_fit()
+        if rate is None or fit is None or fit["last_pairs"] is None:
+            return None
+        return fit["last_pairs"] * flip_information_ratio(rate)
+
     def _last_update_before_freeze(self, read) -> float | None:
         fs = self.freeze_step
         if fs is None:

@@ -1307,3 +1307,43 @@ def test_flip_information_ratio_is_the_fisher_bound():
             ratios.append(((1 - 2 * e) ** 2 * ds ** 2 / (p * (1 - p))) / (ds ** 2 / (s * (1 - s))))
         assert max(ratios) == pytest.approx(rundata.flip_information_ratio(e))
         assert ratios[60] == max(ratios) and ratios[0] < 0.1 * ratios[60]
+
+
+def test_label_worth_figure_by_hand(tmp_path):
+    """label_worth: per run with a known flip rate, the labels of the last trained update up to the
+    freeze times (1 - 2 x flip rate)^2, beside its final success and its mean after the first tenth;
+    the two-stage prompt's own rate; a VLM run and the privileged bound have no place; the CSV and
+    the PNG are written."""
+    rep = {"env": DRAWER, "config": "C5", "labeler": "oracle", "oracle_like": "gemma-3-12b", "prompt": "one",
+           "num_envs": 50, "sampling": "representative", "sample_features": "pixels", "feature_res": 16,
+           "stability": True, "total_steps": 100}
+    succ = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.0, 1.0, 1.0, 1.0]          # evaluations every 10 steps
+    m = [{"env_steps": 10 * (i + 1), "wall_s": float(i), "success": x} for i, x in enumerate(succ)]
+    runs = {"frozen": ({**rep, "seed": 0}, [_reward_update(20, 0.7, 0.6, 300, 0.4), {"event": "freeze", "env_steps": 40},
+                                           _reward_update(40, 0.8, 0.5, 500, 0.5), _reward_update(60, 0.9, 0.4, 900, 0.6)],
+                        {"complete": True, "freeze_step": 40}),
+            "two": ({**rep, "config": "C3", "prompt": "two", "stability": False, "seed": 1},
+                    [_reward_update(20, 0.7, 0.6, 300, 0.4), _reward_update(90, 0.8, 0.5, 2000, 0.5)], {"complete": True}),
+            "vlm": ({**rep, "labeler": "vlm", "oracle_like": None, "seed": 2}, [_reward_update(20, 0.7, 0.6, 300, 0.4)],
+                    {"complete": True}),
+            "bound": ({**rep, "reward": "privileged", "seed": 3}, [], {"complete": True})}
+    for name, (cfg, events, summary) in runs.items():
+        _hand_run(tmp_path / "runs" / name, cfg, m, summary)
+        (tmp_path / "runs" / name / "events.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    loaded = rundata.load_runs([tmp_path / "runs"])
+    rows = {x["run"]: x for x in make_figures.label_worth_rows(loaded)}
+    assert set(rows) == {"frozen", "two"}
+    one, two = rundata.flip_information_ratio(0.349), rundata.flip_information_ratio(0.291)
+    assert rows["frozen"]["labels"] == 500 and rows["frozen"]["worth"] == pytest.approx(500 * one, abs=0.01)
+    assert rows["frozen"]["froze"] is True and rows["frozen"]["freeze_step"] == 40
+    assert rows["two"]["worth"] == pytest.approx(2000 * two, abs=0.01) and rows["two"]["froze"] is False
+    assert rows["two"]["final_success_pct"] == pytest.approx(100 * sum(succ) / 10, abs=0.01)
+    assert rows["two"]["mean_after_pct"] == pytest.approx(100 * sum(succ[1:]) / 9, abs=0.01)   # after step 10
+    assert [r.label_worth for r in loaded if r.path.name in ("vlm", "bound")] == [None, None]
+    out = tmp_path / "fig"
+    out.mkdir()
+    paths = make_figures.fig_label_worth(loaded, make_figures.Saver(out, ["png"], 60))
+    assert out / "label_worth.png" in paths and (out / "label_worth.png").read_bytes()[:4] == b"\x89PNG"
+    csv_rows = list(csv.DictReader(open(out / "label_worth.csv")))
+    assert [r["run"] for r in csv_rows] == ["two", "frozen"]          # C3 before C5 in the label order
+    assert float(csv_rows[1]["worth"]) == pytest.approx(500 * one, abs=0.01)
