@@ -16,7 +16,8 @@ Figures (PNG and PDF by default, ``--formats``; the numbers drawn are in a CSV b
                     share, then mean +- sample std over seeds (a band where there are two or more).
                     Runs shorter than two grid steps get a grid of 20 steps over their shared range
                     (said in the CSV and on the axis). With the paper's numbers: a hollow marker per
-                    configuration at the paper's final success on that task and its mean run time.
+                    configuration at the paper's final success on that task and its mean run time. The
+                    time axis is logarithmic where the longest time is over 20x the shortest run's.
   success_vs_calls  final success vs VLM API calls: a dot per run, per configuration the mean +- sample
                     std of both over its task-seed runs (log axis: runs without calls, the privileged
                     bound, are in the CSV only), the paper's configurations as hollow markers.
@@ -255,12 +256,12 @@ def _colors(labels) -> dict:
 
 
 def _success_panels(runs: list[Run], paper: dict | None, x_key: str, grid_step: float, scale: float, xlabel: str,
-                    paper_point, col: str, grid_col: str):
+                    paper_point, col: str, grid_col: str, log_x: bool = False):
     """One panel per task, one line per configuration: success vs ``x_key`` (``wall_s`` or
     ``env_steps``) interpolated on a grid of ``grid_step``, mean ± sample std over seeds, drawn
     at x / ``scale``; ``paper_point(task, config)`` gives the paper's hollow marker, (x, entry) or
-    None, beside the first group of each preset. Returns the figure and the CSV rows (x in
-    ``col``, the grid step in ``grid_col``)."""
+    None, beside the first group of each preset; ``log_x``: a log x axis (for x values decades
+    apart). Returns the figure and the CSV rows (x in ``col``, the grid step in ``grid_col``)."""
     tasks = rundata.task_order({r.env for r in runs} | (set(rundata.TASKS) if paper is not None else set()))
     labels = _labels(runs, paper)
     colors = _colors(labels)
@@ -308,8 +309,11 @@ def _success_panels(runs: list[Run], paper: dict | None, x_key: str, grid_step: 
         ax.set_xlabel(xlabel + (" [short runs: 20-step grid]" if fallback else ""))
         ax.set_ylabel("success (%)")
         ax.set_ylim(-3, 103)
-        ax.set_xlim(left=0)
-        ax.grid(alpha=0.3)
+        if log_x:
+            ax.set_xscale("log")
+        else:
+            ax.set_xlim(left=0)
+        ax.grid(alpha=0.3, which="both" if log_x else "major")
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
     if not tasks:
@@ -334,19 +338,31 @@ def _success_panels(runs: list[Run], paper: dict | None, x_key: str, grid_step: 
     return fig, rows
 
 
-def fig_success_vs_time(runs: list[Run], save: Saver, grid_min: float, paper: dict | None = None) -> list[pathlib.Path]:
-    longest = max((float(curve(r)[0][-1]) for r in runs if len(curve(r)[0])), default=0.0)
+def time_axis(runs: list[Run], paper: dict | None = None) -> tuple[str, float, bool]:
+    """The wall-clock axis of success_vs_time: (unit, seconds per unit, log scale). Hours where the
+    longest time drawn (a run's last evaluation, or the paper's mean run time) passes one, else
+    minutes; a log scale where that longest time is over 20x the shortest run's (our GPU runs take
+    minutes where the paper's take hours)."""
+    ends = [float(curve(r)[0][-1]) for r in runs if len(curve(r)[0])]
+    longest = max(ends, default=0.0)
     if paper is not None:
         longest = max([longest] + [3600.0 * e["value"] for e in rundata.paper_entries(paper, "components", metric="time_h")])
     unit, scale = ("h", 3600.0) if longest > 3600 else ("min", 60.0)
+    positive = [e for e in ends if e > 0]
+    return unit, scale, bool(positive) and longest > 20 * min(positive)
+
+
+def fig_success_vs_time(runs: list[Run], save: Saver, grid_min: float, paper: dict | None = None) -> list[pathlib.Path]:
+    unit, scale, log_x = time_axis(runs, paper)
 
     def paper_point(task, config):
         s = rundata.paper_value(paper, "success_by_task", "success_pct", task=task, config=config)
         h = rundata.paper_value(paper, "components", "time_h", config=config)
         return (3600.0 * h["value"], s) if s is not None and h is not None else None
 
-    fig, rows = _success_panels(runs, paper, "wall_s", grid_min * 60, scale, f"wall-clock time ({unit})", paper_point,
-                                "t_s", "grid_step_s")
+    fig, rows = _success_panels(runs, paper, "wall_s", grid_min * 60, scale,
+                                f"wall-clock time ({unit}{', log scale' if log_x else ''})", paper_point,
+                                "t_s", "grid_step_s", log_x=log_x)
     cards = rundata.devices(runs)
     fig.suptitle("Success vs wall-clock time (mean ± sample std over seeds" + (f"; {cards}" if cards else "") + ")"
                  + ("; hollow: the paper's final success at its mean run time" if paper is not None else ""), fontsize=10)

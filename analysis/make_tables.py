@@ -1084,7 +1084,8 @@ FIGURES = (
     ("success_vs_calls", "Success vs VLM API calls: a dot per run, per configuration the mean ± sample std over "
                          "its task-seed runs, the paper's configurations hollow"),
     ("success_vs_time", "Success vs wall-clock time per task (mean ± sample std over seeds; hollow markers: the "
-                        "paper's final success at its mean run time of that configuration)"),
+                        "paper's final success at its mean run time of that configuration; a log time axis where ours take "
+                        "minutes and the paper's hours)"),
     ("freeze_success", "Success around the reward freeze: success vs env steps since the freeze (mean ± std over "
                        "the frozen runs of a configuration), and per configuration the last evaluation before the "
                        "freeze, the first after it, the lowest after it and the final success"),

@@ -1347,3 +1347,29 @@ def test_label_worth_figure_by_hand(tmp_path):
     csv_rows = list(csv.DictReader(open(out / "label_worth.csv")))
     assert [r["run"] for r in csv_rows] == ["two", "frozen"]          # C3 before C5 in the label order
     assert float(csv_rows[1]["worth"]) == pytest.approx(500 * one, abs=0.01)
+
+
+def test_time_axis_is_logarithmic_when_times_lie_decades_apart(tmp_path):
+    """success_vs_time's axis: minutes for runs of minutes, linear; hours and a log scale once the
+    paper's hours sit beside runs of minutes; the axes drawn are the ones chosen."""
+    for name, minutes in (("a", 4), ("b", 6)):
+        m = [{"env_steps": 10 * (i + 1), "wall_s": 60.0 * minutes * (i + 1) / 5, "success": 0.2 * i} for i in range(5)]
+        _hand_run(tmp_path / "runs" / name, {"env": DRAWER, "config": "C5", "seed": int(name == "b")}, m,
+                  {"complete": True})
+    runs = rundata.load_runs([tmp_path / "runs"])
+    paper = rundata.load_paper()
+    assert make_figures.time_axis(runs) == ("min", 60.0, False)
+    assert make_figures.time_axis(runs, paper) == ("h", 3600.0, True)       # the paper's runs take hours
+    assert make_figures.time_axis([]) == ("min", 60.0, False)
+    scales = {}
+
+    class Capture(make_figures.Saver):
+        def __call__(self, fig, name):
+            scales[name] = {ax.get_xscale() for ax in fig.axes if ax.has_data()}
+            return super().__call__(fig, name)
+
+    (tmp_path / "f").mkdir()
+    make_figures.fig_success_vs_time(runs, Capture(tmp_path / "f", ["png"], 40), 5.0, paper)
+    assert scales["success_vs_time"] == {"log"}
+    make_figures.fig_success_vs_time(runs, Capture(tmp_path / "f", ["png"], 40), 5.0)
+    assert scales["success_vs_time"] == {"linear"}
