@@ -758,7 +758,8 @@ def table_curve(runs: list[Run]) -> Table:
     prof = [(r, p) for r, p in prof if p is not None]
     of = {id(r): p for r, p in prof}
     cols = ["config", "task", "runs", "final success (%)", "mean over the run (%)", "mean after the first 10% (%)",
-            "evaluations at 80% or more (%)", "evaluations at 30% or less (%)", "relabelling r, median (min)"]
+            "evaluations at 80% or more (%)", "evaluations at 30% or less (%)", "relabelling r, median (min)",
+            "reward given at 30% or less / at 80% or more (runs)"]
     rows, records = [], []
     for c, t, gg in by_label_and_task([r for r, _ in prof]):
         ps = [of[id(r)] for r in gg]
@@ -769,9 +770,13 @@ def table_curve(runs: list[Run]) -> Table:
         low = [None if p["share_low"] is None else 100 * p["share_low"] for p in ps]
         rel = [statistics.median(v) for v in (r.relabel_pearson() for r in gg) if v]
         rel_min = [min(v) for v in (r.relabel_pearson() for r in gg) if v]
+        both = [p for p in ps if p["reward_low"] is not None and p["reward_high"] is not None]
+        given_mean = {k: sum(p[k] for p in both) / len(both) if both else None for k in ("reward_low", "reward_high")}
         rows.append([c, t, str(len(gg)), fmt_stat(fin, fmt_pct), fmt_stat(mean, fmt_pct), fmt_stat(after, fmt_pct),
                      _range(high, lambda x: f"{x:.0f}"), _range(low, lambda x: f"{x:.0f}"),
-                     MISSING if not rel else f"{_range(rel, lambda x: f'{x:.3f}')} ({min(rel_min):.3f})"])
+                     MISSING if not rel else f"{_range(rel, lambda x: f'{x:.3f}')} ({min(rel_min):.3f})",
+                     MISSING if not both else
+                     f"{given_mean['reward_low']:.2f} / {given_mean['reward_high']:.2f} ({len(both)})"])
         records.append({"config": c, "task": t, "runs": len(gg), "final_success_pct_mean": _pct(fin.mean),
                         "mean_pct_mean": _pct(mean.mean), "mean_after_pct_mean": _pct(after.mean),
                         "share_high_pct_min": min([x for x in high if x is not None], default=None),
@@ -779,7 +784,9 @@ def table_curve(runs: list[Run]) -> Table:
                         "share_low_pct_min": min([x for x in low if x is not None], default=None),
                         "share_low_pct_max": max([x for x in low if x is not None], default=None),
                         "relabel_r_median_min": min(rel, default=None), "relabel_r_median_max": max(rel, default=None),
-                        "relabel_r_min": min(rel_min, default=None)})
+                        "relabel_r_min": min(rel_min, default=None),
+                        "reward_given_low_mean": given_mean["reward_low"], "reward_given_high_mean": given_mean["reward_high"],
+                        "runs_with_both": len(both)})
     notes = ["Per run, from metrics.jsonl (10 episodes an evaluation, every 10k env steps in the study): final = "
              "the mean of the last 10 evaluations (as the paper, and every other table here); mean over the run = over "
              "all of them; after the first 10% = those past a tenth of the run's length, mean ± sample std over runs; "
@@ -788,7 +795,12 @@ def table_curve(runs: list[Run]) -> Table:
              "Relabelling r: the Pearson r between the replay buffer's rewards before and after each round's "
              "relabelling (events.jsonl relabel_change, runs since 2026-12-24f), median over the rounds after the "
              "first 10% and up to the freeze, min to max over runs, and the lowest single round in brackets: how far "
-             "each round moves the reward SAC trains on, label-free."]
+             "each round moves the reward SAC trains on, label-free. Reward given: the mean over runs of each run's "
+             "mean reward_recent_mean (the rewards SAC was given for the transitions since the previous evaluation, "
+             "as the buffer held them) over its evaluations after the first 10% at 30% or less and at 80% or more, "
+             "over the runs that have both (their count in brackets): "
+             "a dip whose behaviour got as much reward as the successes is the policy gaming the reward, one that "
+             "got little is the policy losing what it had (docs/study.md, 'What C3's dips are')."]
     return Table("curve", "Success over the run, beside the final value", cols, rows, records, notes)
 
 

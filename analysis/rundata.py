@@ -321,19 +321,29 @@ class Run:
         every evaluation; over those after the first ``skip`` of the run's length (``after``,
         ``evals_after``), the ``mean_after`` and the shares at ``high`` or more (``share_high``)
         and at ``low`` or less (``share_low``). A run that learned and keeps it has share_low ~0; one
-        whose success comes and goes (a reward that keeps moving) has both shares large. None
-        without evaluations."""
-        pts = [(s, x) for s, x in ((_number(m.get("env_steps")), _number(m.get("success"))) for m in self.metrics)
+        whose success comes and goes (a reward that keeps moving) has both shares large.
+        ``reward_low`` and ``reward_high``: the mean ``reward_recent_mean`` (the rewards SAC was
+        given for the transitions since the previous evaluation) over those late evaluations at
+        ``low`` or less and at ``high`` or more (None without one): a dip whose own behaviour the
+        reward ranked as high as the successes' is the policy gaming the reward; one it ranked low
+        is the policy losing what it had. None without evaluations."""
+        pts = [(s, x, _number(m.get("reward_recent_mean")))
+               for s, x, m in ((_number(m.get("env_steps")), _number(m.get("success")), m) for m in self.metrics)
                if s is not None and x is not None]
         if not pts:
             return None
-        cut = skip * (self.total_steps or max(s for s, _ in pts))
-        late = [x for s, x in pts if s > cut]
-        out = {"evals": len(pts), "mean": sum(x for _, x in pts) / len(pts), "after": cut, "evals_after": len(late),
-               "mean_after": None, "share_high": None, "share_low": None}
+        cut = skip * (self.total_steps or max(s for s, _, _ in pts))
+        late = [(x, g) for s, x, g in pts if s > cut]
+        out = {"evals": len(pts), "mean": sum(x for _, x, _ in pts) / len(pts), "after": cut, "evals_after": len(late),
+               "mean_after": None, "share_high": None, "share_low": None, "reward_low": None, "reward_high": None}
         if late:
-            out.update(mean_after=sum(late) / len(late), share_high=sum(x >= high - 1e-9 for x in late) / len(late),
-                       share_low=sum(x <= low + 1e-9 for x in late) / len(late))
+            xs = [x for x, _ in late]
+            lows = [g for x, g in late if x <= low + 1e-9 and g is not None]
+            highs = [g for x, g in late if x >= high - 1e-9 and g is not None]
+            out.update(mean_after=sum(xs) / len(xs), share_high=sum(x >= high - 1e-9 for x in xs) / len(xs),
+                       share_low=sum(x <= low + 1e-9 for x in xs) / len(xs),
+                       reward_low=sum(lows) / len(lows) if lows else None,
+                       reward_high=sum(highs) / len(highs) if highs else None)
         return out
 
     def relabel_pearson(self, skip: float = 0.1) -> list[float]:

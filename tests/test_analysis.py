@@ -1190,9 +1190,10 @@ def test_curve_table_by_hand(tmp_path):
     # evaluations every 10 steps; the first 2 are inside the first tenth (<= 20 steps)
     a = [0.0, 1.0] + [1.0, 0.0, 0.9, 0.2, 0.5, 1.0, 0.8, 0.3, 0.0, 1.0, 1.0, 0.6, 0.1, 0.9, 1.0, 0.0, 0.7, 0.8]
     b = [0.0] * 2 + [1.0] * 18
-    for seed, succ in ((0, a), (1, b)):
+    for seed, succ in ((0, a), (1, b)):       # the reward SAC was given: 2 x success, in run a only
         _hand_run(tmp_path / f"s{seed}", {**cfg, "seed": seed},
-                  [{"env_steps": 10 * (i + 1), "success": x} for i, x in enumerate(succ)], {"complete": True})
+                  [{"env_steps": 10 * (i + 1), "success": x, **({"reward_recent_mean": 2 * x} if seed == 0 else {})}
+                   for i, x in enumerate(succ)], {"complete": True})
     events = [{"event": "reward_update", "env_steps": st, "relabel_change": {"pearson": r, "mean_abs": 0.1},
                "reward_train": {"acc": 0.8}} for st, r in ((10, 0.2), (40, 0.9), (80, 0.5), (120, 0.7), (160, None))]
     events.insert(1, {"event": "reward_update", "env_steps": 30, "relabel_change": {"pearson": 0.1, "mean_abs": 0.0},
@@ -1214,8 +1215,13 @@ def test_curve_table_by_hand(tmp_path):
     assert row[6] == f"{high_a:.0f} to 100" and row[7] == f"0 to {low_a:.0f}"
     # rounds after step 20 with an r: 0.9, 0.5, 0.7 (the first is inside the first tenth, the last has none)
     assert row[8] == "0.700 (0.500)"
+    # the reward given in run a's late evaluations at <= 30 % and >= 80 % (run b has no dip: left out)
+    given_low = statistics.mean(2 * x for x in late_a if x <= 0.3)
+    given_high = statistics.mean(2 * x for x in late_a if x >= 0.8)
+    assert row[9] == f"{given_low:.2f} / {given_high:.2f} (1)"
     rec = tables["curve"].records[0]
     assert rec["relabel_r_min"] == 0.5 and rec["share_low_pct_max"] == pytest.approx(low_a)
+    assert rec["reward_given_low_mean"] == pytest.approx(given_low) and rec["runs_with_both"] == 1
 
 
 def test_flip_loss_floor_by_hand():
