@@ -30,7 +30,9 @@ Per round it writes the labels kept, train accuracy, epochs run, anchor rho / de
 the anchors' mean reward, the ensemble's accuracy on 500 held-out clear pairs
 (|progress_a - progress_b| > 0.1 or one success) and on up to 500 hard ones (neither a success,
 progress 0.01-0.1 apart), and the Pearson r of its reward with progress over every frame
-(``progress_r``, as the GPU runs' buffer reward's r). Usage (from the repository root):
+(``progress_r``, as the GPU runs' buffer reward's r) and their rank correlation, Spearman's rho
+(``progress_rho``: a reward that orders the frames right on a bent scale reads a low r and a high
+rho). Usage (from the repository root):
 
   python analysis/freeze_probe.py --rounds 30 --out results/study/freeze_probe/rounds.jsonl
   python analysis/freeze_probe.py --sampling representative --variants noiseless,equal0.02 ...
@@ -64,6 +66,7 @@ from components import StabilityMonitor, farthest_point_sample, pixel_features  
 from reward_model import RewardEnsemble  # noqa: E402
 import rapid_config  # noqa: E402
 from vlm_benchmark import ROLLOUT_KINDS, collect_frames  # noqa: E402
+from audit_reward import spearman  # noqa: E402  (analysis/: the rank correlation, no scipy)
 
 VARIANTS = {
     "noiseless": dict(),
@@ -245,7 +248,9 @@ def main(argv=None) -> list[dict]:
                    "anchor_mean": round(float(anchor_r.mean()), 4), "anchor_std": round(float(anchor_r.std()), 4),
                    "clear_acc": round(float(model.accuracy(frames[ta], frames[tb], tl)), 4),
                    "hard_acc": round(float(model.accuracy(frames[ha], frames[hb], hl)), 4),
-                   "progress_r": round(float(np.corrcoef(model.reward(frames).double().cpu().numpy(), progress)[0, 1]), 4),
+                   "progress_r": round(float(np.corrcoef(scores := model.reward(frames).double().cpu().numpy(),
+                                                          progress)[0, 1]), 4),
+                   "progress_rho": None if (rho := spearman(scores, progress)) is None else round(rho, 4),
                    "train_s": round(time.time() - t1, 2), "frozen": freeze is not None}
             rows.append(row)
             print(json.dumps(row), flush=True)

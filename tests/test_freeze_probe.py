@@ -40,6 +40,7 @@ def test_nal_variant_trains_with_the_noise_aware_loss(tmp_path):
     assert stopped["labels"] == plain["labels"] and stopped["epochs"] <= plain["epochs"]
     assert plain["labels"] == aware["labels"]                      # the same labels, another loss
     assert -1 <= plain["progress_r"] <= 1 and -1 <= aware["progress_r"] <= 1
+    assert all(-1 <= r["progress_rho"] <= 1 for r in rows)         # the rank correlation beside r
     keys = ("anchor_mean", "anchor_std", "progress_r", "clear_acc", "hard_acc")
     assert [aware[k] for k in keys] != [plain[k] for k in keys]    # trained another way
     assert (plain["loss_noise"], aware["loss_noise"], stopped["loss_noise"]) == (0.0, 0.349, 0.0)
