@@ -40,6 +40,11 @@ Figures (PNG and PDF by default, ``--formats``; the numbers drawn are in a CSV b
                     oracle's), the labels its reward last trained on (up to the freeze) times
                     (1 - 2 x flip rate)^2 (log axis), against its final success and its mean success after
                     the first tenth; colour: configuration, marker: task, hollow: never froze. CSV per run.
+  reward_tracking   the learned reward while it was trained, a line per run (blue: final success >= 50%):
+                    the buffer's r with progress after each update; how often the reward, before a
+                    round's update, ordered that round's new labels as answered (label-free) and its
+                    pairs of unequal progress as the progress does (privileged), each pooled over 10
+                    rounds; below chance there, the policy is exploiting the reward. CSV per update.
   summary_vs_paper  success, wall time and VLM API calls per configuration, ours (mean +- sample std over
                     task-seed runs) beside the paper's published numbers.
   vlm_benchmark     the offline VLM benchmark: accuracy on clear pairs (ours and the paper's), p50
@@ -661,6 +666,98 @@ def fig_label_worth(runs: list[Run], save: Saver) -> list[pathlib.Path]:
     return paths
 
 
+TRACK_WINDOW = 10   # reward_tracking: label rounds pooled for the new-label panels (40 pairs a round in C5)
+
+
+def pooled_window(values: list, weights: list, window: int = TRACK_WINDOW) -> list:
+    """Per position i, the weighted mean of ``values`` over the last ``window`` positions up to i
+    (entries whose value or weight is None or whose weight is not positive left out; None where
+    none is left): a round's 20-40 new pairs score a reward too coarsely to read alone."""
+    out = []
+    for i in range(len(values)):
+        pairs = [(v, w) for v, w in zip(values[max(0, i - window + 1):i + 1], weights[max(0, i - window + 1):i + 1])
+                 if v is not None and w is not None and w > 0]
+        total = sum(w for _, w in pairs)
+        out.append(sum(v * w for v, w in pairs) / total if total > 0 else None)
+    return out
+
+
+def reward_tracking_rows(runs: list[Run], window: int = TRACK_WINDOW) -> list[dict]:
+    """Per run with trained reward updates (:meth:`rundata.Run.reward_track`), one row per update:
+    the buffer's r with progress, and the new labels' scores pooled over the last ``window`` rounds
+    (:func:`pooled_window`; ``new_acc_pooled``, ``progress_acc_pooled``) beside the round's own; with
+    the run's final success and freeze step. In configuration, task and seed order."""
+    rows = []
+    items = [(r, r.reward_track()) for r in runs]
+    items = [(r, t) for r, t in items if t]
+    order = rundata.label_order({r.label for r, _ in items})
+    items.sort(key=lambda x: (order.index(x[0].label), rundata.task_order([x[0].env]), str(x[0].seed)))
+    for r, track in items:
+        acc = pooled_window([d["new_acc"] for d in track], [d["new_pairs"] for d in track], window)
+        prog = pooled_window([d["progress_acc"] for d in track], [d["progress_pairs"] for d in track], window)
+        for d, a, p in zip(track, acc, prog):
+            rows.append({"task": r.env, "config": r.label, "seed": r.seed, "run": r.path.name,
+                         "final_success": r.final_success, "freeze_step": r.freeze_step, **d,
+                         "new_acc_pooled": a, "progress_acc_pooled": p})
+    return rows
+
+
+def fig_reward_tracking(runs: list[Run], save: Saver, window: int = TRACK_WINDOW) -> list[pathlib.Path]:
+    """How each run's learned reward tracked the task while it was trained: vs env steps, (a) the
+    replay buffer's r with progress after each update, (b) how often the reward, before a round's
+    update, ordered that round's new pairs as the labeller answered (label-free; pooled over
+    ``window`` rounds; chance 50 %), (c) how often it ordered those of unequal progress as the
+    progress does (privileged; pooled likewise); a log axis of env steps. A line per run, blue when its final success reached
+    50 %, red when not; marker: configuration; a bar at the freeze. A reward the policy exploits
+    shows in (b) and (c) below chance: new states it rates high that the labeller rates low."""
+    rows = reward_tracking_rows(runs, window)
+    by_run: dict = {}
+    for x in rows:
+        by_run.setdefault(x["run"], []).append(x)
+    labels = rundata.label_order({x["config"] for x in rows})
+    markers = {c: "osD^v<>"[i % 7] for i, c in enumerate(labels)}
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.0), sharex=True)
+    panels = (("r", "buffer's r with progress", (-1.0, 1.0), 0.0, 1.0),
+              ("new_acc_pooled", f"new labels ordered as answered (%, {window} rounds)", (0, 100), 50.0, 100.0),
+              ("progress_acc_pooled", f"new pairs in progress order (%, {window} rounds)", (0, 100), 50.0, 100.0))
+    for ax, (key, ylabel, ylim, chance, scale) in zip(axes, panels):
+        for name, pts in by_run.items():
+            final = pts[0]["final_success"]
+            color = "tab:blue" if final is not None and final >= LEARNED else "tab:red"
+            xy = [(p["env_steps"] / 1000, scale * p[key]) for p in pts if p[key] is not None and p["env_steps"] is not None]
+            if not xy:
+                continue
+            ax.plot(*zip(*xy), color=color, alpha=0.55, lw=1, marker=markers[pts[0]["config"]], ms=2, markevery=5)
+            if pts[0]["freeze_step"] is not None:
+                ax.plot([xy[-1][0]], [xy[-1][1]], "|", color=color, ms=9)
+        ax.axhline(chance, color="0.4", lw=0.8, ls=":")
+        ax.set_ylim(*ylim)
+        if rows:
+            ax.set_xscale("log")          # the paper's freezes come at 20-300k, runs without one go to 1M
+        ax.set_xlabel("env steps (k, log)" if rows else "env steps (k)")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3, which="both")
+        if not rows:
+            ax.text(0.5, 0.5, f"no run with trained reward updates ({len(runs)} runs found)", ha="center",
+                    va="center", transform=ax.transAxes, fontsize=9, color="0.3")
+    if rows:
+        from matplotlib.lines import Line2D
+        handles = [Line2D([], [], color="tab:blue", label=f"final success >= {100 * LEARNED:.0f}%"),
+                   Line2D([], [], color="tab:red", label=f"final success < {100 * LEARNED:.0f}%")]
+        handles += [Line2D([], [], color="0.3", marker=markers[c], ls="", label=c) for c in labels]
+        handles.append(Line2D([], [], color="0.3", marker="|", ls="", ms=9, label="freeze"))
+        axes[2].legend(handles=handles, fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.suptitle("The learned reward while it was trained: the buffer's r with progress, and the new labels of each "
+                 "round scored before the reward trained on them", fontsize=9)
+    fig.tight_layout()
+    paths = save(fig, "reward_tracking")
+    paths.append(_write_csv(save.out / "reward_tracking.csv", rows,
+                            ["task", "config", "seed", "run", "final_success", "freeze_step", "env_steps", "r",
+                             "new_pairs", "new_acc", "new_acc_pooled", "progress_pairs", "progress_acc",
+                             "progress_acc_pooled"]))
+    return paths
+
+
 def fig_calls(runs: list[Run], save: Saver, paper: dict | None = None) -> list[pathlib.Path]:
     labels = _labels(runs, paper)
     colors = _colors(labels)
@@ -876,6 +973,7 @@ def main(argv=None) -> list[pathlib.Path]:
     paths += fig_calls(runs, save, paper)
     paths += fig_label_gaps(runs, save)
     paths += fig_label_worth(runs, save)
+    paths += fig_reward_tracking(runs, save)
     calibrations = rundata.load_calibrations(rundata.find_calibration_files(args.runs if args.bench is None else args.bench))
     paths += fig_vlm_benchmark(bench, save, paper, calibrations)
     if paper is not None:

@@ -1110,6 +1110,10 @@ FIGURES = (
     ("label_worth", "Success vs what the labels carried: per run, the labels its reward last trained on counted "
                     "in noiseless labels' worth, (1 - 2 x flip rate)^2 each (log axis), against its final success "
                     "and its mean success after the first tenth (hollow: the reward never froze)"),
+    ("reward_tracking", "The learned reward while it was trained, a line per run (blue: final success 50% or more): "
+                        "the replay buffer's r with progress, and how often the reward ordered each round's new labels "
+                        "as answered and its new pairs as the progress does, before training on them (10 rounds pooled; "
+                        "dotted: chance)"),
     ("summary_vs_paper", "Success, wall time and VLM API calls per configuration, ours beside the paper's"),
     ("vlm_benchmark", "The offline VLM benchmark: accuracy on clear pairs (ours and the paper's), latency and cost "
                       "per comparison"),

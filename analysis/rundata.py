@@ -537,6 +537,27 @@ class Run:
             out.update(peak_r=r_of(peak), peak_steps=_number(peak.get("env_steps")))
         return out
 
+    def reward_track(self) -> list[dict]:
+        """The learned reward round by round, from events.jsonl's trained ``reward_update`` events
+        (after the freeze there are none): per update ``env_steps``; ``r``, the Pearson r of the replay
+        buffer's rewards with the env's progress (``buffer_reward.pearson_progress``; privileged, and
+        moved by what the buffer holds); and on the round's new labels, scored by the reward before it
+        trained on them (``new_labels``): ``new_pairs`` and ``new_acc``, how often it ordered them as
+        the labeller answered (label-free; chance 0.5), ``progress_pairs`` and ``progress_acc``, how
+        often it ordered those of unequal progress as the env's progress does (privileged; runs since
+        2026-12-24b). A value a run does not record is None; [] without trained updates."""
+        out = []
+        for e in self.events:
+            if e.get("event") != "reward_update" or _number((e.get("reward_train") or {}).get("acc")) is None:
+                continue
+            new = e.get("new_labels") or {}
+            out.append({"env_steps": _number(e.get("env_steps")),
+                        "r": _number((e.get("buffer_reward") or {}).get("pearson_progress")),
+                        "new_pairs": _number(new.get("pairs")), "new_acc": _number(new.get("acc")),
+                        "progress_pairs": _number(new.get("progress_pairs")),
+                        "progress_acc": _number(new.get("progress_acc"))})
+        return out
+
     @property
     def label_worth(self) -> float | None:
         """What the labels the reward last trained on (up to the freeze; :meth:`reward_fit`'s

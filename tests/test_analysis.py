@@ -1355,6 +1355,44 @@ def test_label_worth_figure_by_hand(tmp_path):
     assert float(csv_rows[1]["worth"]) == pytest.approx(500 * one, abs=0.01)
 
 
+def test_reward_tracking_figure_by_hand(tmp_path):
+    """reward_tracking: per trained reward update, the buffer's r and the round's new-label scores,
+    pooled over the last rounds weighted by their pairs (a round without new labels adds nothing);
+    an untrained update and a run without updates are left out; the CSV and the PNG are written."""
+    rep = {"env": DRAWER, "config": "C5", "labeler": "oracle", "oracle_like": "gemma-3-12b", "prompt": "one",
+           "num_envs": 50, "sampling": "representative", "sample_features": "pixels", "feature_res": 16,
+           "stability": True, "total_steps": 100}
+
+    def up(steps, r, new=None):
+        e = _reward_update(steps, 0.7, 0.6, 100, r)
+        if new is not None:
+            e["new_labels"] = {"acc": new[0], "pairs": new[1], "progress_acc": new[2], "progress_pairs": new[3]}
+        return e
+    events = [up(10, 0.5), {"event": "reward_update", "env_steps": 15, "reward_train": {"trained": False}},
+              up(20, 0.4, (0.6, 40, 0.75, 20)), up(30, -0.2, (0.3, 20, 0.0, 10)), {"event": "freeze", "env_steps": 30},
+              up(40, -0.1, (0.5, 40, None, 0))]
+    m = [{"env_steps": 10 * (i + 1), "wall_s": float(i), "success": 0.2} for i in range(10)]
+    _hand_run(tmp_path / "runs" / "a", {**rep, "seed": 0}, m, {"complete": True, "freeze_step": 30})
+    (tmp_path / "runs" / "a" / "events.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    _hand_run(tmp_path / "runs" / "bound", {**rep, "reward": "privileged", "seed": 1}, m, {"complete": True})
+    loaded = rundata.load_runs([tmp_path / "runs"])
+    track = {r.path.name: r.reward_track() for r in loaded}
+    assert track["bound"] == [] and [d["env_steps"] for d in track["a"]] == [10, 20, 30, 40]
+    assert track["a"][0]["new_acc"] is None and track["a"][2]["progress_acc"] == 0.0
+    assert make_figures.pooled_window([None, 0.6, 0.3, 0.5], [None, 40, 20, 40], 2) == \
+        pytest.approx([None, 0.6, (0.6 * 40 + 0.3 * 20) / 60, (0.3 * 20 + 0.5 * 40) / 60])
+    rows = make_figures.reward_tracking_rows(loaded, window=2)
+    assert [x["run"] for x in rows] == ["a"] * 4 and [x["r"] for x in rows] == [0.5, 0.4, -0.2, -0.1]
+    assert [x["progress_acc_pooled"] for x in rows] == pytest.approx([None, 0.75, 0.5, 0.0])   # 0 pairs: no weight
+    assert rows[3]["new_acc_pooled"] == pytest.approx(26 / 60) and rows[0]["freeze_step"] == 30
+    out = tmp_path / "fig"
+    out.mkdir()
+    paths = make_figures.fig_reward_tracking(loaded, make_figures.Saver(out, ["png"], 60), window=2)
+    assert out / "reward_tracking.png" in paths and (out / "reward_tracking.png").read_bytes()[:4] == b"\x89PNG"
+    csv_rows = list(csv.DictReader(open(out / "reward_tracking.csv")))
+    assert len(csv_rows) == 4 and float(csv_rows[2]["new_acc_pooled"]) == pytest.approx(0.5)
+
+
 def test_time_axis_is_logarithmic_when_times_lie_decades_apart(tmp_path):
     """success_vs_time's axis: minutes for runs of minutes, linear; hours and a log scale once the
     paper's hours sit beside runs of minutes; the axes drawn are the ones chosen."""
