@@ -589,16 +589,19 @@ def freeze_facts(run: Run) -> dict:
     fs = run.freeze_step
     if fs is None:
         return {"froze": False, "freeze_step": None, "before": None, "first_after": None, "dip": None,
-                "final": run.final_success}
+                "final": run.final_success, "critic_after_max": None}
     evals = [m for m in run.metrics if rundata._number(m.get("success")) is not None]
     has_flag = evals and all(isinstance(m.get("frozen"), bool) for m in evals)
     after_freeze = (lambda m: m["frozen"]) if has_flag else (lambda m: m.get("env_steps", -1) >= fs)
     before = [float(m["success"]) for m in evals if not after_freeze(m)]
     after = [float(m["success"]) for m in evals if after_freeze(m)]
     b, a = (before[-1] if before else None), (after[0] if after else None)
+    critic = [c for c in (rundata._number(m.get("critic_loss")) for m in run.metrics
+                          if rundata._number(m.get("env_steps")) is not None and after_freeze(m)) if c is not None]
     return {"froze": True, "freeze_step": fs, "before": b, "first_after": a,
             "lowest_after": min(after) if after else None,
-            "dip": None if a is None or b is None else a < b, "final": run.final_success}
+            "dip": None if a is None or b is None else a < b, "final": run.final_success,
+            "critic_after_max": max(critic) if critic else None}
 
 
 def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
@@ -611,7 +614,7 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
         labels |= {e["config"] for e in rundata.paper_entries(paper, "stability") if e["config"] not in bases}
     cols = ["config", "task", "froze / runs", "freeze step min", "mean", "max", "dip right after the freeze",
             "final success of frozen runs (%)", "frozen reward's r with progress",
-            "frozen reward's agreement with new labels (%)"]
+            "frozen reward's agreement with new labels (%)", "critic loss after the freeze, max"]
     if paper is not None:
         cols.insert(2, "source")
     rows, records = [], []
@@ -629,13 +632,16 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
             finals = [f["final"] for f in frozen if f["final"] is not None]
             rs = [x for x in (r.frozen_reward_r for r in gg) if x is not None]
             accs = [x for x in (r.frozen_reward_heldout_acc for r in gg) if x is not None]
+            critic = [f["critic_after_max"] for f in frozen if f["critic_after_max"] is not None]
             row = [c, t, f"{fs.n} / {len(gg)}" if gg else MISSING + " (0 runs)", fmt_plain(fs.min, _steps_k),
                    fmt_plain(fs.mean, _steps_k), fmt_plain(fs.max, _steps_k),
                    f"{sum(f['dip'] for f in dips)} / {len(dips)}" if dips else MISSING,
                    f"{100 * min(finals):.1f}-{100 * max(finals):.1f}" if finals else MISSING,
                    (f"{min(rs):.2f}" if len(rs) == 1 else f"{min(rs):.2f} to {max(rs):.2f}") if rs else MISSING,
                    (f"{100 * min(accs):.0f}" if len(accs) == 1 else f"{100 * min(accs):.0f}-{100 * max(accs):.0f}")
-                   if accs else MISSING]
+                   if accs else MISSING,
+                   (f"{min(critic):.1f}" if len(critic) == 1 else f"{min(critic):.1f} to {max(critic):.1f}")
+                   if critic else MISSING]
             if paper is not None:
                 row.insert(2, "ours")
             rows.append(row)
@@ -648,7 +654,9 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
                             "frozen_reward_r_min": round(min(rs), 4) if rs else None,
                             "frozen_reward_r_max": round(max(rs), 4) if rs else None,
                             "frozen_reward_new_labels_acc_min_pct": _pct(min(accs)) if accs else None,
-                            "frozen_reward_new_labels_acc_max_pct": _pct(max(accs)) if accs else None})
+                            "frozen_reward_new_labels_acc_max_pct": _pct(max(accs)) if accs else None,
+                            "critic_loss_after_freeze_max_min": round(min(critic), 4) if critic else None,
+                            "critic_loss_after_freeze_max_max": round(max(critic), 4) if critic else None})
         base = rundata.base_config(c)
         if paper is not None and _last_of_base(ordered, c) and rundata.paper_entries(paper, "stability", config=base):
             get = lambda m: rundata.paper_value(paper, "stability", m, config=base, task="all tasks")  # noqa: E731
@@ -659,7 +667,7 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
                          fmt_paper(get("freeze_step_max"), _steps_k),
                          f"{dip['value']} / {fr['value']}" if dip and fr else NOT_PUBLISHED,
                          f"{lo['value']:.0f}-{hi['value']:.0f}" if lo and hi else NOT_PUBLISHED, NOT_PUBLISHED,
-                         NOT_PUBLISHED])
+                         NOT_PUBLISHED, NOT_PUBLISHED])
             records.append({"config": base, "task": "all tasks", "source": "paper", "runs": _paper_num(fr, "n"),
                             "froze": _paper_num(fr), "freeze_step_min": _paper_num(get("freeze_step_min")),
                             "freeze_step_mean": _paper_num(get("freeze_step_mean")),
@@ -675,7 +683,10 @@ def table_stability(runs: list[Run], paper: dict | None = None) -> Table:
                  "the task. Its agreement with new labels: how often the reward before the last update before the freeze "
                  "ordered that round's labelled pairs as the labeller did (labels it had not trained on; chance is "
                  "50%, the ceiling the labeller's own agreement with the task), per run; it needs no privileged "
-                 "progress.")
+                 "progress. Critic loss after the freeze: per run the largest SAC critic loss (metrics.jsonl "
+                 "critic_loss) over the evaluations after the freeze, min to max over runs; with the reward fixed, "
+                 "a loss that grows there is the critic failing to settle on it (docs/study.md, 'The critic after "
+                 "the freeze').")
     if paper is not None:
         notes.append(PAPER_SHORT + " The paper's C5 row: all 15 frozen runs end at 92-100% success.")
     return Table("stability", "Stability stopping: runs whose reward model froze, the freeze step (env steps) and "

@@ -187,6 +187,9 @@ def own_runs(root):
                     "frozen_acc": ([e["new_labels"]["acc"] for e in events
                                     if e.get("event") == "reward_update" and e["env_steps"] <= freeze[0]
                                     and "new_labels" in e] or [None])[-1] if freeze else None,
+                    # the largest critic loss over the evaluations after the freeze
+                    "critic_after": max([m["critic_loss"] for m in metrics if m["frozen"] and "critic_loss" in m]
+                                        or [None], key=lambda x: -1 if x is None else x) if freeze else None,
                     "n_metrics": len(metrics)})
     return out
 
@@ -433,7 +436,7 @@ def test_features_and_stability_cells(runs_root, tables_out):
     header, rows, _ = md_table(text, "Stability stopping")
     assert header == ["config", "task", "source", "froze / runs", "freeze step min", "mean", "max",
                       "dip right after the freeze", "final success of frozen runs (%)", "frozen reward's r with progress",
-                      "frozen reward's agreement with new labels (%)"]
+                      "frozen reward's agreement with new labels (%)", "critic loss after the freeze, max"]
     stab = [o for o in own if o["config"].get("stability") is True or o["freeze"] is not None]
     assert {r[0] for r in rows if r[2] == "ours"} == {o["label"] for o in stab} | {"C4"}
 
@@ -447,7 +450,7 @@ def test_features_and_stability_cells(runs_root, tables_out):
             assert row[5] == (k(get("freeze_step_mean")["value"]) if get("freeze_step_mean") else "n/p")
             if row[0] == "C5":
                 assert row[7] == "11 / 15" and row[8] == "92-100"
-            assert row[9] == row[10] == "n/p"
+            assert row[9] == row[10] == row[11] == "n/p"
             continue
         g = [o for o in stab if o["label"] == row[0] and (row[1] == "all tasks" or o["env"] == row[1])]
         if not g:
@@ -466,8 +469,11 @@ def test_features_and_stability_cells(runs_root, tables_out):
         accs = [100 * o["frozen_acc"] for o in g if o["frozen_acc"] is not None]
         assert row[10] == ("-" if not accs else f"{accs[0]:.0f}" if len(accs) == 1 else
                            f"{min(accs):.0f}-{max(accs):.0f}")
+        cl = [o["critic_after"] for o in g if o["critic_after"] is not None]
+        assert row[11] == ("-" if not cl else f"{cl[0]:.1f}" if len(cl) == 1 else f"{min(cl):.1f} to {max(cl):.1f}")
     assert any(o["frozen_r"] is not None for o in stab)       # the cell is tested on a real value
     assert any(o["frozen_acc"] is not None for o in stab)
+    assert any(o["critic_after"] is not None for o in stab)
     assert any(o["freeze"] is not None for o in stab)                   # the permissive C5 froze
     # the paper's row of a preset follows our rows of it (and of its variants)
     i = next(i for i, r in enumerate(rows) if r[0] == "C5" and r[2] == "paper")
