@@ -220,7 +220,7 @@ class Run:
         """The changes of the paper's method beyond it that the run makes ('freeze guard 0.55':
         ``--freeze-guard``; 'noise-aware loss 0.35': ``--reward-label-noise``; "freeze at 700 labels' worth":
         ``--freeze-min-worth``; 'early stop 0.651': a ``--reward-early-stop`` other than the paper's
-        0.97), or None; such runs
+        0.97; 'pessimism 1': ``--reward-pessimism``), or None; such runs
         are never pooled with the paper's configuration."""
         if self.privileged:
             return None
@@ -237,6 +237,9 @@ class Run:
         stop = _number(self.config.get("reward_early_stop"))
         if stop is not None and stop != 0.97:      # the paper's round stop is at train accuracy 0.97
             parts.append(f"early stop {stop:g}")
+        k = _number(self.config.get("reward_pessimism"))
+        if k:
+            parts.append(f"pessimism {k:g}")
         return ", ".join(parts) or None
 
     # -- what the run says

@@ -580,6 +580,37 @@ def test_reward_label_noise_flag_reaches_the_loss_and_the_config(tmp_path):
     assert trained and all(np.isfinite(e["reward_train"]["loss"]) for e in trained)
 
 
+def test_reward_pessimism_reaches_the_reward_sac_is_given(tmp_path):
+    """--reward-pessimism K (beyond the paper, off by default): the ensemble's setting through the
+    loop, recorded in config.json and named by the analysis as a variant; the buffer's rewards after
+    a round are the ensemble's pessimistic reward of their images; refused without the anchors'
+    centring, for the privileged reward, and below 0."""
+    assert rapid.parse_args(["--config", "C5"]).reward_pessimism == 0.0
+    for bad in (["--reward-pessimism", "-1"], ["--reward-pessimism", "nan"],
+                ["--reward-pessimism", "1", "--reward-centre", "none"],
+                ["--reward-pessimism", "1", "--reward", "privileged"]):
+        with pytest.raises(SystemExit):
+            rapid.parse_args(["--config", "C5", *bad])
+    run = tmp_path / "run"
+    t = _trainer(TINY + ["--config", "C5", "--num-envs", "2", "--total-steps", "500", "--reward-pessimism", "1.5",
+                         "--no-stability", "--run-dir", str(run)])           # no freeze: the images stay
+    assert t.ensemble.pessimism == 1.5 and t.scorer.pessimism == 1.5
+    t.train()
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["reward_pessimism"] == 1.5 and cfg["reward_centre"] == "anchors"
+    n = t.buffer.size
+    with torch.no_grad():
+        m = t.ensemble.member_rewards(t.buffer.images[:n])
+        want = t.ensemble._centred(m.mean(0) - 1.5 * t.ensemble.spread(m))
+    assert t.ensemble.rounds_trained >= 2 and float(t.ensemble.spread(m).mean()) > 0
+    torch.testing.assert_close(t.buffer.reward[:n], want, rtol=1e-4, atol=1e-5)
+    t.env.close(), t.eval_env.close()
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "analysis"))
+    import rundata
+    (loaded,) = rundata.load_runs([tmp_path])
+    assert "pessimism 1.5" in (loaded.variant or "")
+
+
 @pytest.mark.parametrize("flags, eps", [
     (["--oracle-like", "gemma-3-12b"], 0.349),
     (["--oracle-like", "gemma-3-12b", "--prompt", "two"], 0.291),

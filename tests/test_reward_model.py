@@ -429,3 +429,53 @@ def test_compiled_adam_step_trains_like_the_plain_one(device, monkeypatch):
     assert not any(g["foreach"] for g in plain.opt.param_groups)
     compiled.load_state_dict(plain.state_dict())
     assert all(g["foreach"] for g in compiled.opt.param_groups)
+
+
+def test_pessimism_is_the_mean_less_k_times_the_centred_spread():
+    """--reward-pessimism K: after centre_on the reward is the members' mean less K times their
+    std with each member centred on the reference frames (by hand from member_rewards); centring,
+    scaling and clipping then act on that reward; before any centre_on it is the plain mean; an
+    inference copy and a saved state carry K; a negative K is refused."""
+    rng = np.random.default_rng(0)
+    ref = rng.integers(0, 256, (16, 128, 128, 3), dtype=np.uint8)
+    imgs = rng.integers(0, 256, (6, 128, 128, 3), dtype=np.uint8)
+    plain, pess = RewardEnsemble(3, 128, seed=0, output="linear"), RewardEnsemble(3, 128, seed=0, output="linear",
+                                                                                  pessimism=2.0)
+    a, b, y = _brightness_pairs(128, np.random.default_rng(1))
+    pess.train_round(a, b, y, epochs=5, batch_size=32, rng=np.random.default_rng(0))   # members that now differ
+    imgs = np.concatenate([a[:3], b[:3]])                   # frames like the taught ones, scored apart
+    plain.copy_weights_from(pess)
+    plain.pessimism = 0.0
+    pess_members = pess.member_rewards(imgs)
+    torch.testing.assert_close(pess.reward(imgs), pess_members.mean(0))          # no offsets yet: the mean
+    pess.centre_on(ref)
+    m, mref = pess.member_rewards(imgs).double(), pess.member_rewards(ref).double()
+    own = mref.mean(1, keepdim=True)                         # each member's mean on the reference frames
+    spread = (m - own).std(0, unbiased=False)
+    raw = m.mean(0) - 2.0 * spread
+    ref_raw = mref.mean(0) - 2.0 * (mref - own).std(0, unbiased=False)
+    assert pess.offset == pytest.approx(float(ref_raw.mean()), rel=1e-5)
+    torch.testing.assert_close(pess.reward(imgs).double(), raw - ref_raw.mean(), rtol=1e-4, atol=1e-6)
+    assert float(spread.min()) > 1e-3                        # the penalty acts on every frame
+    # against K = 0 with the same weights, a frame gains what the reference frames' mean spread
+    # was and loses its own: pess - plain = -K (spread - mean reference spread)
+    pess.scale_on(ref)
+    assert float(pess.reward(ref).double().std(unbiased=False)) == pytest.approx(1.0, rel=1e-4)
+    lo, hi = pess.clip_on(ref)
+    r = pess.reward(imgs)
+    assert float(r.min()) >= lo - 1e-6 and float(r.max()) <= hi + 1e-6
+    assert pess.reward(imgs, centred=False).numpy() == pytest.approx(m.mean(0).numpy(), rel=1e-5)  # stability's view
+    plain.centre_on(ref)                                     # K = 0: the mean less the offset, as before
+    torch.testing.assert_close(plain.reward(imgs).double(),
+                               plain.member_rewards(imgs).double().mean(0) - plain.offset, rtol=1e-5, atol=1e-6)
+    ref_spread = (mref - own).std(0, unbiased=False).mean()
+    torch.testing.assert_close(raw - ref_raw.mean() - (plain.reward(imgs).double()),
+                               -2.0 * (spread - ref_spread), rtol=1e-4, atol=1e-6)
+    copy_ = pess.inference_copy()
+    torch.testing.assert_close(copy_.reward(imgs), pess.reward(imgs))
+    other = RewardEnsemble(3, 128, seed=1, output="linear")
+    other.load_state_dict(pess.state_dict())
+    assert other.pessimism == 2.0
+    torch.testing.assert_close(other.reward(imgs), pess.reward(imgs))
+    with pytest.raises(ValueError):
+        RewardEnsemble(3, 128, pessimism=-1.0)

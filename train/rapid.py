@@ -174,7 +174,8 @@ class Trainer:
         self.agent = SAC(obs_dim, act_dim, sac_config_from_args(args), self.device, speed=self.speed,
                          stream_priority=self.streams.high)
         self.ensemble = RewardEnsemble(3, IMAGE_SIZE, lr=args.reward_lr, device=self.device, output=args.reward_output,
-                                       speed=self.speed, label_noise=args.reward_label_noise)
+                                       speed=self.speed, label_noise=args.reward_label_noise,
+                                       pessimism=args.reward_pessimism)
         self.buffer = ReplayBuffer(args.replay_capacity, obs_dim, act_dim,
                                    image_shape=(IMAGE_SIZE, IMAGE_SIZE, 3) if self.uses_images else None,
                                    device=self.device)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pathlib
 import sys
 
@@ -31,7 +32,7 @@ ADVANCED = frozenset({
     "oracle_beta", "oracle_skip", "oracle_latency", "vlm_timeout", "vlm_retries", "vlm_backoff", "vlm_max_wait",
     "vlm_breaker", "vlm_max_tokens", "vlm_label_tokens", "vlm_temperature", "vlm_price_prompt",
     "vlm_price_completion", "vlm_app_url", "vlm_app_name", "stage_transitions", "freeze_guard_rounds",
-    "reward_label_noise", "freeze_min_worth"})
+    "reward_label_noise", "freeze_min_worth", "reward_pessimism"})
 
 
 def label_noise(text: str) -> float | str:
@@ -139,6 +140,12 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
                         "benchmark; 'auto': the oracle's own flip rate (--oracle-like, --oracle-mistake), or 1 - the "
                         "published accuracy of --vlm-model for --prompt; 0 (default): the paper's plain Bradley-Terry loss")
 
+    g.add_argument("--reward-pessimism", type=float, default=0.0, metavar="K",
+                   help="beyond the paper: SAC's reward is the members' mean less K times their disagreement "
+                        "(their std, each member centred on the anchors), so that frames unlike the labelled ones, "
+                        "where the members part, pay less; needs --reward-centre anchors (in the presets); "
+                        "0 (default): the paper's mean")
+
     g = p.add_argument_group("stability stopping (component 3)")
     g.add_argument("--stability", action=argparse.BooleanOptionalAction, default=False,
                    help="freeze the reward model (no more queries) once its predictions on fixed anchors are stable")
@@ -226,7 +233,8 @@ def _check_guard(parser: argparse.ArgumentParser, args: argparse.Namespace) -> a
     """``--freeze-guard`` needs the stability check it guards, an agreement in (0, 1] and >= 1 round;
     ``--reward-label-noise auto`` is resolved to the labeller's rate (``resolve_label_noise``);
     ``--freeze-min-worth`` needs the stability check too, and gets the labeller's flip rate
-    (``freeze_flip_rate``, recorded in config.json)."""
+    (``freeze_flip_rate``, recorded in config.json); ``--reward-pessimism`` needs the learned reward
+    centred on the anchors."""
     if getattr(args, "reward_label_noise", 0.0) == "auto":
         try:
             args.reward_label_noise = resolve_label_noise(args)
@@ -247,6 +255,15 @@ def _check_guard(parser: argparse.ArgumentParser, args: argparse.Namespace) -> a
                              "published accuracy; give it as --reward-label-noise EPS (1 - its accuracy from "
                              "`python train/vlm_benchmark.py run`)")
             args.freeze_flip_rate = float(args.reward_label_noise)
+    k = getattr(args, "reward_pessimism", 0.0)
+    if k:
+        if not (k > 0 and math.isfinite(k)):
+            parser.error(f"--reward-pessimism is a number of standard deviations >= 0, got {k}")
+        if getattr(args, "reward_centre", "none") != "anchors":
+            parser.error("--reward-pessimism needs --reward-centre anchors (the presets' setting): the members' "
+                         "disagreement is read with each member centred on the anchors")
+        if getattr(args, "reward", "learned") != "learned":
+            parser.error("--reward-pessimism acts on the learned reward; --reward privileged has none")
     guard = getattr(args, "freeze_guard", None)
     if guard is not None:
         if not args.stability:

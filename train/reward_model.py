@@ -107,6 +107,14 @@ def bradley_terry_loss(r_a: torch.Tensor, r_b: torch.Tensor, labels: torch.Tenso
     return -(y * log_pb + (1 - y) * log_pa).mean()
 
 
+def check_pessimism(k: float) -> float:
+    """``pessimism`` is a count of the members' standard deviations, >= 0 and finite."""
+    k = float(k)
+    if not (k >= 0.0 and math.isfinite(k)):
+        raise ValueError(f"pessimism is a number of standard deviations >= 0, got {k}")
+    return k
+
+
 def check_label_noise(eps: float) -> float:
     """``label_noise`` must be in [0, 0.5): at 0.5 a label carries no information."""
     eps = float(eps)
@@ -228,16 +236,22 @@ class RewardEnsemble:
 
     def __init__(self, n_members: int = 3, image_size: int = 128, lr: float = 3e-4,
                  device: torch.device | str = "cpu", seed: int | None = None, output: str = "tanh",
-                 speed: SpeedConfig | None = None, label_noise: float = 0.0, **speed_fields):
+                 speed: SpeedConfig | None = None, label_noise: float = 0.0, pessimism: float = 0.0,
+                 **speed_fields):
         """``speed``: how the model runs (train/fast.py; default the device's measured best),
         ``speed_fields`` overriding its fields (``cuda_graphs``, ``reward_convs``, ``reward_bf16``,
         ``reward_bf16_training``, ``reward_channels_last``, ``reward_fused_inference``,
         ``reward_first_layer_channels``, ``compile``, ``compile_optimizer``, ``compile_backend``).
         ``label_noise``: the labeller's flip rate the training loss allows for (see
-        ``bradley_terry_loss``); 0, the default, is the paper's plain Bradley-Terry loss."""
+        ``bradley_terry_loss``); 0, the default, is the paper's plain Bradley-Terry loss.
+        ``pessimism`` k >= 0 (beyond the paper): the reward SAC is given (``reward``) is the members'
+        mean less k times their disagreement (``spread``), so that frames the members score apart,
+        unlike those they were taught on, pay less; it needs ``centre_on`` (the members' own
+        offsets) before it applies. 0, the default, is the paper's mean."""
         self.device = torch.device(device)
         # the labeller's flip rate the loss allows for (``bradley_terry_loss``); 0 = the paper's loss
         self.label_noise = check_label_noise(label_noise)
+        self.pessimism = check_pessimism(pessimism)
         if output not in ("tanh", "linear"):
             raise ValueError(f"output must be 'tanh' (bounded, the paper's) or 'linear', got {output!r}")
         self.speed = speed = fast.resolve(self.device, speed, speed_fields)
@@ -322,10 +336,19 @@ class RewardEnsemble:
         return torch.cat(out, dim=1)
 
     def reward(self, images, batch_size: int = 256, centred: bool = True) -> torch.Tensor:
-        """Ensemble-mean reward (B,) for uint8 images (B, H, W, 3), less ``offset`` and times
+        """Ensemble-mean reward (B,) for uint8 images (B, H, W, 3), less ``pessimism`` times the
+        members' ``spread`` (once ``centre_on`` has set their offsets), less ``offset`` and times
         ``scale``, clamped to ``clip`` (unless not ``centred``: the head's raw mean)."""
-        r = self.member_rewards(images, batch_size).mean(0)
-        return self._centred(r) if centred else r
+        m = self.member_rewards(images, batch_size)
+        return self._centred(self._pessimistic(m)) if centred else m.mean(0)
+
+    def _pessimistic(self, member_rewards: torch.Tensor) -> torch.Tensor:
+        """The members' mean less ``pessimism`` x ``spread`` (the plain mean at 0, or before the
+        first ``centre_on``: without the members' offsets their constants would read as spread)."""
+        r = member_rewards.mean(0)
+        if self.pessimism and self.member_offsets is not None:
+            r = r - self.pessimism * self.spread(member_rewards)
+        return r
 
     def _centred(self, r: torch.Tensor) -> torch.Tensor:
         """The head's ensemble mean less ``offset``, times ``scale``, clamped to ``clip``."""
@@ -352,9 +375,10 @@ class RewardEnsemble:
         if not len(images):
             self.offset, self.member_offsets = 0.0, None
             return 0.0
-        means = self.member_rewards(images, batch_size).double().mean(1)
+        m = self.member_rewards(images, batch_size)
+        means = m.double().mean(1)
         self.member_offsets = means.float()
-        self.offset = float(means.mean())
+        self.offset = float(self._pessimistic(m).double().mean()) if self.pessimism else float(means.mean())
         return self.offset
 
     def scale_on(self, images, batch_size: int = 256) -> float:
@@ -363,7 +387,7 @@ class RewardEnsemble:
         if len(images) < 2:
             self.scale = 1.0
             return 1.0
-        r = self.member_rewards(images, batch_size).double().mean(0)
+        r = self._pessimistic(self.member_rewards(images, batch_size)).double()
         std = float(r.std(unbiased=False))
         self.scale = 1.0 / std if std > 1e-6 else 1.0
         return self.scale
@@ -376,7 +400,7 @@ class RewardEnsemble:
         self.clip = None
         if not len(images):
             return None
-        r = self._centred(self.member_rewards(images, batch_size).mean(0))
+        r = self._centred(self._pessimistic(self.member_rewards(images, batch_size)))
         self.clip = (float(r.min()), float(r.max()))
         return self.clip
 
@@ -466,7 +490,7 @@ class RewardEnsemble:
         and ``features`` work; it cannot train). ``copy_weights_from`` refreshes it."""
         c = object.__new__(RewardEnsemble)
         for k in ("device", "bf16_inference", "bf16_training", "n_members", "image_size", "channels_last", "offset",
-                  "member_offsets", "scale", "clip"):
+                  "member_offsets", "scale", "clip", "pessimism"):
             setattr(c, k, getattr(self, k))
         c.net = copy.deepcopy(self.net).eval()
         for p_ in c.net.parameters():
@@ -481,6 +505,7 @@ class RewardEnsemble:
         self.member_offsets = other.member_offsets
         self.scale = other.scale
         self.clip = other.clip
+        self.pessimism = other.pessimism
 
     @torch.no_grad()
     def accuracy(self, images_a, images_b, labels) -> float:
@@ -498,7 +523,7 @@ class RewardEnsemble:
         return {"net": self.net.state_dict(), "opt": self.opt.state_dict(),
                 "rounds_trained": self.rounds_trained, "output": self.net.output, "offset": self.offset,
                 "member_offsets": None if self.member_offsets is None else self.member_offsets.cpu(),
-                "scale": self.scale, "clip": self.clip}
+                "scale": self.scale, "clip": self.clip, "pessimism": self.pessimism}
 
     def load_state_dict(self, state: dict) -> None:
         if "members" in state:
@@ -512,6 +537,8 @@ class RewardEnsemble:
         self.rounds_trained = int(state["rounds_trained"])
         self.offset = float(state.get("offset", 0.0))
         self.scale = float(state.get("scale", 1.0))
+        # the reward the run gave SAC: the state's own pessimism (an audit scores as the run did)
+        self.pessimism = check_pessimism(state.get("pessimism", 0.0))
         clip = state.get("clip")
         self.clip = None if clip is None else (float(clip[0]), float(clip[1]))
         mo = state.get("member_offsets")
