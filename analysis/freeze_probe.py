@@ -85,6 +85,26 @@ def _base(variant: str) -> str:
     return variant
 
 
+def pessimistic_readout(model: RewardEnsemble, anchors, frames, progress, k: float, clear, hard) -> dict:
+    """The round's reward as ``--reward-pessimism k`` gives it to SAC, read on a scoring copy (the
+    model, its offsets and the stability monitor's view stay as they are): centred on the anchors,
+    the members' mean less k x ``RewardEnsemble.spread``. Its Pearson r and Spearman rho with
+    progress over the frames, its accuracy on the held-out clear and hard pairs, and
+    ``spread_ratio``: the members' mean spread over the frames over the std of their mean reward
+    there (the penalty's size against the reward's own variation; 1/k of it moves a frame by one
+    std)."""
+    c = model.inference_copy()
+    c.pessimism = float(k)
+    c.centre_on(anchors)
+    m = c.member_rewards(frames)
+    scores = c.reward(frames).double().cpu().numpy()
+    rho = spearman(scores, progress)
+    return {"pessimism": float(k), "progress_r_pess": round(float(np.corrcoef(scores, progress)[0, 1]), 4),
+            "progress_rho_pess": None if rho is None else round(rho, 4),
+            "clear_acc_pess": round(float(c.accuracy(*clear)), 4), "hard_acc_pess": round(float(c.accuracy(*hard)), 4),
+            "spread_ratio": round(float(c.spread(m).mean() / m.mean(0).std().clamp_min(1e-12)), 4)}
+
+
 def fresh_pairs(n: int, rounds: int, pairs: int, rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
     """``--sampling fresh``: ``rounds`` rounds of ``pairs`` pairs over frames 0..n-1, no frame in
     two pairs (nor twice in one); ValueError when the frames are too few."""
@@ -127,9 +147,16 @@ def main(argv=None) -> list[dict]:
                    help="the rollout kinds the envs cycle through (comma-separated: expert, noisyW = the expert "
                         "plus noise of std W, random); e.g. 'random' for frames like a run's seed phase, where "
                         "nothing is done on purpose")
+    p.add_argument("--pessimism", type=float, default=None, metavar="K",
+                   help="also read each round's reward as --reward-pessimism K gives it to SAC (the members' mean "
+                        "less K x their std, each member centred on the anchors): its r, rank correlation and "
+                        "held-out accuracies (*_pess), and the members' mean std over the frames against the "
+                        "mean reward's std (spread_ratio); training is unchanged")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
+    if a.pessimism is not None and not a.pessimism > 0:
+        p.error(f"--pessimism is a number of standard deviations > 0, got {a.pessimism}")
     known = {*VARIANTS, "image-noise", "boltzmann"}
     unknown = {v for v in a.variants.split(",") if _base(v) not in known}
     unknown |= {v for v in a.variants.split(",") if _base(v) != v and not VARIANTS.get(_base(v), {}).get("mistake")}
@@ -252,6 +279,9 @@ def main(argv=None) -> list[dict]:
                                                           progress)[0, 1]), 4),
                    "progress_rho": None if (rho := spearman(scores, progress)) is None else round(rho, 4),
                    "train_s": round(time.time() - t1, 2), "frozen": freeze is not None}
+            if a.pessimism is not None:
+                row.update(pessimistic_readout(model, anchors, frames, progress, a.pessimism,
+                                               (frames[ta], frames[tb], tl), (frames[ha], frames[hb], hl)))
             rows.append(row)
             print(json.dumps(row), flush=True)
             if out:

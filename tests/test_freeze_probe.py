@@ -109,3 +109,34 @@ def test_fresh_pairs_use_every_frame_once():
         freeze_probe.main(["--num-envs", "2", "--episodes", "1", "--frame-every", "10", "--rounds", "500",
                            "--pairs", "40", "--variants", "noiseless", "--rollouts", "random,expert",
                            "--sampling", "fresh"])
+
+
+def test_pessimistic_readout_leaves_training_alone(tmp_path):
+    """--pessimism K reads each round's reward as --reward-pessimism K would give it (on a copy):
+    the rows without it are the same numbers, the *_pess columns are there, and the readout itself
+    equals the ensemble's own pessimistic reward computed by hand."""
+    base = ["--num-envs", "2", "--episodes", "1", "--frame-every", "10", "--rounds", "2", "--pairs", "8",
+            "--held-out", "40", "--anchors", "32", "--variants", "gemma-one", "--reward-output", "linear"]
+    plain = freeze_probe.main(base)
+    pess = freeze_probe.main(base + ["--pessimism", "1"])
+    shared = [k for k in plain[0] if k != "train_s"]
+    assert [[r[k] for k in shared] for r in pess] == [[r[k] for k in shared] for r in plain]
+    for r in pess:
+        assert r["pessimism"] == 1.0 and -1 <= r["progress_r_pess"] <= 1 and r["spread_ratio"] > 0
+        assert 0 <= r["clear_acc_pess"] <= 1 and 0 <= r["hard_acc_pess"] <= 1
+    with pytest.raises(SystemExit):
+        freeze_probe.main(base + ["--pessimism", "0"])
+    import numpy as np
+    from reward_model import RewardEnsemble
+    rng = np.random.default_rng(0)
+    anchors = rng.integers(0, 256, (8, 128, 128, 3), dtype=np.uint8)
+    frames = rng.integers(0, 256, (12, 128, 128, 3), dtype=np.uint8)
+    progress = rng.uniform(size=12)
+    model = RewardEnsemble(3, 128, seed=0, output="linear")
+    out = freeze_probe.pessimistic_readout(model, anchors, frames, progress, 2.0,
+                                           (frames[:3], frames[3:6], np.array([0, 1, 1])),
+                                           (frames[6:9], frames[9:], np.array([1, 0, 1])))
+    m, off = model.member_rewards(frames).double(), model.member_rewards(anchors).double().mean(1, keepdim=True)
+    score = (m.mean(0) - 2.0 * (m - off).std(0, unbiased=False)).numpy()
+    assert out["progress_r_pess"] == pytest.approx(float(np.corrcoef(score, progress)[0, 1]), abs=2e-4)
+    assert model.pessimism == 0.0 and model.member_offsets is None       # the model itself untouched
