@@ -308,6 +308,9 @@ def test_reward_scale_unit_and_clip_labelled_through_the_loop(tmp_path):
     assert float(trainer.buffer.reward[idx].min()) >= lo - 1e-5 and float(trainer.buffer.reward[idx].max()) <= hi + 1e-5
     metrics = _jsonl(run / "metrics.jsonl")
     assert all(m["reward_recent_max"] <= hi + 1e-4 and m["reward_recent_mean"] <= m["reward_recent_max"] for m in metrics)
+    # every evaluation after the first labelling says where the critics' TD error lies (td_profile)
+    assert metrics and all(m["td_mse"] >= 0 and 0 < m["td_top_share"] <= 1 for m in metrics)
+    assert all(m["td_reward_corr"] is None or -1 <= m["td_reward_corr"] <= 1 for m in metrics)
     config = json.loads((run / "config.json").read_text())
     assert (config["reward_scale"], config["reward_clip"]) == ("unit", "labelled")
     resumed = _trainer(["--resume", str(run)])

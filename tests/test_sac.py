@@ -64,6 +64,38 @@ def test_target_critic_updates_every_second_step():
     assert agent.critic_updates == 0
 
 
+def test_td_profile_by_hand():
+    """td_profile: the per-transition squared TD error (mean over the twin critics) of the batch,
+    its mean (half the critic loss on the same noise), the share of the worst 1 %, and the r of the
+    absolute error with the reward's distance from its mean; its generator leaves the global random
+    stream alone."""
+    agent = SAC(4, 2, SACConfig(hidden=32, batch_size=16))
+    g = torch.Generator().manual_seed(0)
+    n = 400
+    batch = {"obs": torch.randn(n, 4, generator=g), "action": torch.rand(n, 2, generator=g) * 2 - 1,
+             "reward": torch.randn(n, generator=g), "next_obs": torch.randn(n, 4, generator=g),
+             "terminated": (torch.rand(n, generator=g) < 0.1).float()}
+    batch["reward"][:3] += 40.0                                  # three transitions with extreme rewards
+    state = torch.get_rng_state()
+    out = agent.td_profile(batch, torch.Generator().manual_seed(5))
+    assert torch.equal(torch.get_rng_state(), state)             # the training's stream is untouched
+    noise = torch.randn(n, 2, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        loss, _ = agent._critic_loss(batch["obs"], batch["action"], batch["reward"], batch["next_obs"],
+                                     batch["terminated"], noise)
+        nxt, logp, _ = agent.actor(batch["next_obs"], noise)
+        tv = agent.critic_target(batch["next_obs"], nxt).min(0).values - agent.log_alpha.exp() * logp
+        target = batch["reward"] + agent.cfg.discount * (1 - batch["terminated"]) * tv
+        err2 = (agent.critic(batch["obs"], batch["action"]) - target).square().mean(0)
+    assert float(out["td_mse"]) == pytest.approx(float(err2.mean()), rel=1e-5)
+    assert float(out["td_mse"]) == pytest.approx(float(loss) / 2, rel=1e-5)
+    assert float(out["td_top_share"]) == pytest.approx(float(err2.sort(descending=True).values[:4].sum() / err2.sum()),
+                                                       rel=1e-5)                 # 1 % of 400 = the worst 4
+    assert float(out["td_top_share"]) > 0.5                       # the three extreme rewards carry the error
+    dev = (batch["reward"] - batch["reward"].mean()).abs().double()
+    assert float(out["td_reward_corr"]) == pytest.approx(float(np.corrcoef(err2.sqrt().double(), dev)[0, 1]), abs=1e-6)
+
+
 def test_sac_learns_a_bandit():
     """One-step task: reward -(a - target)^2, terminated, so Q needs no bootstrap."""
     torch.manual_seed(0)

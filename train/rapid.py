@@ -59,6 +59,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import pathlib
 import signal
@@ -84,6 +85,7 @@ from sac import (SAC, EpisodeClock, Evaluation,  # noqa: E402
                  take_rows)
 
 SCHEDULE_EVENTS = 5   # the first scheduled SAC iterations each get a line in events.jsonl
+TD_SAMPLE = 4096      # replay transitions an evaluation's td_profile reads (SAC's TD error, where it lies)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -200,6 +202,9 @@ class Trainer:
         self.rounds_done = 0          # label rounds finished (their labels are in the dataset)
         self.pairs_asked = 0          # pairs of finished rounds (counts towards --max-feedback)
         self.labeled_once = False     # first labelling done: SAC updates run
+        # draws the diagnostic replay samples of the evaluations (``td_profile``): the training's
+        # random streams stay as they would be without them
+        self.diag_gen = torch.Generator(device=self.device).manual_seed(args.seed + 7_919)
         self.frozen = False
         self.freeze_step = None
         self.next_query = args.seed_steps
@@ -691,7 +696,13 @@ class Trainer:
         # policy drives far above the labelled frames' range shows here first
         recent = self.buffer.reward[self.buffer.recent_indices(min(a.eval_every, len(self.buffer)))]
         reward_info = {} if not len(recent) else {"reward_recent_mean": recent.mean(), "reward_recent_max": recent.max()}
-        return {"eval": ev, "record": rec, "sac_info": sac_info, "reward_info": reward_info}
+        # where the critics' error lies (SAC's ``td_profile`` on a replay sample of its own): a loss
+        # carried by a few transitions with extreme rewards reads otherwise than one spread evenly
+        td_info = {}
+        if self.labeled_once and len(self.buffer) >= a.batch_size:
+            self.agent.join_updates()
+            td_info = self.agent.td_profile(self.buffer.sample(TD_SAMPLE, generator=self.diag_gen), self.diag_gen)
+        return {"eval": ev, "record": rec, "sac_info": sac_info, "reward_info": reward_info, "td_info": td_info}
 
     def advance_eval(self) -> dict | None:
         """One env step of the evaluation in flight; its record once it is done."""
@@ -711,7 +722,8 @@ class Trainer:
             ev = job["eval"].run()
         sac_info = {k: round(float(v), 5) for k, v in job["sac_info"].items()}   # reads the device: here only
         reward_info = {k: round(float(v), 5) for k, v in job.get("reward_info", {}).items()}
-        rec = dict(job["record"], **ev, **sac_info, **reward_info)
+        td_info = {k: None if math.isnan(float(v)) else round(float(v), 5) for k, v in job.get("td_info", {}).items()}
+        rec = dict(job["record"], **ev, **sac_info, **reward_info, **td_info)
         step = rec["env_steps"]
         self.run.append_jsonl("metrics.jsonl", rec)
         self.logger.scalars(step, {f"eval/{k}": v for k, v in ev.items()})

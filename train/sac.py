@@ -322,15 +322,42 @@ class SAC:
     # The two loss computations are pure functions of the batch and the noise, so that on CUDA
     # they can be compiled (``compile=True``: torch.compile fuses their elementwise work, forward
     # and backward); the optimiser steps stay outside them.
-    def _critic_loss(self, obs, action, reward, next_obs, terminated, noise):
-        """Soft Bellman error of both critics against the min of the twin targets."""
+    def _q_and_target(self, obs, action, reward, next_obs, terminated, noise):
+        """Both critics' Q (2, B) and the soft Bellman target (B,): the min of the twin targets at
+        the policy's next action, less the temperature's share of its log-probability."""
         c = self.cfg
         with torch.no_grad():
             next_action, next_logp, _ = self.actor(next_obs, noise)
             target_v = self.critic_target(next_obs, next_action).min(0).values - self.log_alpha.exp() * next_logp
             target_q = reward + c.discount * (1.0 - terminated.float()) * target_v
-        q = self.critic(obs, action)                                 # (2, B)
+        return self.critic(obs, action), target_q
+
+    def _critic_loss(self, obs, action, reward, next_obs, terminated, noise):
+        """Soft Bellman error of both critics against the min of the twin targets."""
+        q, target_q = self._q_and_target(obs, action, reward, next_obs, terminated, noise)
         return (q - target_q).square().mean(1).sum(), q[0].detach().mean()   # MSE of Q1 + MSE of Q2
+
+    @torch.no_grad()
+    def td_profile(self, batch: dict, generator: torch.Generator | None = None, top: float = 0.01) -> dict:
+        """Where the critics' error lies on ``batch`` (a replay sample; no update, no host sync:
+        0-d device tensors). Per transition the squared TD error, the mean over the two critics;
+        ``td_mse`` its mean (half the ``critic_loss`` of an update's batch), ``td_top_share`` the
+        share of it that the worst ``top`` of the transitions hold (1 % of 4,096: ~0.01 when the
+        error is spread evenly, near 1 when a few transitions carry it), ``td_reward_corr`` the
+        Pearson r of the absolute TD error with the reward's distance from the batch's mean reward
+        (near 0 when the error is not where the rewards are extreme; NaN for a constant side).
+        ``generator`` draws the next-action noise, so that a diagnostic leaves the training's
+        random stream alone."""
+        obs = batch["obs"]
+        noise = torch.randn(obs.shape[0], self.act_dim, device=obs.device, generator=generator)
+        q, target_q = self._q_and_target(obs, batch["action"], batch["reward"], batch["next_obs"],
+                                         batch["terminated"], noise)
+        err2 = (q - target_q).square().mean(0)
+        k = max(1, int(round(top * err2.numel())))
+        total = err2.sum()
+        dev = (batch["reward"] - batch["reward"].mean()).abs()
+        return {"td_mse": err2.mean(), "td_top_share": err2.topk(k).values.sum() / total.clamp_min(1e-30),
+                "td_reward_corr": common.pearson(err2.sqrt(), dev)}
 
     def _actor_losses(self, obs, noise):
         """Actor loss (critic weights as constants) and temperature loss; they share no
