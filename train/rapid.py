@@ -849,7 +849,8 @@ class Trainer:
             else:
                 rec = self.evaluate()
         if rec is not None:
-            bar.set_postfix(success=f"{rec['success']:.2f}", labels=rec["labels"], refresh=False)
+            extra = {} if rec.get("reward_recent_mean") is None else {"reward": f"{rec['reward_recent_mean']:.2f}"}
+            bar.set_postfix(success=f"{rec['success']:.2f}", labels=rec["labels"], **extra, refresh=False)
 
     def end(self) -> dict:
         """After the loop: summary.json, the finish event, envs and labeller closed."""
