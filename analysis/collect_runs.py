@@ -50,13 +50,17 @@ def _identity(config: dict | None) -> tuple:
 
 
 def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: bool = False,
-            card: str | None = None, runs_at_once: int | None = None, group_members: int | None = None) -> dict:
+            card: str | None = None, runs_at_once: int | None = None, group_members: int | None = None,
+            runs_on_card: int | None = None) -> dict:
     """Copy the small files of the runs under ``roots`` to ``to``; returns what was done. ``card``:
     the card the runs ran on, written to ``card.json`` beside those whose config.json predates
     ``device_name`` (a run that names another card is an error); ``runs_at_once``: how many runs
     shared that card, for runs whose summary.json does not count it (``card_processes``);
     ``group_members``: how many members of a train/group.py process really stepped together, for
-    members whose summary.json does not count it (``group.members_stepping_mean``)."""
+    members whose summary.json does not count it (``group.members_stepping_mean``); ``runs_on_card``:
+    how many runs shared the card in all, itself included, stated where the recorded processes
+    cannot tell (processes of different sizes: a train/group.py process beside single runs), and
+    read before any count of processes."""
     to = pathlib.Path(to)
     done = {"copied": [], "skipped_incomplete": [], "unchanged": []}
     to_resolved = to.resolve()
@@ -88,10 +92,11 @@ def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: 
         if (group_members is not None and run.config.get("group")
                 and ((run.summary or {}).get("group") or {}).get("members_stepping_mean") is None):
             stated["group_members"] = int(group_members)
+        if runs_on_card is not None:
+            stated["runs_on_card"] = int(runs_on_card)
         if stated:
-            stated["stated"] = ("given to collect_runs.py (--card, --runs-at-once, --group-members) when the run "
-                                "was collected; "
-                                "the run's own files do not record it")
+            stated["stated"] = ("given to collect_runs.py (--card, --runs-at-once, --group-members, --runs-on-card) "
+                                "when the run was collected; the run's own files do not record it, or cannot tell it")
         else:
             stated = None
         same = all((dst / f).exists() and (dst / f).read_bytes() == (src / f).read_bytes() for f in files)
@@ -130,11 +135,17 @@ def main(argv=None) -> dict:
                    help="for members of a train/group.py process whose summary.json does not count the members "
                         "that stepped beside them (group.members_stepping_mean, runs since 2026-12-24b): how many "
                         "did, e.g. 1 when the others failed at once; written to card.json")
+    p.add_argument("--runs-on-card", type=int, default=None,
+                   help="how many runs shared the card in all, the run itself included, where its recorded GPU "
+                        "processes cannot tell (a train/group.py process of two beside two single runs: 4, where "
+                        "the processes, 3, times its group's 2 would say 6); written to card.json, read first")
     args = p.parse_args(argv)
     if args.group_members is not None and args.group_members < 1:
         p.error("--group-members counts the run itself: 1 or more")
+    if args.runs_on_card is not None and args.runs_on_card < 1:
+        p.error("--runs-on-card counts the run itself: 1 or more")
     done = collect(args.roots, pathlib.Path(args.to), args.include_incomplete, args.dry_run, args.card,
-                   args.runs_at_once, args.group_members)
+                   args.runs_at_once, args.group_members, args.runs_on_card)
     verb = "would copy" if args.dry_run else "copied"
     for line in done["copied"]:
         print(f"{verb} {line}")

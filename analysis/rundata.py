@@ -299,7 +299,12 @@ class Run:
         """How many runs shared the run's card (itself included): the GPU processes on it,
         recorded, else as stated in card.json (``collect_runs.py --runs-at-once``), times the
         runs of the run's own process (``group_size``; other processes counted as groups of that
-        size); None when the processes are unknown (a CPU run: None)."""
+        size); None when the processes are unknown (a CPU run: None). A count of runs stated when
+        collected (card.json ``runs_on_card``, ``collect_runs.py --runs-on-card``) comes first: the
+        processes cannot tell a group beside single runs from groups alone."""
+        exact = _number((self.card or {}).get("runs_on_card"))
+        if exact is not None:
+            return int(exact)
         rec = self.card_processes_recorded
         if rec is None:
             stated = _number((self.card or {}).get("processes_max"))

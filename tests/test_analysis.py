@@ -1120,6 +1120,15 @@ def test_collect_runs_states_the_card_of_older_runs(runs_root, tmp_path):
     (to / "a-s0" / "config.json").write_text(json.dumps(dict(conf, group={"size": 3, "index": 0})))
     grouped = rundata.load_run(to / "a-s0")
     assert grouped.group_size == 3 and grouped.runs_on_card == 3
+    # a group beside single runs: the processes (card_processes max 3: the group and two single
+    # runs) times the group's size would say 9; the count stated when collected wins over both
+    collect_runs.main([str(to / "a-s0"), "--to", str(tmp_path / "mixed"), "--runs-on-card", "5"])
+    (tmp_path / "mixed" / "a-s0" / "summary.json").write_text(json.dumps(dict(summ, card_processes={
+        "samples": 12, "max": 3, "mean": 3.0, "every_s": 30})))
+    mixed = rundata.load_run(tmp_path / "mixed" / "a-s0")
+    assert mixed.card_processes_recorded == 3 and mixed.group_size == 3 and mixed.runs_on_card == 5
+    with pytest.raises(SystemExit):
+        collect_runs.main([str(to / "a-s0"), "--to", str(tmp_path / "m2"), "--runs-on-card", "0"])
     # ... whose summary counts who stepped beside it: the others left early (one at once), so it
     # mostly ran alone; the measured share wins over the group's size
     summ = json.loads((to / "a-s0" / "summary.json").read_text())
