@@ -46,7 +46,9 @@ def _identity(config: dict | None) -> tuple:
     holding the same name but other values is another run (a variant beyond the paper, another
     labeller or reward), never overwritten."""
     config = config or {}
-    return tuple(config.get(k) for k in RUN_IDENTITY)
+    # a key newer than a run's config.json reads as its off value: missing, None and 0 are one
+    # (the options added later, --reward-pessimism, --oracle-abstain, are off at 0 or None)
+    return tuple(None if config.get(k) in (None, 0, 0.0) else config.get(k) for k in RUN_IDENTITY)
 
 
 def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: bool = False,

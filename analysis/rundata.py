@@ -507,18 +507,20 @@ class Run:
     def label_flip_rate(self) -> float | None:
         """The rate at which the run's labeller flips an answer at random, where that is known: an
         oracle's (its ``--oracle-like`` preset's rate for the run's prompt, else ``--oracle-mistake``;
-        0 for the noiseless one). None for a VLM (whether its mistakes are random is not known), for
+        0 for the noiseless one), among its answered labels (less under ``--oracle-abstain``). None for a VLM (whether its mistakes are random is not known), for
         an oracle whose mistakes depend on the pair (``--oracle-beta``) and for the privileged bound."""
         c = self.config
         if c.get("reward") == "privileged" or c.get("labeler", "oracle") != "oracle" \
                 or c.get("oracle_beta") not in (None, 0, 0.0):
             return None
-        if c.get("oracle_like"):
-            try:
-                return train_module("labelers").oracle_like_mistake(str(c["oracle_like"]), str(c.get("prompt", "one")))
-            except (ImportError, ValueError):
-                return None
-        return _number(c.get("oracle_mistake")) or 0.0
+        try:
+            lab = train_module("labelers")
+            m = (lab.oracle_like_mistake(str(c["oracle_like"]), str(c.get("prompt", "one"))) if c.get("oracle_like")
+                 else _number(c.get("oracle_mistake")) or 0.0)
+            # among the answered labels, the only ones trained on (--oracle-abstain: some mistakes are -1)
+            return lab.answered_flip_rate(m, _number(c.get("oracle_abstain")) or 0.0)
+        except (ImportError, ValueError):
+            return None
 
     def reward_fit(self) -> dict | None:
         """How the learned reward went over the run, up to its freeze (the whole run without one),
@@ -852,10 +854,14 @@ def labeller_name(config: dict) -> str:
         return PRIVILEGED + (f" + {bonus:g} x success" if bonus else "")
     if config.get("labeler", "oracle") == "vlm":
         return str(config.get("vlm_model", "?"))
+    abstain = _number(config.get("oracle_abstain"))
     if config.get("oracle_like"):
-        return f"oracle-like {config['oracle_like']}"
-    noise = [f"{name} {config[key]}" for key, name in (("oracle_mistake", "mistake"), ("oracle_beta", "beta"),
-                                                         ("oracle_equal", "equal"), ("oracle_skip", "skip"))
+        # --oracle-abstain: a share of the preset's mistakes answered -1, not flipped (another labeller
+        # than the preset's, with the same benchmark accuracy)
+        return f"oracle-like {config['oracle_like']}" + (f" ({abstain:g} of mistakes -1)" if abstain else "")
+    noise = [f"{name} {config[key]}" for key, name in (("oracle_mistake", "mistake"), ("oracle_abstain", "abstain"),
+                                                         ("oracle_beta", "beta"), ("oracle_equal", "equal"),
+                                                         ("oracle_skip", "skip"))
              if config.get(key) not in (None, 0, 0.0)]
     return "oracle" + (f" ({', '.join(noise)})" if noise else "")
 
@@ -875,7 +881,7 @@ def labeller_family(name: str, paper: dict | None = None) -> str | None:
     ('gemma-3-12b'): 'oracle-like NAME' -> NAME; a model id -> the family whose ``model_id`` in
     paper_numbers.json it is; else None."""
     if name.startswith("oracle-like "):
-        return name[len("oracle-like "):]
+        return name[len("oracle-like "):].split(" (")[0]
     for e in (paper or {}).get("entries", []):
         if e.get("table") == "vlm_benchmark" and e.get("model_id") == name:
             return e.get("family")

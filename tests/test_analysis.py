@@ -1075,10 +1075,30 @@ def test_collect_runs_copies_the_small_files_only(runs_root, tmp_path):
     assert t1["labels"] == t2["labels"]
     # another run under a name already taken is refused: another seed, or a variant of the same seed
     cfg = json.loads((to / "a-s1" / "config.json").read_text())
-    for other in (dict(cfg, seed=99), dict(cfg, freeze_guard=0.55), dict(cfg, oracle_equal=0.02)):
+    for other in (dict(cfg, seed=99), dict(cfg, freeze_guard=0.55), dict(cfg, oracle_equal=0.02),
+                  dict(cfg, oracle_abstain=0.5), dict(cfg, reward_pessimism=1.0)):
         (to / "a-s1" / "config.json").write_text(json.dumps(other))
         with pytest.raises(SystemExit, match="another run"):
             collect_runs.main([str(src), "--to", str(to)])
+    # ... but an option newer than the stored run, off in the new one, is the same run
+    (to / "a-s1" / "config.json").write_text(json.dumps({k: v for k, v in cfg.items()
+                                                         if k not in ("oracle_abstain", "reward_pessimism")}))
+    (src / "a-s1" / "config.json").write_text(json.dumps(dict(cfg, oracle_abstain=0.0, reward_pessimism=0.0)))
+    assert collect_runs.main([str(src), "--to", str(to)])["copied"]
+
+
+def test_labeller_with_abstentions_is_named_and_its_flip_rate_is_among_the_answered():
+    base = {"labeler": "oracle", "oracle_like": "gemma-3-12b", "prompt": "one", "config": "C5"}
+    assert rundata.labeller_name(base) == "oracle-like gemma-3-12b"
+    name = rundata.labeller_name(dict(base, oracle_abstain=0.5))
+    assert name == "oracle-like gemma-3-12b (0.5 of mistakes -1)"
+    assert rundata.labeller_family(name) == "gemma-3-12b"          # the same VLM it stands for
+    assert rundata.labeller_name({"labeler": "oracle", "oracle_mistake": 0.2, "oracle_abstain": 0.25}) == \
+        "oracle (mistake 0.2, abstain 0.25)"
+    run = lambda c: rundata.Run(path=pathlib.Path("x"), config=c, summary=None, metrics=[], events=[])
+    assert run(base).label_flip_rate == pytest.approx(0.349)
+    assert run(dict(base, oracle_abstain=0.5)).label_flip_rate == pytest.approx(0.1745 / 0.8255)
+    assert run({"labeler": "oracle", "oracle_mistake": 0.2, "oracle_abstain": 1.0}).label_flip_rate == 0.0
 
 
 def test_collect_runs_states_the_card_of_older_runs(runs_root, tmp_path):

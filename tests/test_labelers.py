@@ -272,6 +272,54 @@ def test_oracle_like_flag_picks_the_rate_by_prompt(tmp_path):
     assert make_labeler(_args("--oracle-mistake", "0.2"), "g", tmp_path).mistake == 0.2
 
 
+def test_answered_flip_rate_by_hand():
+    # the flips among the answered labels when a share of the mistakes is answered -1
+    assert labelers.answered_flip_rate(0.349) == pytest.approx(0.349)
+    assert labelers.answered_flip_rate(0.349, 0.5) == pytest.approx(0.1745 / 0.8255)     # 0.2114
+    assert labelers.answered_flip_rate(0.349, 1.0) == 0.0
+    assert labelers.answered_flip_rate(1.0, 1.0) == 0.0          # nothing answered: nothing flipped
+    assert labelers.answered_flip_rate(0.0, 0.7) == 0.0
+    for bad in ((0.3, 1.5), (-0.1, 0.0)):
+        with pytest.raises(ValueError):
+            labelers.answered_flip_rate(*bad)
+
+
+def test_abstain_answers_a_share_of_the_mistakes_with_no_preference(tmp_path):
+    n = 40000
+    rng = np.random.default_rng(2)
+    pa, pb = rng.random(n), rng.random(n)
+    truth = _label(OracleLabeler(), pa, pb)
+    # the Gemma 3 12B preset (34.9 % wrong on clear pairs) with half its mistakes as -1: the benchmark's
+    # accuracy, which counts a -1 as wrong, is the paper's 65.1 % still; 17.45 % flipped, 17.45 % -1
+    lab = make_labeler(_args("--oracle-like", "gemma-3-12b", "--oracle-abstain", "0.5", "--seed", "4",
+                             "--oracle-rule", "progress"), "g", tmp_path)
+    assert lab.abstain == 0.5 and lab.mistake == pytest.approx(0.349) and lab.stats()["abstain"] == 0.5
+    got = _label(lab, pa, pb)
+    assert _binomial_ok(int(np.sum(got == truth)), n, 0.651)
+    assert _binomial_ok(int(np.sum(got == -1)), n, 0.1745)
+    assert _binomial_ok(int(np.sum((got != truth) & (got != -1))), n, 0.1745)
+    assert lab.noise_counts["abstained"] == int(np.sum(got == -1))
+    assert lab.noise_counts["flipped"] == int(np.sum((got != truth) & (got != -1)))
+    answered = got != -1
+    flipped_share = float(np.mean(got[answered] != truth[answered]))
+    assert flipped_share == pytest.approx(labelers.answered_flip_rate(0.349, 0.5), abs=0.01)
+    # every mistake -1: no flips at all, 34.9 % unanswered
+    every = _label(OracleLabeler(mistake=0.349, abstain=1.0, seed=4), pa, pb)
+    assert np.all((every == truth) | (every == -1)) and _binomial_ok(int(np.sum(every == -1)), n, 0.349)
+    # abstain 0 is the plain flip model, draw for draw (no extra random numbers)
+    assert np.array_equal(_label(OracleLabeler(mistake=0.3, abstain=0.0, seed=9), pa, pb),
+                          _label(OracleLabeler(mistake=0.3, seed=9), pa, pb))
+    # the other -1 rules keep their pairs: an equal pair is -1 whatever the mistakes say
+    eq = _label(OracleLabeler(mistake=0.5, abstain=0.5, equal=0.1, seed=1), [0.5] * 200, [0.55] * 200)
+    assert np.all(eq == -1)
+    with pytest.raises(ValueError, match="needs"):
+        make_labeler(_args("--oracle-abstain", "0.5"), "g", tmp_path)      # no mistakes to split
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        make_labeler(_args("--oracle-mistake", "0.2", "--oracle-abstain", "1.5"), "g", tmp_path)
+    with pytest.raises(ValueError, match="oracle-abstain"):
+        OracleLabeler(mistake=0.2, abstain=-0.1)
+
+
 def test_oracle_counts_the_vlm_calls_a_vlm_would_have_made():
     n = 30
     rng = np.random.default_rng(0)

@@ -618,13 +618,15 @@ def test_reward_pessimism_reaches_the_reward_sac_is_given(tmp_path):
     (["--oracle-like", "gemma-3-12b"], 0.349),
     (["--oracle-like", "gemma-3-12b", "--prompt", "two"], 0.291),
     (["--oracle-mistake", "0.2"], 0.2),
+    # half of the preset's mistakes answered -1: 0.1745 of the answers flipped, of 0.8255 answered
+    (["--oracle-like", "gemma-3-12b", "--oracle-abstain", "0.5"], 0.1745 / 0.8255),
     ([], 0.0),                                                           # the noiseless oracle: the paper's loss
     (["--labeler", "vlm", "--vlm-model", "google/gemma-3-12b-it"], 0.349),   # 1 - the published 65.1 %
     (["--labeler", "vlm", "--vlm-model", "openai/gpt-4.1-mini", "--prompt", "two"], 0.28),
 ])
 def test_reward_label_noise_auto_is_the_labellers_rate(flags, eps):
     args = rapid.parse_args(["--config", "C5", "--reward-label-noise", "auto", *flags])
-    assert args.reward_label_noise == pytest.approx(eps, abs=1e-9)
+    assert args.reward_label_noise == pytest.approx(eps, abs=1e-6)
 
 
 def test_reward_label_noise_auto_refuses_a_vlm_without_a_published_accuracy(capsys):

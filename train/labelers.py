@@ -62,6 +62,7 @@ __all__ = [
     "ORACLE_LIKE",
     "mistake_rate_for",
     "oracle_like_mistake",
+    "answered_flip_rate",
     "vlm_requests_per_comparison",
     "add_labeler_args",
     "make_labeler",
@@ -274,6 +275,21 @@ ORACLE_LIKE: dict[str, dict] = {
 }
 
 
+def answered_flip_rate(mistake: float, abstain: float = 0.0) -> float:
+    """The share of an oracle's answered (0/1) labels that are flipped, when a share ``mistake``
+    of its answers are mistakes and a share ``abstain`` of those mistakes come back as -1 (no
+    preference) instead of the wrong side: ``mistake (1 - abstain) / (1 - mistake abstain)``. A
+    benchmark that counts -1 as wrong (the paper's accuracy on clear pairs; ``vlm_benchmark.py``)
+    sees the same accuracy, 1 - ``mistake``, whatever ``abstain`` is; training, which drops -1,
+    sees fewer flips. (Other -1s, of near ties or alike frames, leave the rate among the answered
+    unchanged: they are drawn independently of the mistakes.)"""
+    m, a = float(mistake), float(abstain)
+    if not (0.0 <= m <= 1.0 and 0.0 <= a <= 1.0):
+        raise ValueError(f"mistake and abstain are probabilities in [0, 1], got {m}, {a}")
+    answered = 1.0 - m * a
+    return 0.0 if answered <= 0.0 else m * (1.0 - a) / answered
+
+
 def oracle_like_mistake(name: str, prompt: str) -> float:
     """The flip rate of preset ``name`` (see :data:`ORACLE_LIKE`) for prompt format ``prompt``."""
     if name not in ORACLE_LIKE:
@@ -319,7 +335,11 @@ class OracleLabeler(Labeler):
     3. ``beta`` (Boltzmann rationality, off when ``None``): the second state is preferred with
        probability ``sigmoid(beta * (u_b - u_a))`` = softmax(beta * [u_a, u_b])[1], where the
        utility ``u = progress + success`` (a success counts as one whole unit of progress).
-    4. ``mistake``: each remaining label is flipped with probability ``mistake``.
+    4. ``mistake``: each remaining label is wrong with probability ``mistake``: flipped, or, with
+       probability ``abstain`` (0 by default: every mistake a flip), answered ``-1`` instead, as a
+       VLM that says "no preference" where it cannot tell. A benchmark that counts -1 as wrong sees
+       the same accuracy either way; the training, which drops -1, sees
+       :func:`answered_flip_rate` of its labels flipped.
 
     ``latency`` (seconds per request, 0 = none) simulates a remote labeller: a batch of B pairs
     sleeps ``ceil(B / concurrency) * latency``, as B requests ``concurrency`` at a time would.
@@ -335,7 +355,7 @@ class OracleLabeler(Labeler):
     def __init__(self, equal: float = 0.0, mistake: float = 0.0, beta: float | None = None, skip: float = 0.0,
                  latency: float = 0.0, concurrency: int = 40, seed: int | None = 0, prompt: str = "one",
                  oracle_like: str | None = None, rule: str = "progress", visible_dist: float = 0.02,
-                 visible_task: float = 1e-3, gripper_visible: bool = True):
+                 visible_task: float = 1e-3, gripper_visible: bool = True, abstain: float = 0.0):
         super().__init__()
         if rule not in ORACLE_RULES:
             raise ValueError(f"--oracle-rule must be one of {', '.join(ORACLE_RULES)}, got {rule!r}")
@@ -352,6 +372,8 @@ class OracleLabeler(Labeler):
             raise ValueError(f"--oracle-equal must be >= 0, got {equal}")
         if not 0.0 <= mistake <= 1.0:
             raise ValueError(f"--oracle-mistake must be a probability in [0, 1], got {mistake}")
+        if not 0.0 <= abstain <= 1.0:
+            raise ValueError(f"--oracle-abstain must be a share of the mistakes in [0, 1], got {abstain}")
         if beta is not None and not (beta > 0 and math.isfinite(beta)):
             raise ValueError(f"--oracle-beta must be a finite number > 0 (omit it for a perfectly rational teacher), got {beta}")
         if latency < 0:
@@ -359,9 +381,10 @@ class OracleLabeler(Labeler):
         if concurrency < 1:
             raise ValueError(f"oracle concurrency must be >= 1, got {concurrency}")
         self.equal, self.mistake, self.beta, self.skip = float(equal), float(mistake), beta, float(skip)
+        self.abstain = float(abstain)
         self.latency, self.concurrency = float(latency), int(concurrency)
         self.rng = np.random.default_rng(seed)
-        self.noise_counts = {"skipped": 0, "equal": 0, "flipped": 0, "unseen": 0}
+        self.noise_counts = {"skipped": 0, "equal": 0, "flipped": 0, "unseen": 0, "abstained": 0}
 
     def look_alike(self, n, success_a, success_b, view_a, view_b) -> np.ndarray:
         """(n,) bool: the pairs whose frames the ``visible`` rule cannot tell apart."""
@@ -394,8 +417,12 @@ class OracleLabeler(Labeler):
         else:
             p_second = 1.0 / (1.0 + np.exp(-self.beta * (ub - ua)))
             labels = (self.rng.random(n) < p_second).astype(np.int8)
+        abstained = np.zeros(n, bool)
         if self.mistake > 0:
             flip = self.rng.random(n) < self.mistake
+            if self.abstain > 0:     # drawn only then: without it the stream is the plain flip model's
+                abstained = flip & (self.rng.random(n) < self.abstain)
+                flip &= ~abstained
             labels = np.where(flip, 1 - labels, labels).astype(np.int8)
         else:
             flip = np.zeros(n, bool)
@@ -404,7 +431,8 @@ class OracleLabeler(Labeler):
         unseen = (self.look_alike(n, sa, sb, view_a, view_b) if self.rule == "visible"
                   else np.zeros(n, bool)) & ~equal & ~skipped
         no_pref = equal | skipped | unseen
-        labels[no_pref] = -1
+        abstained &= ~no_pref
+        labels[no_pref | abstained] = -1
 
         if self.latency > 0 and n > 0:
             time.sleep(math.ceil(n / self.concurrency) * self.latency)
@@ -417,6 +445,7 @@ class OracleLabeler(Labeler):
             self.noise_counts["equal"] += int((equal & ~skipped).sum())
             self.noise_counts["flipped"] += int((flip & ~no_pref).sum())
             self.noise_counts["unseen"] += int(unseen.sum())
+            self.noise_counts["abstained"] += int(abstained.sum())
         return labels
 
     @property
@@ -429,7 +458,7 @@ class OracleLabeler(Labeler):
         s = super().stats()
         s.update(self.noise_counts)
         s.update({"prompt": self.prompt, "vlm_calls_per_comparison": self.requests_per_comparison,
-                  "oracle_like": self.oracle_like, "mistake": self.mistake, "beta": self.beta,
+                  "oracle_like": self.oracle_like, "mistake": self.mistake, "abstain": self.abstain, "beta": self.beta,
                   "equal": self.equal, "skip": self.skip, "rule": self.rule})
         if self.rule == "visible":
             s.update({"visible_dist": self.visible_dist, "visible_task": self.visible_task,
@@ -455,6 +484,10 @@ def add_labeler_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--oracle-equal", type=float, default=0.0,
                    help="oracle: -1 (no preference) when both states have the same success and their progress differs by at most this")
     g.add_argument("--oracle-mistake", type=float, default=0.0, help="oracle: probability of flipping a label (BPref 'mistake')")
+    g.add_argument("--oracle-abstain", type=float, default=0.0, metavar="SHARE",
+                   help="oracle: the share of its mistakes (--oracle-mistake, --oracle-like) answered -1 (no "
+                        "preference, dropped in training) instead of flipped; a benchmark counting -1 as wrong "
+                        "sees the same accuracy (default 0: every mistake a flip)")
     g.add_argument("--oracle-beta", type=float, default=None,
                    help="oracle: Boltzmann rationality; prefer the second with prob. sigmoid(beta*(u2-u1)), u = progress + success (default: perfectly rational)")
     g.add_argument("--oracle-skip", type=float, default=0.0,
@@ -485,6 +518,7 @@ def make_labeler(args, goal_phrase: str, run_dir: pathlib.Path | str | None) -> 
             rule=getattr(args, "oracle_rule", "visible"),
             visible_dist=getattr(args, "oracle_visible_dist", 0.02),
             gripper_visible=not getattr(args, "hide_robot", False) or getattr(args, "gripper_marker", False),
+            abstain=oracle_abstain(args),
         )
     if kind == "vlm":
         if like is not None:
@@ -493,10 +527,23 @@ def make_labeler(args, goal_phrase: str, run_dir: pathlib.Path | str | None) -> 
     raise ValueError(f"unknown labeller {kind!r} (choose oracle or vlm)")
 
 
+def oracle_abstain(args) -> float:
+    """``--oracle-abstain``, checked against the mistakes it splits: a share of mistakes needs
+    some (``--oracle-mistake`` or ``--oracle-like``)."""
+    a = float(getattr(args, "oracle_abstain", 0.0) or 0.0)
+    if not 0.0 <= a <= 1.0:
+        raise ValueError(f"--oracle-abstain must be a share of the mistakes in [0, 1], got {a}")
+    if a > 0 and oracle_mistake(args) == 0:
+        raise ValueError("--oracle-abstain splits the oracle's mistakes into flips and -1 answers; it needs "
+                         "--oracle-mistake or --oracle-like")
+    return a
+
+
 def oracle_mistake(args) -> float:
     """The oracle's flip rate that ``args`` ask for: the ``--oracle-like`` preset's rate for
     ``--prompt``, else ``--oracle-mistake``. A preset with other noise flags is refused (the
-    preset's accuracy holds for the plain flip model only)."""
+    preset's accuracy holds for the plain flip model only); ``--oracle-abstain`` goes with a
+    preset, as it leaves the benchmark's accuracy as it is.)"""
     like = getattr(args, "oracle_like", None)
     if like is None:
         return float(getattr(args, "oracle_mistake", 0.0) or 0.0)

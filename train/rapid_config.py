@@ -29,6 +29,7 @@ ADVANCED = frozenset({
     "tau", "target_update_every", "grad_clip", "hide_arm", "success_bonus", "train_first_round", "query_pool", "reward_epochs",
     "reward_batch", "reward_lr", "reward_early_stop", "stability_rho", "stability_delta", "stability_patience",
     "stability_frames", "sample_features", "feature_res", "oracle_visible_dist", "oracle_equal", "oracle_mistake",
+    "oracle_abstain",
     "oracle_beta", "oracle_skip", "oracle_latency", "vlm_timeout", "vlm_retries", "vlm_backoff", "vlm_max_wait",
     "vlm_breaker", "vlm_max_tokens", "vlm_label_tokens", "vlm_temperature", "vlm_price_prompt",
     "vlm_price_completion", "vlm_app_url", "vlm_app_name", "stage_transitions", "freeze_guard_rounds",
@@ -216,11 +217,12 @@ def parse_args(argv=None, parser: argparse.ArgumentParser | None = None) -> argp
 def resolve_label_noise(args: argparse.Namespace) -> float:
     """``--reward-label-noise auto``: the flip rate of the labeller ``args`` ask for. The oracle: its
     own (``labelers.oracle_mistake``: the ``--oracle-like`` preset's or ``--oracle-mistake``; 0 for
-    the noiseless one). A VLM: 1 - the published accuracy of ``--vlm-model`` for ``--prompt``
+    the noiseless one), among its answered labels (``labelers.answered_flip_rate``: less where
+    ``--oracle-abstain`` turns some mistakes into -1). A VLM: 1 - the published accuracy of ``--vlm-model`` for ``--prompt``
     (``labelers.ORACLE_LIKE``; the accuracy counts a -1 as wrong and -1s are not trained on, so the
     rate among its answered labels may be lower). ValueError for a VLM without a published accuracy."""
-    if args.labeler == "oracle":
-        return float(labelers.oracle_mistake(args))
+    if args.labeler == "oracle":     # -1 answers are not trained on: the rate among the answered
+        return round(labelers.answered_flip_rate(labelers.oracle_mistake(args), labelers.oracle_abstain(args)), 6)
     for preset in labelers.ORACLE_LIKE.values():
         if preset["model"] == args.vlm_model:
             return round(1.0 - float(preset["accuracy"][args.prompt]), 6)

@@ -83,7 +83,7 @@ CONFIGS: dict[str, tuple[str, list[str]]] = {
 # the sweep neither skips as done nor resumes (analysis/collect_runs.py keeps results apart by them too)
 RUN_IDENTITY = ("env", "config", "seed", "oracle_like", "prompt", "labeler", "vlm_model", "oracle_mistake",
                 "oracle_equal", "reward", "success_bonus", "freeze_guard", "freeze_guard_rounds", "reward_label_noise",
-                "reward_early_stop", "freeze_min_worth", "reward_pessimism")
+                "reward_early_stop", "freeze_min_worth", "reward_pessimism", "oracle_abstain")
 
 
 @dataclasses.dataclass(frozen=True)
