@@ -12,6 +12,8 @@ same frames, pairs and seeds for every labeller variant; only the labels differ:
   gemma-one      the oracle with the flip rate of --oracle-like gemma-3-12b --prompt one (0.349)
   gemma-two      ... --prompt two (0.291)
   gemma-one+equal0.02   both: the flips, and -1 on near ties
+  gemma-one+abst0.5, gemma-one+abst1   the same mistakes, half / all of them answered -1 instead of
+                 flipped (--oracle-abstain): the benchmark's accuracy unchanged, fewer flips trained on
   boltzmann      the oracle's Boltzmann-rational teacher (--oracle-beta): mistakes likelier the
                  nearer the pair, beta set so that the held-out clear pairs expect 65.1%
   image-noise    not a labeller of train/: mistakes that repeat, as a VLM's do. Each frame gets a
@@ -61,7 +63,7 @@ import torch
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 sys.path.insert(0, os.path.join(ROOT, "train"))
 
-from labelers import OracleLabeler, oracle_like_mistake  # noqa: E402
+from labelers import OracleLabeler, answered_flip_rate, oracle_like_mistake  # noqa: E402
 from components import StabilityMonitor, farthest_point_sample, pixel_features  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
 import rapid_config  # noqa: E402
@@ -74,6 +76,9 @@ VARIANTS = {
     "gemma-one": dict(mistake=oracle_like_mistake("gemma-3-12b", "one")),
     "gemma-two": dict(mistake=oracle_like_mistake("gemma-3-12b", "two")),
     "gemma-one+equal0.02": dict(mistake=oracle_like_mistake("gemma-3-12b", "one"), equal=0.02),
+    # the same mistakes, a share of them answered -1 instead of flipped (--oracle-abstain)
+    "gemma-one+abst0.5": dict(mistake=oracle_like_mistake("gemma-3-12b", "one"), abstain=0.5),
+    "gemma-one+abst1": dict(mistake=oracle_like_mistake("gemma-3-12b", "one"), abstain=1.0),
 }
 
 
@@ -241,8 +246,9 @@ def main(argv=None) -> list[dict]:
         # image-noise: the oracle's rule (no noise) on the perceived utility, success folded in
         labeler = OracleLabeler(seed=a.seed, **variants.get(base, {}))   # image-noise: no noise of its own
         # +nal: the loss allows for the labeller's own flip rate; +es: stop at its accuracy ceiling
-        eps = (variants[base]["mistake"] if a.loss_noise is None else a.loss_noise) if name.endswith("+nal") else 0.0
-        early_stop = 1.0 - variants[base]["mistake"] if name.endswith("+es") else 0.97
+        flips = answered_flip_rate(variants[base].get("mistake", 0.0), variants[base].get("abstain", 0.0))
+        eps = (flips if a.loss_noise is None else a.loss_noise) if name.endswith("+nal") else 0.0
+        early_stop = 1.0 - flips if name.endswith("+es") else 0.97
         model = RewardEnsemble(3, 128, seed=a.seed, device="cpu", label_noise=eps, output=a.reward_output)
         monitor = StabilityMonitor(a.anchors, 0.99, 0.025, 2, scale_free=a.reward_output == "linear")   # as rapid.py
         monitor.anchor_images = anchors

@@ -50,6 +50,19 @@ def test_nal_variant_trains_with_the_noise_aware_loss(tmp_path):
         freeze_probe.main(["--variants", "noiseless+es"])
 
 
+def test_abstain_variants_answer_fewer_pairs_and_flip_fewer(tmp_path):
+    rows = freeze_probe.main(["--num-envs", "2", "--episodes", "1", "--frame-every", "10", "--rounds", "1",
+                              "--pairs", "40", "--held-out", "40", "--anchors", "32", "--reward-output", "linear",
+                              "--variants", "noiseless,gemma-one,gemma-one+abst0.5,gemma-one+abst1,gemma-one+abst0.5+nal"])
+    clean, flips, half, every, half_nal = rows
+    # the same mistake draws: each abstention takes an answer away, never adds one
+    assert every["labels"] <= half["labels"] <= flips["labels"] <= clean["labels"]
+    assert every["labels"] < flips["labels"]          # 40 pairs at 34.9 %: some mistakes are certain
+    assert half_nal["labels"] == half["labels"]
+    # the noise-aware loss allows for the flips among the answered labels, not the mistakes
+    assert half_nal["loss_noise"] == pytest.approx(0.1745 / 0.8255, abs=1e-4)
+
+
 def test_unknown_variant_is_an_error():
     with pytest.raises(SystemExit):
         freeze_probe.main(["--variants", "noiseless,nope"])
