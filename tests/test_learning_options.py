@@ -614,6 +614,32 @@ def test_reward_pessimism_reaches_the_reward_sac_is_given(tmp_path):
     assert "pessimism 1.5" in (loaded.variant or "")
 
 
+def test_oracle_abstain_reaches_the_labels_a_run_trains_on(tmp_path):
+    """--oracle-abstain (beyond the paper): with every one of the stand-in's mistakes answered -1,
+    the answered labels of a real run are the noiseless rule's (each names the side of higher
+    progress, none flipped), the -1s it drew are counted in summary.json, config.json records the
+    share, and the analysis names the labeller apart from the stand-in's."""
+    run = tmp_path / "run"
+    t = _trainer(TINY + ["--config", "C5", "--num-envs", "2", "--total-steps", "500", "--no-stability",
+                         "--oracle-like", "gemma-3-12b", "--oracle-rule", "progress", "--oracle-abstain", "1",
+                         "--run-dir", str(run)])
+    assert t.labeler.abstain == 1.0 and t.labeler.mistake == pytest.approx(0.349)
+    t.train()
+    t.env.close(), t.eval_env.close()
+    assert json.loads((run / "config.json").read_text())["oracle_abstain"] == 1.0
+    recs = [json.loads(line) for line in (run / "labels.jsonl").read_text().splitlines()]
+    answered = [r for r in recs if r["label"] in (0, 1) and r["progress_a"] != r["progress_b"]]
+    assert len(answered) >= 10
+    assert all(r["label"] == int(r["progress_b"] > r["progress_a"]) for r in answered)   # none flipped
+    stats = json.loads((run / "summary.json").read_text())["labeler_stats"]
+    assert stats["flipped"] == 0 and stats["abstained"] > 0 and stats["abstain"] == 1.0
+    assert sum(r["label"] == -1 for r in recs) >= stats["abstained"]
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "analysis"))
+    import rundata
+    (loaded,) = rundata.load_runs([tmp_path])
+    assert loaded.labeller == "oracle-like gemma-3-12b (1 of mistakes -1)" and loaded.label_flip_rate == 0.0
+
+
 @pytest.mark.parametrize("flags, eps", [
     (["--oracle-like", "gemma-3-12b"], 0.349),
     (["--oracle-like", "gemma-3-12b", "--prompt", "two"], 0.291),
