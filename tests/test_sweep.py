@@ -47,6 +47,27 @@ def test_filters(tmp_path):
         sweep.grid(tasks=["FrankaFly-v0"])
 
 
+def test_only_picks_configuration_seed_pairs_for_one_group(tmp_path):
+    # the pairs of each task, in the grid's order, as one group of three
+    lines = sweep.main(["--root", str(tmp_path), "--dry-run", "--tasks", "FrankaOpenDrawer-v0", "--only", "C5:1",
+                        "C4:0", "C5:2", "--together", "3"])
+    assert len(lines) == 1 and "group.py" in lines[0]
+    members = [m for m in lines[0].split("--run ")[1:]]
+    assert [("--config C4" in m, "--seed 0" in m) for m in members][0] == (True, True)
+    assert sum("--config C5" in m for m in members) == 2 and "--seed 1" in members[1] and "--seed 2" in members[2]
+    runs = sweep.grid(tasks=["FrankaSoccer-v0", "FrankaSweepInto-v0"], only=sweep.parse_only(["C3:0", "C5:2"]))
+    assert [(r.task, r.name, r.seed) for r in runs] == [
+        ("FrankaSoccer-v0", "C3", 0), ("FrankaSweepInto-v0", "C3", 0),
+        ("FrankaSoccer-v0", "C5", 2), ("FrankaSweepInto-v0", "C5", 2)]
+    for bad in (["C7:0"], ["C5"], ["C5:x"], ["C5:1", "C5:1"], [":1"]):
+        with pytest.raises(SystemExit):
+            sweep.parse_only(bad)
+    with pytest.raises(SystemExit, match="leave out --configs"):
+        sweep.main(["--root", str(tmp_path), "--dry-run", "--only", "C5:1", "--configs", "C5"])
+    out = sweep.main(["--root", str(tmp_path), "--slurm", "--tasks", "FrankaSoccer-v0", "--only", "C5:1", "C4:0"])
+    assert out["runs"] == 2 and "--only C5:1 C4:0 --run-index" in (tmp_path / "sweep.sbatch").read_text()
+
+
 def _fake_runs(root):
     """done, interrupted (checkpoint), dead before its first checkpoint, and new."""
     runs = sweep.grid(tasks=["FrankaOpenDrawer-v0"], configs=["C1", "C3", "C4", "C5"], seeds=[0])

@@ -98,9 +98,37 @@ class Run:
         return f"{self.task}-{self.name}" + (f"-{self.tag}" if self.tag else "") + f"-s{self.seed}"
 
 
-def grid(tasks=None, configs=None, seeds=None, tag: str = "") -> list[Run]:
+def parse_only(items) -> list[tuple[str, int]]:
+    """``--only CONFIG:SEED ...`` -> [(config, seed), ...], each checked (a known configuration,
+    an integer seed), duplicates refused."""
+    pairs: list[tuple[str, int]] = []
+    for item in items:
+        name, sep, seed = str(item).rpartition(":")
+        if not sep or not name:
+            raise SystemExit(f"--only {item!r}: expected CONFIG:SEED, e.g. C5:1")
+        if name not in CONFIGS:
+            raise SystemExit(f"--only {item!r}: unknown configuration {name!r}; choose from {', '.join(CONFIGS)}")
+        try:
+            pair = (name, int(seed))
+        except ValueError:
+            raise SystemExit(f"--only {item!r}: the seed must be an integer") from None
+        if pair in pairs:
+            raise SystemExit(f"--only {item!r} is given twice")
+        pairs.append(pair)
+    return pairs
+
+
+def grid(tasks=None, configs=None, seeds=None, tag: str = "", only=None) -> list[Run]:
     """The selected runs, in a fixed order (seed, then task, then configuration: a partial sweep
-    first covers every task and configuration once)."""
+    first covers every task and configuration once). ``only``, a list of (configuration, seed)
+    pairs, keeps just those of each task (``--only C5:1 C5:2 C4:0``: a group can then hold
+    several configurations and seeds of one task without the rest of their cross product)."""
+    if only:
+        if configs or seeds is not None:
+            raise SystemExit("--only names configurations and seeds itself; leave out --configs and --seeds")
+        only = list(only)
+        configs = list(dict.fromkeys(c for c, _ in only))
+        seeds = sorted(dict.fromkeys(s for _, s in only))
     tasks = list(tasks or TASKS)
     configs = list(configs or CONFIGS)
     seeds = list(SEEDS if seeds is None else seeds)
@@ -110,7 +138,8 @@ def grid(tasks=None, configs=None, seeds=None, tag: str = "") -> list[Run]:
     for task in tasks:
         if task not in TASKS:
             raise SystemExit(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
-    return [Run(t, c, s, tag) for s in seeds for t in tasks for c in configs]
+    runs = [Run(t, c, s, tag) for s in seeds for t in tasks for c in configs]
+    return [r for r in runs if (r.name, r.seed) in only] if only else runs
 
 
 def check_same_run(run: Run, root: pathlib.Path, extra: list[str]) -> None:
@@ -362,6 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", nargs="+", default=None, metavar="TASK", help=f"subset of {', '.join(TASKS)}")
     p.add_argument("--configs", nargs="+", default=None, metavar="NAME", help=f"subset of {', '.join(CONFIGS)}")
     p.add_argument("--seeds", nargs="+", type=int, default=None, metavar="SEED", help="subset of seeds (default 0 1 2)")
+    p.add_argument("--only", nargs="+", default=None, metavar="CONFIG:SEED",
+                   help="just these configuration/seed pairs of each task (e.g. C5:1 C5:2 C4:0), instead of "
+                        "--configs x --seeds")
     p.add_argument("--tag", default="", metavar="NAME",
                    help="a variant's name in its run directories (<task>-<config>-NAME-s<seed>), so that it can "
                         "share a --root with the grid's runs")
@@ -388,9 +420,10 @@ def main(argv=None) -> dict | list:
     root = pathlib.Path(args.root)
     if args.tag and (not all(c.isalnum() or c in "._" for c in args.tag)):
         raise SystemExit(f"--tag {args.tag!r}: letters, digits, '.' and '_' only (it goes into directory names)")
-    runs = grid(args.tasks, args.configs, args.seeds, args.tag)
+    runs = grid(args.tasks, args.configs, args.seeds, args.tag, only=parse_only(args.only) if args.only else None)
     filters = ["--tag", args.tag] if args.tag else []
-    for flag, values in (("--tasks", args.tasks), ("--configs", args.configs), ("--seeds", args.seeds)):
+    for flag, values in (("--tasks", args.tasks), ("--configs", args.configs), ("--seeds", args.seeds),
+                         ("--only", args.only)):
         if values:
             filters += [flag, *map(str, values)]
 
