@@ -137,13 +137,19 @@ def pair_facts(recs: list[dict]) -> dict:
     against the env's progress: ``pairs``; ``answered`` (0 or 1, not -1); ``agree``, the share of the
     answered pairs of unequal progress whose label names the side of higher progress (label 0: the
     first), None when there is none; ``near_ties``, the share of pairs whose two sides' progress differ
-    by less than ``NEAR_TIE``; ``median_gap``, the median progress difference."""
+    by less than ``NEAR_TIE``; ``median_gap``, the median progress difference; ``success_shown``, the
+    share of the answered pairs with a successful state on either side (a reward frozen before any
+    such pair was answered has never been told what the goal looks like), None when none was
+    answered or the records carry no ``success_a``/``success_b``."""
     gaps = sorted(abs(float(r["progress_a"]) - float(r["progress_b"])) for r in recs)
     answered = [r for r in recs if r.get("label") in (0, 1)]
     ordered = [r for r in answered if float(r["progress_a"]) != float(r["progress_b"])]
     agree = [(r["label"] == 0) == (float(r["progress_a"]) > float(r["progress_b"])) for r in ordered]
     mid = len(gaps) // 2
-    return {"pairs": len(recs), "answered": len(answered),
+    with_success = [r for r in answered if "success_a" in r and "success_b" in r]
+    shown = (sum(bool(r["success_a"]) or bool(r["success_b"]) for r in with_success) / len(with_success)
+             if with_success else None)
+    return {"pairs": len(recs), "answered": len(answered), "success_shown": shown,
             "agree": sum(agree) / len(agree) if agree else None,
             "near_ties": sum(g < NEAR_TIE for g in gaps) / len(gaps) if gaps else None,
             "median_gap": (gaps[mid] if len(gaps) % 2 else 0.5 * (gaps[mid - 1] + gaps[mid])) if gaps else None}

@@ -480,6 +480,25 @@ def test_features_and_stability_cells(runs_root, tables_out):
     assert all(base(r[0]) != "C5" for r in rows[i + 1:])
 
 
+def test_pair_facts_by_hand():
+    """pair_facts on four hand-made pairs: one -1 answer, one answered pair showing a success,
+    one near tie (gap 0.01 < 0.02), one answer against the progress order."""
+    recs = [dict(progress_a=0.1, progress_b=0.5, label=1, success_a=False, success_b=False),    # follows progress
+            dict(progress_a=0.9, progress_b=1.0, label=1, success_a=False, success_b=True),     # success shown
+            dict(progress_a=0.30, progress_b=0.31, label=-1, success_a=False, success_b=False),  # near tie, -1
+            dict(progress_a=0.6, progress_b=0.2, label=1, success_a=False, success_b=False)]    # against progress
+    f = rundata.pair_facts(recs)
+    assert (f["pairs"], f["answered"]) == (4, 3)
+    assert f["success_shown"] == pytest.approx(1 / 3)
+    assert f["agree"] == pytest.approx(2 / 3)
+    assert f["near_ties"] == pytest.approx(1 / 4)
+    assert f["median_gap"] == pytest.approx((0.1 + 0.4) / 2)
+    # records without success fields (older labels.jsonl) leave the share unknown, not 0
+    bare = [{k: v for k, v in r.items() if not k.startswith("success")} for r in recs]
+    assert rundata.pair_facts(bare)["success_shown"] is None
+    assert rundata.pair_facts([dict(progress_a=0.1, progress_b=0.2, label=-1)])["success_shown"] is None
+
+
 def test_labels_table_every_cell(runs_root, tables_out):
     """The per-run labels table against the test's own reading of labels.jsonl: the pairs up to the
     freeze, their answers against the env's progress order, and the near ties (gap < 0.02)."""
@@ -487,10 +506,10 @@ def test_labels_table_every_cell(runs_root, tables_out):
     header, rows, notes = md_table((out / "tables.md").read_text(), "The labels of each run")
     assert header == ["config", "task", "seed", "final success (%)", "freeze step", "frozen reward's r with progress",
                       "agreement with new labels (%)", "... with their progress order (%)", "pairs", "answered",
-                      "answers following progress (%)", "near ties, progress gap < 0.02 (%)", "median progress gap"]
+                      "answered showing a success (%)", "answers following progress (%)", "near ties, progress gap < 0.02 (%)", "median progress gap"]
     own = [o for o in own_runs(runs_root) if (o["dir"] / "labels.jsonl").exists()]
     assert len(rows) == len(own) >= 6
-    seen, seen_progress_acc = set(), []
+    seen, seen_progress_acc, seen_success = set(), [], []
     for row in rows:
         o = next(o for o in own if o["label"] == row[0] and o["env"] == row[1] and str(o["seed"]) == row[2])
         seen.add(o["dir"])
@@ -517,14 +536,18 @@ def test_labels_table_every_cell(runs_root, tables_out):
                 assert 0.0 <= e["new_labels"]["progress_acc"] <= 1.0
         seen_progress_acc.append(pacc)
         assert row[8:10] == [str(len(recs)), str(len(answered))]
-        assert row[10] == (pct(100 * right / len(ordered)) if ordered else "-")
-        assert row[11] == f"{100 * sum(g < 0.02 for g in gaps) / len(gaps):.0f}"
-        assert row[12] == f"{statistics.median(gaps):.3f}"
+        shown = sum(r["success_a"] or r["success_b"] for r in answered)
+        assert row[10] == (f"{100 * shown / len(answered):.0f}" if answered else "-")
+        seen_success.append(shown)
+        assert row[11] == (pct(100 * right / len(ordered)) if ordered else "-")
+        assert row[12] == f"{100 * sum(g < 0.02 for g in gaps) / len(gaps):.0f}"
+        assert row[13] == f"{statistics.median(gaps):.3f}"
     assert len(seen) == len(own)
     assert any(r[4] != "no freeze" for r in rows) and any(r[4] == "no freeze" for r in rows)   # both cases met
     assert any(x is not None for x in seen_progress_acc)          # the progress-order cell met a real value
+    assert len(seen_success) == len(rows)
     # the stand-in's flips: some answers go against the progress order, most follow it (pooled over runs)
-    scored = [(float(r[10]), int(r[9])) for r in rows if r[10] != "-"]
+    scored = [(float(r[11]), int(r[9])) for r in rows if r[11] != "-"]
     pooled = sum(a * n for a, n in scored) / sum(n for _, n in scored)
     assert 50 < pooled < 100 and min(a for a, _ in scored) < 100, scored
 
