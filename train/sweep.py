@@ -6,6 +6,7 @@
     python train/sweep.py --slurm                            # write runs/sweep/sweep.sbatch (a job array)
     python train/sweep.py -- --total-steps 200000            # flags after '--' go to every rapid.py run
     python train/sweep.py --configs C5 --seeds 0 1 2 --together 3   # a task's three runs in one process
+    python train/sweep.py --tasks FrankaOpenDrawer-v0 --only C4:0 C5:1 C5:2 --together 3   # chosen pairs
 
 The grid: 5 tasks x 3 seeds x 9 configurations = 135 runs. The configurations are the presets of
 rapid.py (C1, C2, C3, C4, C5, C3-two) and three variants of C5 with other pool features:
