@@ -4,6 +4,7 @@ mode at once.
 
     python analysis/stability_replay.py RUN_DIR                 # -> RUN_DIR/stability_replay.json
     python analysis/stability_replay.py RUN_DIR --out /tmp/replay.json --seed 1
+    python analysis/stability_replay.py RUN_DIR --device cuda --until-steps 300000   # a long run, on a GPU
 
 The run directory is one that train/rapid.py wrote (config.json, labels.jsonl,
 labels/round_NNNN.npz, checkpoint.pt) with the stability check on (its anchors are replayed) or,
@@ -94,21 +95,37 @@ def round_stats(run_dir: pathlib.Path) -> dict[int, dict]:
     return out
 
 
-def replay(run_dir, seed: int = 0, modes=MODES, out=None, quiet: bool = False) -> dict:
+def replay(run_dir, seed: int = 0, modes=MODES, out=None, quiet: bool = False, device: str = "cpu",
+           until_steps: int | None = None) -> dict:
+    """``device``: where the fresh ensemble trains (a run that labelled to its end retrains on
+    thousands of pairs every round: hours on a CPU, minutes on a GPU). ``until_steps``: replay only
+    the rounds labelled at or before that many env steps (None: all of them)."""
     from reward_model import RewardEnsemble
 
     run_dir = pathlib.Path(run_dir)
+    if until_steps is not None and until_steps <= 0:
+        raise ReplayError(f"--until-steps must be > 0, got {until_steps}")
+    try:
+        device = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ReplayError(f"--device {device!r}: {e}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ReplayError("--device cuda: this machine has no CUDA device")
     config, anchors, anchor_source = load(run_dir)
+    anchors = anchors.to(device)
     unknown = [m for m in modes if m not in MODES]
     if unknown:
         raise ReplayError(f"unknown stability modes {unknown}; choose from {list(MODES)}")
     stats = round_stats(run_dir)
-    store = components.LabelStore(common.RunDir(run_dir))
-    rounds = sorted(r for r in stats if store.has_round(r))
+    store = components.LabelStore(common.RunDir(run_dir), device=device)
+    rounds = sorted(r for r in stats if store.has_round(r)
+                    and (until_steps is None or (stats[r]["env_steps"] or 0) <= until_steps))
     if len(rounds) < 2:
-        raise ReplayError(f"{run_dir} has {len(rounds)} label round(s) on disk; a replay needs at least 2")
+        raise ReplayError(f"{run_dir} has {len(rounds)} label round(s) on disk"
+                          + (f" up to {until_steps} env steps" if until_steps is not None else "")
+                          + "; a replay needs at least 2")
     torch.manual_seed(seed)
-    ens = RewardEnsemble(3, IMAGE_SIZE, lr=config.get("reward_lr", 3e-4), device="cpu", seed=seed,
+    ens = RewardEnsemble(3, IMAGE_SIZE, lr=config.get("reward_lr", 3e-4), device=device, seed=seed,
                          output=config.get("reward_output", "tanh"),
                          label_noise=config.get("reward_label_noise", 0.0))   # the run's loss
     monitors = {}
@@ -159,7 +176,8 @@ def replay(run_dir, seed: int = 0, modes=MODES, out=None, quiet: bool = False) -
     report = {"run": {"dir": str(run_dir), "env": config.get("env"), "config": config.get("config"),
                       "stability_frames": config.get("stability_frames", "anchors"), "freeze_step": run_freeze,
                       "anchors": anchor_source},
-              "seed": seed, "modes": list(modes), "rounds": rows, "frozen": frozen}
+              "seed": seed, "modes": list(modes), "until_steps": until_steps, "device": str(device),
+              "rounds": rows, "frozen": frozen}
     out = pathlib.Path(out) if out is not None else run_dir / "stability_replay.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1))
@@ -177,9 +195,12 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="the fresh ensemble's weights and shuffles")
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
     p.add_argument("--out", default=None, help="the JSON report (default RUN_DIR/stability_replay.json)")
+    p.add_argument("--device", default="cpu", help="where the fresh ensemble trains (cpu, cuda)")
+    p.add_argument("--until-steps", type=int, default=None, metavar="N",
+                   help="replay only the rounds labelled at or before N env steps (default: all)")
     args = p.parse_args(argv)
     try:
-        replay(args.run_dir, args.seed, args.modes, args.out)
+        replay(args.run_dir, args.seed, args.modes, args.out, device=args.device, until_steps=args.until_steps)
     except ReplayError as e:
         print(f"stability_replay: {e}", file=sys.stderr)
         return 2

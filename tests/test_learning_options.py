@@ -492,6 +492,17 @@ def test_stability_replay_of_a_run(tmp_path):
     assert checked[1]["anchors"]["delta_round"] is None
     assert report["run"]["freeze_step"] is not None                         # the run froze too
     assert report["run"]["anchors"] == "stability anchors"
+    # --until-steps: the same replay cut after the second checked round; the rounds it keeps are
+    # the full replay's, number for number (same seed, same models)
+    cut = checked[1]["env_steps"]
+    short = stability_replay.replay(run, out=tmp_path / "short.json", quiet=True, until_steps=cut)
+    assert [r["round"] for r in short["rounds"]] == [r["round"] for r in rows if r["env_steps"] <= cut]
+    assert short["rounds"] == rows[:len(short["rounds"])] and short["until_steps"] == cut
+    assert all(f is None for f in short["frozen"].values())                  # cut before the freeze
+    assert stability_replay.main([str(run), "--until-steps", "0"]) == 2
+    assert stability_replay.main([str(run), "--device", "nonsense"]) == 2
+    if not torch.cuda.is_available():
+        assert stability_replay.main([str(run), "--device", "cuda"]) == 2
     # a run without the check that centred its reward replays on its centring frames
     centred = tmp_path / "centred"
     _trainer(TINY + ["--total-steps", "700", "--no-stability", "--reward-centre", "anchors",
