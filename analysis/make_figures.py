@@ -61,6 +61,7 @@ import csv
 import math
 import pathlib
 import sys
+import textwrap
 
 import matplotlib
 
@@ -257,7 +258,44 @@ def _labels(runs: list[Run], paper: dict | None) -> list[str]:
 
 
 def _colors(labels) -> dict:
-    return {c: plt.get_cmap("tab10")(i % 10) for i, c in enumerate(labels)}
+    """One colour per configuration: tab10's up to ten of them, tab20's (paired shades) beyond, so
+    that no two lines of one figure share a colour below twenty configurations."""
+    labels = list(labels)
+    cmap, n = (plt.get_cmap("tab10"), 10) if len(labels) <= 10 else (plt.get_cmap("tab20"), 20)
+    return {c: cmap(i % n) for i, c in enumerate(labels)}
+
+
+TICK_WIDTH = 6       # configuration names up to this long (C1 ... C5, C3-two) go under a bar as they are; longer ones by number
+
+
+def _ticks(labels) -> list[str]:
+    """Tick names for bars, one per configuration: a short name (C1 ... C5, C3-two) as it is, a long
+    one (a labeller or a variant in brackets) as its number in :func:`_key`'s list."""
+    return [c if len(c) <= TICK_WIDTH else f"({i + 1})" for i, c in enumerate(labels)]
+
+
+def _key(fig, labels, y: float = 0.0) -> float:
+    """Under the panels, the long configuration names that the ticks give by number (two columns);
+    returns the share of the figure's height it takes (0 when every name fits its tick). The
+    figure grows by that much, so the panels keep their size."""
+    long = [f"({i + 1}) {c}" for i, c in enumerate(labels) if len(c) > TICK_WIDTH]
+    if not long:
+        return 0.0
+    half = (len(long) + 1) // 2
+    cols = [long[:half], long[half:]]
+    w, h = fig.get_size_inches()
+    extra = 0.16 * half + 0.15                  # inches: one line of 6.5 pt text a row, and a margin
+    fig.set_size_inches(w, h + extra)
+    share = extra / (h + extra)
+    for k, col in enumerate(cols):
+        fig.text(0.02 + 0.5 * k, y + share - 0.02 / (h + extra), "\n".join(col), ha="left", va="top",
+                 fontsize=6.5, color="0.15")
+    return share
+
+
+def _wrap(label: str, width: int = 48) -> str:
+    """A long legend entry over several lines, so that a legend in one panel's space stays in it."""
+    return "\n".join(textwrap.wrap(label, width)) if len(label) > width else label
 
 
 def _success_panels(runs: list[Run], paper: dict | None, x_key: str, grid_step: float, scale: float, xlabel: str,
@@ -336,7 +374,7 @@ def _success_panels(runs: list[Run], paper: dict | None, x_key: str, grid_step: 
         spare = list(axes.flat)[len(tasks):]
         where = dict(loc="center", fontsize=7, ncol=1 if len(keys) <= 12 else 2, frameon=False)
         if spare:
-            spare[0].legend([handles[k] for k in keys], [name(k) for k in keys], **where)
+            spare[0].legend([handles[k] for k in keys], [_wrap(name(k)) for k in keys], **where)
         else:
             fig.legend([handles[k] for k in keys], [name(k) for k in keys], loc="lower center", fontsize=7,
                        ncol=min(4, len(keys)), frameon=False, bbox_to_anchor=(0.5, -0.02 * math.ceil(len(keys) / 4)))
@@ -468,12 +506,14 @@ def fig_freeze(runs: list[Run], save: Saver, paper: dict | None = None) -> list[
     colors = _colors(labels)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 3.8))
     aligned_rows = []
+    # long configuration names go under the bars by number, the legend (below the panels) gives both
+    tick = dict(zip(labels, _ticks(labels)))
     for c in labels:
         d = freeze_aligned([it["run"] for it in items if it["run"].label == c])
         if not len(d["offset"]):
             continue
         x = d["offset"] / 1000.0
-        ax1.plot(x, 100 * d["mean"], color=colors[c], label=f"{c} ({d['runs']} frozen runs)",
+        ax1.plot(x, 100 * d["mean"], color=colors[c], label=(f"{tick[c]} " if tick[c] != c else "") + f"{c} ({d['runs']} frozen runs)",
                  marker="." if len(x) < 30 else None)
         ok = d["count"] >= 2
         if ok.any():
@@ -488,7 +528,6 @@ def fig_freeze(runs: list[Run], save: Saver, paper: dict | None = None) -> list[
         ax1.set_ylabel("success (%)")
         ax1.set_ylim(-3, 103)
         ax1.grid(alpha=0.3)
-        ax1.legend(fontsize=7)
         width = 0.8 / len(keys)
         x = np.arange(len(labels))
         for k, (key, name) in enumerate(keys):
@@ -502,7 +541,7 @@ def fig_freeze(runs: list[Run], save: Saver, paper: dict | None = None) -> list[
         for c in labels:
             g = [it for it in items if it["run"].label == c and it["before"] is not None and it["first_after"] is not None]
             dips = sum(it["first_after"] < it["before"] for it in g)
-            ticks.append(f"{c}\n{dips}/{len(g)} dipped")
+            ticks.append(f"{tick[c]}\n{dips}/{len(g)} dipped")
         ax2.set_xticks(x, ticks, fontsize=7)
         ax2.set_ylabel("success (%), mean over frozen runs")
         ax2.set_ylim(0, 112)
@@ -513,6 +552,14 @@ def fig_freeze(runs: list[Run], save: Saver, paper: dict | None = None) -> list[
         _empty(ax2, "")
     ax1.set_title("Success around the freeze", fontsize=10)
     ax2.set_title("Before and after the freeze", fontsize=10)
+    handles, names = ax1.get_legend_handles_labels()
+    below = 0.0
+    if handles:           # under both panels, two columns: long configuration names fit
+        rows_needed = (len(handles) + 1) // 2
+        below = 0.05 + 0.045 * rows_needed
+        fig.legend(handles, names, loc="lower center", ncol=2, fontsize=7, frameon=False,
+                   bbox_to_anchor=(0.5, 0.0))
+        fig.set_size_inches(11, 3.8 + 0.2 * rows_needed)
     if paper is not None:
         p = {e["metric"]: e["value"] for e in rundata.paper_entries(paper, "stability", config="C5", task="all tasks")}
         if {"froze_runs", "freeze_step_min", "freeze_step_max", "freeze_step_mean", "dip_after_freeze_runs"} <= set(p):
@@ -521,7 +568,7 @@ def fig_freeze(runs: list[Run], save: Saver, paper: dict | None = None) -> list[
                      f"{p['dip_after_freeze_runs']} of 15 dip right after the freeze; all end at "
                      f"{p.get('final_success_min_pct', float('nan')):.0f}-{p.get('final_success_max_pct', float('nan')):.0f}%.",
                      ha="center", fontsize=8, color="0.25")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, below, 1, 1))
     paths = save(fig, "freeze_success")
     rows = [{"task": it["run"].env, "config": it["run"].label, "seed": it["run"].seed, "freeze_step": it["freeze_step"],
              **{k: it[k] for k, _ in keys}} for it in items]
@@ -795,7 +842,7 @@ def fig_calls(runs: list[Run], save: Saver, paper: dict | None = None) -> list[p
         ax1.set_ylim(lo, hi * 4)          # room for the value labels above the bars
     if not any(r["source"] == "ours" and r["n"] for r in rows):
         ax1.text(0.5, 0.92, "no runs of ours yet", ha="center", transform=ax1.transAxes, fontsize=9, color="0.3")
-    ax1.set_xticks(x, labels, fontsize=7, rotation=20)
+    ax1.set_xticks(x, _ticks(labels), fontsize=7)
     ax1.set_ylabel("calls per run (mean ± std)")
     ax1.set_title("API calls per configuration", fontsize=10)
     ax1.grid(axis="y", alpha=0.3)
@@ -806,7 +853,7 @@ def fig_calls(runs: list[Run], save: Saver, paper: dict | None = None) -> list[p
         if not len(d["env_steps"]):
             continue
         drawn += 1
-        ax2.plot(d["env_steps"] / 1000.0, d["mean"], color=colors[c], label=c)
+        ax2.plot(d["env_steps"] / 1000.0, d["mean"], color=colors[c], label=_wrap(c, 40))
         for i in range(len(d["env_steps"])):
             rows.append({"config": c, "source": "ours", "metric": "vlm_calls_vs_env_steps", "env_steps": float(d["env_steps"][i]),
                          "mean": float(d["mean"][i]), "std": float(d["std"][i]), "n": int(d["count"][i])})
@@ -814,11 +861,12 @@ def fig_calls(runs: list[Run], save: Saver, paper: dict | None = None) -> list[p
         ax2.set_xlabel("env steps (K)")
         ax2.set_ylabel("VLM API calls so far (mean over runs)")
         ax2.grid(alpha=0.3)
-        ax2.legend(fontsize=7)
+        ax2.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
     else:
         _empty(ax2, "no runs of ours yet")
     ax2.set_title("VLM API calls over a run", fontsize=10)
-    fig.tight_layout()
+    below = _key(fig, labels)
+    fig.tight_layout(rect=(0, below, 1, 1))
     paths = save(fig, "calls_per_config")
     paths.append(_write_csv(save.out / "calls_per_config.csv", rows,
                             ["config", "source", "metric", "env_steps", "mean", "std", "n"]))
@@ -917,7 +965,7 @@ def fig_summary_vs_paper(runs: list[Run], paper: dict, save: Saver) -> list[path
             ax.bar_label(bars, labels=["" if np.isnan(v) else f"{v:.3g}" for v in vals], fontsize=6)
         if key != "success_pct":   # hours and calls of short CPU runs and of the paper differ by decades
             ax.set_yscale("log")
-        ax.set_xticks(x, labels, fontsize=7, rotation=30)
+        ax.set_xticks(x, _ticks(labels), fontsize=7)
         ax.set_title(title, fontsize=10)
         ax.grid(axis="y", alpha=0.3)
         for c, s, e in zip(labels, ours, ent):
@@ -927,7 +975,8 @@ def fig_summary_vs_paper(runs: list[Run], paper: dict, save: Saver) -> list[path
     cards = rundata.devices(runs)
     fig.suptitle("Ours vs the paper's published numbers (mean ± sample std over task-seed runs; "
                  + (f"ours on {cards}; " if cards else "") + paper.get("cite", "analysis/paper_numbers.json") + ")", fontsize=9)
-    fig.tight_layout()
+    below = _key(fig, labels)
+    fig.tight_layout(rect=(0, below, 1, 1))
     paths = save(fig, "summary_vs_paper")
     paths.append(_write_csv(save.out / "summary_vs_paper.csv", rows,
                             ["metric", "config", "ours_mean", "ours_std", "ours_n", "paper", "paper_std"]))

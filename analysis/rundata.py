@@ -723,11 +723,16 @@ def paper_config(label: str) -> str | None:
 
 
 def label_order(labels) -> list[str]:
+    """Our group labels in the presets' order; within a preset the plain labels (a labeller with no
+    variant: 'C5 [oracle-like gemma-3-12b]', 'C5 [oracle]') before those with a variant or a
+    labeller option in parentheses ('C5 [oracle-like gemma-3-12b (1 of mistakes -1)]', '... (pessimism
+    1)'), so that the study's own row comes first and the paper's numbers are drawn beside it."""
     def key(label: str):
         base = base_config(label)
+        variant = "(" in label
         if base in PRESETS:
-            return (0, PRESETS.index(base), label)
-        return (1, 0, label)
+            return (0, PRESETS.index(base), variant, label)
+        return (1, 0, variant, label)
     return sorted(set(labels), key=key)
 
 

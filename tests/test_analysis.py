@@ -1475,3 +1475,29 @@ def test_time_axis_is_logarithmic_when_times_lie_decades_apart(tmp_path):
     assert scales["success_vs_time"] == {"log"}
     make_figures.fig_success_vs_time(runs, Capture(tmp_path / "f", ["png"], 40), 5.0)
     assert scales["success_vs_time"] == {"linear"}
+
+
+def test_label_order_puts_the_plain_labeller_first_and_figures_name_long_labels_by_number():
+    """Within a preset the plain labels come first (the study's own row, which the paper's numbers
+    are drawn beside), then variants; bars give long names by number, listed under the panels."""
+    labels = ["C5 [oracle-like gemma-3-12b (1 of mistakes -1)]", "C5 [oracle]", "C3-two",
+              "C5 [oracle-like gemma-3-12b] (pessimism 1)", "C5 [oracle-like gemma-3-12b]", "C1"]
+    order = rundata.label_order(labels)
+    assert order == ["C1", "C5 [oracle-like gemma-3-12b]", "C5 [oracle]",
+                     "C5 [oracle-like gemma-3-12b (1 of mistakes -1)]", "C5 [oracle-like gemma-3-12b] (pessimism 1)",
+                     "C3-two"]
+    assert rundata.paper_beside(order) == {"C1": "C1", "C5 [oracle-like gemma-3-12b]": "C5", "C3-two": "C3-two"}
+    assert make_figures._ticks(order) == ["C1", "(2)", "(3)", "(4)", "(5)", "C3-two"]
+    fig = make_figures.plt.figure(figsize=(10, 4))
+    share = make_figures._key(fig, order)
+    texts = [t.get_text() for t in fig.texts]
+    assert 0 < share < 0.5 and fig.get_size_inches()[1] > 4
+    assert "(2) C5 [oracle-like gemma-3-12b]" in "\n".join(texts) and "C1" not in "\n".join(texts)
+    make_figures.plt.close(fig)
+    fig = make_figures.plt.figure(figsize=(10, 4))
+    assert make_figures._key(fig, ["C1", "C2"]) == 0.0 and not fig.texts       # every name fits its tick
+    make_figures.plt.close(fig)
+    # no two of up to twenty configurations share a colour
+    for n in (3, 10, 11, 20):
+        cols = make_figures._colors([f"C{i}" for i in range(n)])
+        assert len(set(cols.values())) == n
