@@ -265,6 +265,13 @@ def _colors(labels) -> dict:
     return {c: cmap(i % n) for i, c in enumerate(labels)}
 
 
+MARKERS = "osD^v<>phXP*d"   # twelve marker shapes: configurations (or tasks) of one figure apart
+
+
+def _markers(keys) -> dict:
+    return {k: MARKERS[i % len(MARKERS)] for i, k in enumerate(keys)}
+
+
 TICK_WIDTH = 6       # configuration names up to this long (C1 ... C5, C3-two) go under a bar as they are; longer ones by number
 
 
@@ -590,7 +597,7 @@ def fig_label_gaps(runs: list[Run], save: Saver) -> list[pathlib.Path]:
     items = [(r, rounds, facts) for r, rounds, facts in items if rounds and facts is not None]
     items.sort(key=lambda x: (x[0].label, rundata.task_order([x[0].env]), str(x[0].seed)))
     labels = rundata.label_order({r.label for r, _, _ in items})
-    markers = {c: "osD^v<>"[i % 7] for i, c in enumerate(labels)}
+    markers = _markers(labels)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 3.8))
     round_rows, run_rows = [], []
     for r, rounds, facts in items:
@@ -619,7 +626,8 @@ def fig_label_gaps(runs: list[Run], save: Saver) -> list[pathlib.Path]:
         handles = [Line2D([], [], color="tab:blue", label=f"final success >= {100 * LEARNED:.0f}%"),
                    Line2D([], [], color="tab:red", label=f"final success < {100 * LEARNED:.0f}%")]
         handles += [Line2D([], [], color="0.3", marker=markers[c], ls="", label=c) for c in labels]
-        ax1.legend(handles=handles, fontsize=6)
+        ax1.legend(handles=handles, fontsize=6, loc="upper left", bbox_to_anchor=(-0.02, -0.24), ncol=2,
+                   frameon=False)       # under the panel: the runs' lines fill it
         ax1.set_xlabel("env steps (K); | = the freeze")
         ax1.set_ylabel(f"near ties among the round's pairs (%)")
         ax1.set_ylim(-3, 103)
@@ -675,7 +683,7 @@ def fig_label_worth(runs: list[Run], save: Saver) -> list[pathlib.Path]:
     labels = rundata.label_order({x["config"] for x in rows})
     colors = _colors(labels)
     tasks = rundata.task_order({x["task"] for x in rows})
-    markers = {t: "osD^v<>"[i % 7] for i, t in enumerate(tasks)}
+    markers = _markers(tasks)
     fig, axes = plt.subplots(1, 2, figsize=(12.5, 4.0), sharey=True)
     for ax, key, ylabel in ((axes[0], "final_success_pct", "final success (%, last 10 evaluations)"),
                             (axes[1], "mean_after_pct", "mean success after the first tenth (%)")):
@@ -762,7 +770,7 @@ def fig_reward_tracking(runs: list[Run], save: Saver, window: int = TRACK_WINDOW
     for x in rows:
         by_run.setdefault(x["run"], []).append(x)
     labels = rundata.label_order({x["config"] for x in rows})
-    markers = {c: "osD^v<>"[i % 7] for i, c in enumerate(labels)}
+    markers = _markers(labels)
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.0), sharex=True)
     panels = (("r", "buffer's r with progress", (-1.0, 1.0), 0.0, 1.0),
               ("new_acc_pooled", f"new labels ordered as answered (%, {window} rounds)", (0, 100), 50.0, 100.0),
