@@ -1114,10 +1114,11 @@ FIGURES = (
                         "minutes and the paper's hours)"),
     ("freeze_success", "Success around the reward freeze: success vs env steps since the freeze (mean ± std over "
                        "the frozen runs of a configuration), and per configuration the last evaluation before the "
-                       "freeze, the first after it, the lowest after it and the final success"),
+                       "freeze, the first after it, the lowest after it and the final success (a long configuration name "
+                       "goes under its bars by number, listed under the panels)"),
     ("calls_per_config", "API calls per configuration: the labeller's own calls and the VLM API calls (made, or "
-                         "that a VLM would have made in the oracle's place) beside the paper's, and VLM API calls "
-                         "over env steps"),
+                         "that a VLM would have made in the oracle's place) beside the paper's (long configuration names by "
+                         "number, listed under the panels), and VLM API calls over env steps"),
     ("label_gaps", "What each run's labeller was asked: near ties (progress gap < 0.02) among each label round's "
                    "pairs, a line per run (red: final success below 50%), and the frozen reward's r with progress "
                    "vs the near ties among the pairs it was taught on"),
@@ -1128,7 +1129,8 @@ FIGURES = (
                         "the replay buffer's r with progress, and how often the reward ordered each round's new labels "
                         "as answered and its new pairs as the progress does, before training on them (10 rounds pooled; "
                         "dotted: chance)"),
-    ("summary_vs_paper", "Success, wall time and VLM API calls per configuration, ours beside the paper's"),
+    ("summary_vs_paper", "Success, wall time and VLM API calls per configuration, ours beside the paper's (long "
+                         "configuration names by number, listed under the panels)"),
     ("vlm_benchmark", "The offline VLM benchmark: accuracy on clear pairs (ours and the paper's), latency and cost "
                       "per comparison"),
 )
