@@ -381,7 +381,8 @@ def _success_panels(runs: list[Run], paper: dict | None, x_key: str, grid_step: 
         spare = list(axes.flat)[len(tasks):]
         where = dict(loc="center", fontsize=7, ncol=1 if len(keys) <= 12 else 2, frameon=False)
         if spare:
-            spare[0].legend([handles[k] for k in keys], [_wrap(name(k)) for k in keys], **where)
+            spare[0].legend([handles[k] for k in keys], [_wrap(name(k), 40 if len(keys) > 12 else 56) for k in keys],
+                            **where)
         else:
             fig.legend([handles[k] for k in keys], [name(k) for k in keys], loc="lower center", fontsize=7,
                        ncol=min(4, len(keys)), frameon=False, bbox_to_anchor=(0.5, -0.02 * math.ceil(len(keys) / 4)))
@@ -492,8 +493,10 @@ def fig_success_vs_calls(runs: list[Run], save: Saver, paper: dict | None = None
     ax.set_ylabel("final success (%)")
     ax.set_ylim(-3, 103)
     ax.grid(alpha=0.3)
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=6, ncol=2, loc="lower left")
+    if ax.get_legend_handles_labels()[0]:     # beside the axes: the runs' dots fill its corners
+        handles, names = ax.get_legend_handles_labels()
+        ax.legend(handles, [_wrap(n, 44) for n in names], fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0),
+                  frameon=False)
     ax.set_title("Success vs VLM API calls (dots: runs; squares: mean ± sample std over task-seed runs"
                  + ("; hollow: the paper" if paper is not None else "") + ")", fontsize=9)
     fig.tight_layout()
