@@ -1501,3 +1501,35 @@ def test_label_order_puts_the_plain_labeller_first_and_figures_name_long_labels_
     for n in (3, 10, 11, 20):
         cols = make_figures._colors([f"C{i}" for i in range(n)])
         assert len(set(cols.values())) == n
+
+
+def test_readme_without_variants(runs_root, tmp_path):
+    """--readme-no-variants: the README's tables leave out a variant's runs (its name has a remedy
+    in parentheses) and say so; OUT/tables.md keeps them."""
+    root = tmp_path / "runs"
+    for name in ("a-s0", "a-s1"):
+        shutil.copytree(runs_root / name, root / name)
+    shutil.copytree(runs_root / "a-s0", root / "pess-s0")
+    cfg = json.loads((root / "pess-s0" / "config.json").read_text())
+    cfg["reward_pessimism"] = 1.0
+    (root / "pess-s0" / "config.json").write_text(json.dumps(cfg))
+    labels = {r.label for r in rundata.load_runs([str(root)])}
+    variants = [lab for lab in labels if make_tables.is_variant(lab)]
+    assert len(variants) == 1 and "(pessimism 1)" in variants[0], labels
+    readme, out = tmp_path / "README.md", tmp_path / "out"
+    readme.write_text(f"# project\n\n{make_tables.RESULTS_START}\n{make_tables.RESULTS_END}\n")   # replaced in place
+
+    def table_lines(text):
+        return [line for line in text.splitlines() if line.startswith("|")]
+
+    make_tables.main(["--runs", str(root), "--out", str(out), "--format", "md", "--readme", str(readme),
+                      "--readme-tables", "success_by_task", "components", "--readme-no-variants", "--quiet"])
+    text = readme.read_text()
+    assert table_lines(text) and not any(variants[0] in line for line in table_lines(text))
+    assert "3 run directories" in text
+    assert f"leave out the runs of 1 variant beyond the paper (1 runs: {variants[0]})" in text
+    assert any(variants[0] in line for line in table_lines((out / "tables.md").read_text()))
+    make_tables.main(["--runs", str(root), "--out", str(out), "--format", "md", "--readme", str(readme),
+                      "--readme-tables", "success_by_task", "components", "--quiet"])
+    text = readme.read_text()                                        # without the flag: in the tables
+    assert any(variants[0] in line for line in table_lines(text)) and "leave out the runs" not in text
