@@ -233,6 +233,19 @@ class Saver:
         return paths
 
 
+def short_number(v: float) -> str:
+    """A bar's value in a few characters (neighbouring labels must not run into each other):
+    19,840 -> '19.8k', 9,920 -> '9.9k', 1,000 -> '1k', 98.6 -> '98.6', 0.372 -> '0.37'."""
+    a = abs(v)
+    if a >= 1e6:
+        return f"{v / 1e6:.3g}M"
+    if a >= 1e3:
+        return f"{v / 1e3:.3g}k"
+    if a >= 10 or a == 0:
+        return f"{v:.3g}"
+    return f"{v:.2g}"
+
+
 def _empty(ax, text: str) -> None:
     ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, fontsize=10)
     ax.set_xticks([])
@@ -973,9 +986,15 @@ def fig_summary_vs_paper(runs: list[Run], paper: dict, save: Saver) -> list[path
         b2 = ax.bar(x + 0.2, paper_vals, 0.4, yerr=paper_err, capsize=2, hatch="//", color=PAPER_COLOR,
                     label="paper (published)")
         for bars, vals in ((b1, mean), (b2, paper_vals)):
-            ax.bar_label(bars, labels=["" if np.isnan(v) else f"{v:.3g}" for v in vals], fontsize=6)
+            ax.bar_label(bars, labels=["" if np.isnan(v) else short_number(v) for v in vals], fontsize=6,
+                         rotation=90, padding=2)
         if key != "success_pct":   # hours and calls of short CPU runs and of the paper differ by decades
             ax.set_yscale("log")
+            top = np.nanmax(np.array(mean + paper_vals, dtype=float) + np.array(err + paper_err, dtype=float),
+                            initial=1.0)
+            ax.set_ylim(top=4 * top)      # room for the rotated value labels above the tallest bar
+        else:
+            ax.set_ylim(0, 135)           # a success below 0 % is an error bar's artefact, not a value
         ax.set_xticks(x, _ticks(labels), fontsize=7)
         ax.set_title(title, fontsize=10)
         ax.grid(axis="y", alpha=0.3)

@@ -1533,3 +1533,13 @@ def test_readme_without_variants(runs_root, tmp_path):
                       "--readme-tables", "success_by_task", "components", "--quiet"])
     text = readme.read_text()                                        # without the flag: in the tables
     assert any(variants[0] in line for line in table_lines(text)) and "leave out the runs" not in text
+
+
+def test_short_number_keeps_bar_labels_short():
+    """The summary figure's value labels: a few characters each, thousands as k, so that
+    neighbouring bars' labels do not run into each other."""
+    cases = {19840: "19.8k", 9920: "9.92k", 1000: "1k", 1888: "1.89k", 1234567: "1.23M", 98.6: "98.6",
+             100: "100", 0: "0", 0.372: "0.37", 3.13: "3.1", -2500: "-2.5k"}
+    for value, text in cases.items():
+        assert make_figures.short_number(value) == text, value
+    assert all(len(make_figures.short_number(v)) <= 6 for v in (0.05, 7.5, 12345.6, 99999, 5e8))
