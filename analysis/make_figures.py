@@ -127,19 +127,10 @@ def interpolated(runs: list[Run], step_s: float, x: str = "wall_s") -> dict:
 def freeze_numbers(run: Run) -> dict | None:
     """Success around the reward freeze of one run, or None when it did not freeze (or has no
     evaluation on one side of the freeze)."""
-    fs = run.freeze_step
-    if fs is None:
+    around = run.success_around_freeze()
+    if around is None:
         return None
-    evals = [m for m in run.metrics if rundata._number(m.get("success")) is not None]
-    has_flag = evals and all(isinstance(m.get("frozen"), bool) for m in evals)
-    after_freeze = (lambda m: m["frozen"]) if has_flag else (lambda m: m.get("env_steps", -1) >= fs)
-    before = [m for m in evals if not after_freeze(m)]
-    after = [m for m in evals if after_freeze(m)]
-    return {"run": run, "freeze_step": fs,
-            "before": float(before[-1]["success"]) if before else None,
-            "first_after": float(after[0]["success"]) if after else None,
-            "lowest_after": min(float(m["success"]) for m in after) if after else None,
-            "final10": run.final_success}
+    return {"run": run, "freeze_step": run.freeze_step, **around, "final10": run.final_success}
 
 
 def _nan_mean_std(ys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

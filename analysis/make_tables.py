@@ -822,7 +822,8 @@ def table_labels(runs: list[Run]) -> Table:
     sets each run's outcome beside its labels: how many of the asked pairs were near ties (the two
     images hardly differ in the task, so a label on them teaches little and a wrong one a lot), and
     how often the answers followed the env's progress."""
-    cols = ["config", "task", "seed", "final success (%)", "freeze step", "frozen reward's r with progress",
+    cols = ["config", "task", "seed", "final success (%)", "freeze step", "success at the freeze (%)",
+            "frozen reward's r with progress",
             "agreement with new labels (%)", "... with their progress order (%)", "pairs", "answered", "answered showing a success (%)",
             "answers following progress (%)", f"near ties, progress gap < {rundata.NEAR_TIE:g} (%)", "median progress gap"]
     rows, records = [], []
@@ -835,24 +836,28 @@ def table_labels(runs: list[Run]) -> Table:
     for r, f in facts:
         final, frozen_r, acc = r.final_success, r.frozen_reward_r, r.frozen_reward_heldout_acc
         pacc = r.frozen_reward_progress_acc
+        at_freeze = (r.success_around_freeze() or {}).get("before")
         rows.append([r.label, r.env, str(r.seed), fmt_plain(_pct(final), _pct1),
                      fmt_plain(r.freeze_step, _steps_k) if r.freeze_step is not None else "no freeze",
+                     fmt_plain(_pct(at_freeze), lambda x: f"{x:.0f}"),
                      fmt_plain(frozen_r, lambda x: f"{x:.2f}"), fmt_plain(_pct(acc), lambda x: f"{x:.0f}"),
                      fmt_plain(_pct(pacc), lambda x: f"{x:.0f}"),
                      str(f["pairs"]), str(f["answered"]), fmt_plain(_pct(f["success_shown"]), lambda x: f"{x:.0f}"),
                      fmt_plain(_pct(f["agree"]), _pct1),
                      f"{100 * f['near_ties']:.0f}", f"{f['median_gap']:.3f}"])
         records.append({"config": r.label, "task": r.env, "seed": r.seed, "final_success_pct": _pct(final),
-                        "freeze_step": r.freeze_step, "frozen_reward_r": frozen_r,
+                        "freeze_step": r.freeze_step, "success_at_freeze_pct": _pct(at_freeze),
+                        "frozen_reward_r": frozen_r,
                         "frozen_reward_new_labels_acc_pct": _pct(acc),
                         "frozen_reward_new_pairs_progress_acc_pct": _pct(pacc), "pairs": f["pairs"], "answered": f["answered"],
                         "answered_showing_success_pct": _pct(f["success_shown"]),
                         "answers_following_progress_pct": _pct(f["agree"]),
                         "near_ties_pct": round(100 * f["near_ties"], 2), "median_progress_gap": round(f["median_gap"], 4)})
     notes = ["Per run whose labels.jsonl is here (collect_runs.py copies it as labels.jsonl.gz; runs collected "
-             "before 2026-12-24 lack it), its labelled pairs up to the freeze (all of them when it never froze), "
-             "read against the env's progress of each side, which the labeller's records carry and a VLM would "
-             "not see: pairs asked, pairs answered (0 or 1, not -1), the share of the answered pairs with a successful state on "
+             "before 2026-12-24 lack it): its success at the freeze (the last evaluation before it, what the policy "
+             "could do when the reward stopped learning; '-' without a freeze), and its labelled pairs up to the "
+             "freeze (all of them when it never froze), read against the env's progress of each side, which the "
+             "labeller's records carry and a VLM would not see: pairs asked, pairs answered (0 or 1, not -1), the share of the answered pairs with a successful state on "
              "either side (what the reward was shown of the goal before it froze), the share of the answered pairs of unequal "
              "progress whose label names the side further along, the share of pairs whose two sides' progress "
              f"differ by less than {rundata.NEAR_TIE:g} (near ties: the images hardly differ in the task), and the "

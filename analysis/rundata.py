@@ -450,6 +450,24 @@ class Run:
                 return int(e["env_steps"])
         return None
 
+    def success_around_freeze(self) -> dict | None:
+        """The evaluations' success on either side of the reward freeze: ``before`` (the last
+        evaluation before it: what the policy could do when the reward stopped learning),
+        ``first_after``, ``lowest_after`` (None where that side has no evaluation); None when the
+        run did not freeze. An evaluation counts as after the freeze by its ``frozen`` flag where
+        every evaluation records one, else by its env step (at or past the freeze step)."""
+        fs = self.freeze_step
+        if fs is None:
+            return None
+        evals = [m for m in self.metrics if _number(m.get("success")) is not None]
+        has_flag = bool(evals) and all(isinstance(m.get("frozen"), bool) for m in evals)
+        after_freeze = (lambda m: m["frozen"]) if has_flag else (lambda m: (_number(m.get("env_steps")) or -1) >= fs)
+        before = [m for m in evals if not after_freeze(m)]
+        after = [m for m in evals if after_freeze(m)]
+        return {"before": float(before[-1]["success"]) if before else None,
+                "first_after": float(after[0]["success"]) if after else None,
+                "lowest_after": min(float(m["success"]) for m in after) if after else None}
+
     @property
     def frozen_reward_r(self) -> float | None:
         """How well the frozen reward tracked the task: the Pearson r of the replay buffer's

@@ -504,12 +504,13 @@ def test_labels_table_every_cell(runs_root, tables_out):
     freeze, their answers against the env's progress order, and the near ties (gap < 0.02)."""
     out, tables = tables_out
     header, rows, notes = md_table((out / "tables.md").read_text(), "The labels of each run")
-    assert header == ["config", "task", "seed", "final success (%)", "freeze step", "frozen reward's r with progress",
+    assert header == ["config", "task", "seed", "final success (%)", "freeze step", "success at the freeze (%)",
+                      "frozen reward's r with progress",
                       "agreement with new labels (%)", "... with their progress order (%)", "pairs", "answered",
                       "answered showing a success (%)", "answers following progress (%)", "near ties, progress gap < 0.02 (%)", "median progress gap"]
     own = [o for o in own_runs(runs_root) if (o["dir"] / "labels.jsonl").exists()]
     assert len(rows) == len(own) >= 6
-    seen, seen_progress_acc, seen_success = set(), [], []
+    seen, seen_progress_acc, seen_success, seen_at_freeze = set(), [], [], []
     for row in rows:
         o = next(o for o in own if o["label"] == row[0] and o["env"] == row[1] and str(o["seed"]) == row[2])
         seen.add(o["dir"])
@@ -521,13 +522,20 @@ def test_labels_table_every_cell(runs_root, tables_out):
         assert row[3] == pct(100 * o["final"])
         assert row[4] == ("no freeze" if o["freeze"] is None else
                           f"{o['freeze'] / 1000:.1f}K" if o["freeze"] >= 1000 else str(o["freeze"]))
-        assert row[5] == ("-" if o["frozen_r"] is None else f"{o['frozen_r']:.2f}")
-        assert row[6] == ("-" if o["frozen_acc"] is None else f"{100 * o['frozen_acc']:.0f}")
+        evals = [m for m in _jsonl(o["dir"] / "metrics.jsonl") if m.get("success") is not None]
+        if o["freeze"] is None:
+            assert row[5] == "-"
+        else:                     # the last evaluation before the freeze, by the frozen flag the metrics carry
+            before = [m for m in evals if not m["frozen"]]
+            assert row[5] == (f"{100 * before[-1]['success']:.0f}" if before else "-")
+            seen_at_freeze.append(row[5])
+        assert row[6] == ("-" if o["frozen_r"] is None else f"{o['frozen_r']:.2f}")
+        assert row[7] == ("-" if o["frozen_acc"] is None else f"{100 * o['frozen_acc']:.0f}")
         events = _jsonl(o["dir"] / "events.jsonl")
         pacc = ([e["new_labels"]["progress_acc"] for e in events if e["event"] == "reward_update"
                  and o["freeze"] is not None and e["env_steps"] <= o["freeze"]
                  and "progress_acc" in (e.get("new_labels") or {})] or [None])[-1]
-        assert row[7] == ("-" if pacc is None else f"{100 * pacc:.0f}")
+        assert row[8] == ("-" if pacc is None else f"{100 * pacc:.0f}")
         for e in events:          # the progress order covers the round's answered pairs but near ties
             if e["event"] == "reward_update" and "progress_pairs" in (e.get("new_labels") or {}):
                 mine = [x for x in _jsonl(o["dir"] / "labels.jsonl") if x["round"] == e["round"]]
@@ -535,19 +543,20 @@ def test_labels_table_every_cell(runs_root, tables_out):
                                                                 for x in mine)
                 assert 0.0 <= e["new_labels"]["progress_acc"] <= 1.0
         seen_progress_acc.append(pacc)
-        assert row[8:10] == [str(len(recs)), str(len(answered))]
+        assert row[9:11] == [str(len(recs)), str(len(answered))]
         shown = sum(r["success_a"] or r["success_b"] for r in answered)
-        assert row[10] == (f"{100 * shown / len(answered):.0f}" if answered else "-")
+        assert row[11] == (f"{100 * shown / len(answered):.0f}" if answered else "-")
         seen_success.append(shown)
-        assert row[11] == (pct(100 * right / len(ordered)) if ordered else "-")
-        assert row[12] == f"{100 * sum(g < 0.02 for g in gaps) / len(gaps):.0f}"
-        assert row[13] == f"{statistics.median(gaps):.3f}"
+        assert row[12] == (pct(100 * right / len(ordered)) if ordered else "-")
+        assert row[13] == f"{100 * sum(g < 0.02 for g in gaps) / len(gaps):.0f}"
+        assert row[14] == f"{statistics.median(gaps):.3f}"
     assert len(seen) == len(own)
     assert any(r[4] != "no freeze" for r in rows) and any(r[4] == "no freeze" for r in rows)   # both cases met
     assert any(x is not None for x in seen_progress_acc)          # the progress-order cell met a real value
     assert len(seen_success) == len(rows)
+    assert any(x != "-" for x in seen_at_freeze)                  # a frozen run with an evaluation before it
     # the stand-in's flips: some answers go against the progress order, most follow it (pooled over runs)
-    scored = [(float(r[11]), int(r[9])) for r in rows if r[11] != "-"]
+    scored = [(float(r[12]), int(r[10])) for r in rows if r[12] != "-"]
     pooled = sum(a * n for a, n in scored) / sum(n for _, n in scored)
     assert 50 < pooled < 100 and min(a for a, _ in scored) < 100, scored
 
