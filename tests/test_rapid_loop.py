@@ -3,6 +3,7 @@ directory contract, kill -9 + --resume (labels reused, never asked twice), a lab
 stops the run (LabelingStopped) followed by a resume, and the exit codes of early stops
 (SIGTERM, --max-wall-s)."""
 
+import importlib.util
 import json
 import os
 import pathlib
@@ -466,3 +467,40 @@ def test_staged_transitions_are_scored_and_stored_together(tmp_path, monkeypatch
                                rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="use the buffer itself"):
         replay.TransitionStage(1)
+
+
+def test_act_on_host_in_the_loop(tmp_path, monkeypatch):
+    """--act-on-host: the CPU backend's steps are acted on by the host copy of the actor (the
+    weights of two update calls ago); the run keeps the plain run's budget of updates and label
+    rounds and records the setting; the warp backend, whose observations stay on the GPU, is
+    refused."""
+    import sac as sac_module
+
+    base = TINY + ["--total-steps", "600", "--max-feedback", "48"]
+    plain = rapid.main(base + ["--run-dir", str(tmp_path / "plain")])
+    calls, acts = [], []
+    host_actor, act = sac_module.SAC.host_actor, sac_module.SAC.act
+
+    def counted(self):
+        calls.append(self._publishes)
+        return host_actor(self)
+
+    def acted(self, obs, deterministic=False):
+        acts.append(type(obs))
+        return act(self, obs, deterministic)
+
+    monkeypatch.setattr(sac_module.SAC, "host_actor", counted)
+    monkeypatch.setattr(sac_module.SAC, "act", acted)
+    out = rapid.main(base + ["--run-dir", str(tmp_path / "host"), "--act-on-host"])
+    assert out["complete"] and out["env_steps"] == 600
+    assert out["sac_updates"] == plain["sac_updates"] > 0 and out["label_rounds"] == plain["label_rounds"]
+    # every policy step after the seed phase (200 of the 300 iterations of 2 envs) acted on numpy
+    # observations with the host copy, from published weights once the updates had begun
+    assert len(calls) == len(acts) >= 190 and set(acts) == {np.ndarray} and max(calls) > 2
+    config = json.loads((tmp_path / "host" / "config.json").read_text())
+    assert config["speed"]["act_on_host"] is True
+    assert json.loads((tmp_path / "plain" / "config.json").read_text())["speed"]["act_on_host"] is False
+    if importlib.util.find_spec("mujoco_warp") is not None:
+        with pytest.raises(SystemExit, match="needs --backend mujoco"):
+            rapid.Trainer(rapid.parse_args(base + ["--run-dir", str(tmp_path / "warp"), "--act-on-host",
+                                                   "--backend", "warp"]))

@@ -447,3 +447,61 @@ def test_critic_norm_flag_reaches_the_agent():
     args = sac.parse_args(["--env", "FrankaPushButton-v0", "--critic-norm", "layer"])
     assert sac.sac_config_from_args(args).critic_norm == "layer"
     assert sac.sac_config_from_args(sac.parse_args(["--env", "FrankaPushButton-v0"])).critic_norm == "none"
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])
+def test_act_on_host_acts_with_the_weights_of_two_publishes_ago(device):
+    """``act_on_host``: numpy observations are acted on by a host copy of the actor holding the
+    weights the updates published two calls of ``update_from`` ago (the newest after the first;
+    the current ones before any), with the same random draws as the actor itself would make."""
+    from replay import ReplayBuffer
+
+    torch.manual_seed(0)
+    agent = SAC(4, 2, SACConfig(hidden=32, batch_size=16), device=device, act_on_host=True)
+    buf = ReplayBuffer(64, 4, 2, image_shape=None, device=device)
+    b = _batch(40)
+    buf.add(b["obs"], b["action"], b["reward"], b["next_obs"], b["terminated"])
+    obs = np.random.default_rng(0).standard_normal((3, 4)).astype(np.float32)
+    ref = sac.Actor(4, 2, 32, 3, (-5.0, 2.0))
+
+    def snapshot():
+        return {k: v.detach().cpu().clone() for k, v in agent.actor.state_dict().items()}
+
+    def check(weights):
+        ref.load_state_dict(weights)
+        for deterministic in (False, True):
+            torch.manual_seed(7)
+            got = agent.act(obs, deterministic=deterministic)
+            torch.manual_seed(7)
+            with torch.no_grad():
+                o = torch.as_tensor(obs)
+                want = (ref.mean_action(o) if deterministic else ref(o)[0]).numpy()
+            assert isinstance(got, np.ndarray) and got.shape == (3, 2)
+            np.testing.assert_array_equal(got, want)
+
+    w = [snapshot()]
+    check(w[0])                                   # nothing published: the current weights
+    agent.update_from(buf, 0)                     # no update, no publish
+    check(w[0])
+    for n in (1, 2, 1, 3):
+        agent.update_from(buf, n)
+        agent.join_updates()
+        w.append(snapshot())
+        check(w[-1] if len(w) == 2 else w[-2])    # one publish: it; then the second-newest
+    assert not all(torch.equal(w[1][k], w[-1][k]) for k in w[1])   # the weights did move
+    # tensor observations (the GPU env path) use the actor on the device, as without the option
+    t = torch.as_tensor(obs, device=device)
+    torch.manual_seed(3)
+    got = agent.act(t)
+    torch.manual_seed(3)
+    with torch.no_grad():
+        want = agent.actor(t)[0]
+    assert torch.is_tensor(got) and torch.equal(got, want)
+    # a loaded checkpoint replaces the weights: the published ones are forgotten
+    other = SAC(4, 2, SACConfig(hidden=32, batch_size=16), device=device)
+    agent.load_state_dict(other.state_dict())
+    check({k: v.detach().cpu() for k, v in other.actor.state_dict().items()})
+    # without the option numpy observations use the device actor too
+    plain = SAC(4, 2, SACConfig(hidden=32, batch_size=16), device=device)
+    assert not plain.act_on_host and not hasattr(plain, "_host_actor")

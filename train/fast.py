@@ -132,6 +132,14 @@ class SpeedConfig:
     them in one write (``replay.TransitionStage``); 1: every step, as the paper. For one-env runs
     (C1, C2), where a step scores and stores a single frame: the buffer lags the envs by fewer than
     this + num_envs transitions. ``rapid.py --stage-transitions N``; not in ``--fast-schedule``."""
+    act_on_host: bool = False
+    """Host observations (the CPU backend; one-env runs, C1 and C2): the policy acts on the host
+    from a copy of the actor's weights that each step's SAC updates publish (queued behind them,
+    copied to host memory without blocking), using the second-newest copy, i.e. the weights of
+    two steps' updates ago; so acting never waits for the GPU's updates, which run alongside the
+    physics and rendering, and the host runs at most two steps ahead of them. Beyond the paper
+    (the acting policy lags by up to two steps of updates: one each in C1/C2); on the CPU the
+    same lag, so a CPU run shows what a GPU run does. ``rapid.py --act-on-host``."""
     overlap_reward: bool = False
     """The reward training and relabelling of each round (after the first) on a CUDA stream of
     their own while rollout and SAC go on (measured: no faster, 633.95 vs 633.25 s, H100)."""

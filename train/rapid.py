@@ -100,12 +100,15 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def speed_config(args: argparse.Namespace, device: torch.device, speed: dict | None = None) -> SpeedConfig:
     """The run's speed switches: the device's defaults, ``--fast-numerics`` / ``--fast-schedule``,
-    the flags that set one field (``--async-labels``, ``--stage-transitions``), then ``speed``."""
+    the flags that set one field (``--async-labels``, ``--stage-transitions``, ``--act-on-host``),
+    then ``speed``."""
     speed = dict(speed or {})
     if getattr(args, "async_labels", None) is not None:     # --async-labels / --no-async-labels
         speed.setdefault("async_labels", bool(args.async_labels))
     if getattr(args, "stage_transitions", None) is not None:
         speed.setdefault("stage_transitions", int(args.stage_transitions))
+    if getattr(args, "act_on_host", None) is not None:
+        speed.setdefault("act_on_host", bool(args.act_on_host))
     return SpeedConfig.for_device(device, args.fast_numerics, args.fast_schedule, **speed)
 
 
@@ -130,6 +133,9 @@ class Trainer:
         self.backend = common.resolve_backend(args.backend, self.device)
         common.set_threads(args.threads)
         self.speed = speed_config(args, self.device, speed)
+        if self.speed.act_on_host and self.backend != "mujoco":
+            raise SystemExit("--act-on-host acts on host observations: it needs --backend mujoco (the warp "
+                             "backend's observations stay on the GPU, where acting needs no copy)")
         fast.apply_process_settings(self.speed, self.device)
         self.rng = common.seed_everything(args.seed)
         self.resuming = args.resume is not None

@@ -32,7 +32,7 @@ ADVANCED = frozenset({
     "oracle_abstain",
     "oracle_beta", "oracle_skip", "oracle_latency", "vlm_timeout", "vlm_retries", "vlm_backoff", "vlm_max_wait",
     "vlm_breaker", "vlm_max_tokens", "vlm_label_tokens", "vlm_temperature", "vlm_price_prompt",
-    "vlm_price_completion", "vlm_app_url", "vlm_app_name", "stage_transitions", "freeze_guard_rounds",
+    "vlm_price_completion", "vlm_app_url", "vlm_app_name", "stage_transitions", "act_on_host", "freeze_guard_rounds",
     "reward_label_noise", "freeze_min_worth", "reward_pessimism"})
 
 
@@ -129,6 +129,9 @@ def build_parser(description: str | None = None) -> argparse.ArgumentParser:
     g.add_argument("--stage-transitions", type=stage_size, default=None, metavar="N",
                    help="score and store the new transitions N at a time (one batch of frames, one write) "
                         "instead of every step; for one-env runs (C1, C2); default 1 (every step, as the paper)")
+    g.add_argument("--act-on-host", action=argparse.BooleanOptionalAction, default=None,
+                   help="CPU backend: act on the host with the actor's weights of two steps' updates ago, so that "
+                        "acting never waits for the GPU's updates (beyond the paper; for one-env runs, C1 and C2)")
     g.add_argument("--query-pool", type=int, default=4000,
                    help="FIFO pool: the most recent stored images that query pairs are drawn from")
     g.add_argument("--reward-epochs", type=int, default=5, help="max passes over all labels per round")

@@ -268,6 +268,17 @@ class SAC:
         self.stream_priority = int(stream_priority)   # its priority: 0 default, negative higher
         self.critic = None
         self.reset_critic()
+        # act_on_host: a host copy of the actor that acts on host observations with published weights
+        self.act_on_host = bool(speed.act_on_host)
+        if self.act_on_host:
+            self._host_actor = copy.deepcopy(self.actor).to("cpu").requires_grad_(False)
+            n = sum(p.numel() for p in self.actor.parameters())
+            pin = self.device.type == "cuda"
+            self._host_flats = [torch.empty(n, pin_memory=pin) for _ in range(2)]
+            self._dev_flats = [torch.empty(n, device=self.device) for _ in range(2)] if pin else None
+            self._published: list[tuple[int, int, object]] = []  # (publish number, slot, CUDA event or None), newest last
+            self._publishes = 0
+            self._host_loaded = None                           # the publish the host actor holds ("current": none)
 
     def _adam(self, params, lr: float) -> torch.optim.Adam:
         return fast.adam(params, lr, self.device, compiled_step=self.compiled_optimizer)
@@ -303,10 +314,57 @@ class SAC:
     @torch.no_grad()
     def act(self, obs, deterministic: bool = False):
         """Actions in [-1, 1] for a batch of observations: a numpy array for numpy input, a
-        tensor on the agent's device for tensor input (the GPU env path stays on the device)."""
+        tensor on the agent's device for tensor input (the GPU env path stays on the device).
+        With ``act_on_host`` numpy input is acted on by the host copy of the actor
+        (:meth:`host_actor`), the weights of two publishes ago."""
+        if self.act_on_host and not torch.is_tensor(obs):
+            actor = self.host_actor()
+            obs_t = torch.as_tensor(obs, dtype=torch.float32)
+            out = actor.mean_action(obs_t) if deterministic else actor(obs_t)[0]
+            return out.numpy()
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         out = self.actor.mean_action(obs_t) if deterministic else self.actor(obs_t)[0]
         return out if torch.is_tensor(obs) else out.cpu().numpy()
+
+    # -- act_on_host: the actor's weights published by the updates, acted on by a host copy
+    def publish_actor(self) -> None:
+        """Queue a copy of the actor's weights to host memory behind the work queued so far on the
+        current stream (the updates' own, in ``update_from``): one flat device copy, then a
+        non-blocking device-to-host copy into one of two pinned slots, and an event. On the CPU the
+        copy is made now. The slot written is the one the oldest kept publish holds: the host
+        copy acts on the second-newest, which by then has been read or is waited for."""
+        slot = self._publishes % 2
+        params = [p.detach().reshape(-1) for p in self.actor.parameters()]
+        if self._dev_flats is None:
+            torch.cat(params, out=self._host_flats[slot])
+            event = None
+        else:
+            torch.cat(params, out=self._dev_flats[slot])
+            self._host_flats[slot].copy_(self._dev_flats[slot], non_blocking=True)
+            event = torch.cuda.Event()
+            event.record()
+        self._published = [x for x in self._published if x[1] != slot] + [(self._publishes, slot, event)]
+        self._publishes += 1
+
+    def host_actor(self) -> Actor:
+        """The host copy of the actor holding the second-newest published weights (the newest when
+        only one was published; the actor's current ones, copied now, when none was), waiting for
+        that publish's copy to land if it has not."""
+        if not self._published:
+            if self._host_loaded != "current":
+                self._host_actor.load_state_dict({k: v.detach().cpu() for k, v in self.actor.state_dict().items()})
+                self._host_loaded = "current"
+            return self._host_actor
+        number, slot, event = self._published[0]      # two kept: [0] is the second-newest
+        if self._host_loaded != number:
+            if event is not None:
+                event.synchronize()
+            flat, at = self._host_flats[slot], 0
+            for p in self._host_actor.parameters():    # copies: the slot is written again later
+                p.copy_(flat[at:at + p.numel()].view_as(p))
+                at += p.numel()
+            self._host_loaded = number
+        return self._host_actor
 
     # -- the update
     def _schedule(self) -> tuple[bool, bool]:
@@ -424,13 +482,15 @@ class SAC:
         if not self.cuda_graphs:
             for _ in range(int(n)):
                 self.update(buffer.sample(self.cfg.batch_size))
-            return self.info
-        for _ in range(int(n)):
-            flags = self._schedule()
-            out = self._graphs((id(buffer), flags),
-                               lambda: self._update_step(buffer.sample(self.cfg.batch_size), *flags))
-            self._count()
-            self.info.update(out)
+        else:
+            for _ in range(int(n)):
+                flags = self._schedule()
+                out = self._graphs((id(buffer), flags),
+                                   lambda: self._update_step(buffer.sample(self.cfg.batch_size), *flags))
+                self._count()
+                self.info.update(out)
+        if self.act_on_host and int(n) > 0:
+            self.publish_actor()
         return self.info
 
     def queue_updates(self, buffer, n: int) -> dict:
@@ -472,6 +532,8 @@ class SAC:
         self.num_updates = int(state["num_updates"])
         self.critic_updates = int(state["critic_updates"])
         self._drop_graphs()   # the optimisers' state tensors are new
+        if self.act_on_host:  # the published weights are of the actor before the load
+            self._published, self._host_loaded = [], None
 
 
 class UpdatesPerTransition:
