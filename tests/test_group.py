@@ -54,16 +54,18 @@ def test_group_seeds_give_each_group_the_initial_states_of_an_env_alone():
     big.close()
 
 
-def test_members_make_the_runs_they_make_alone(tmp_path):
+@pytest.mark.parametrize("extra", [[], ["--act-on-host"]], ids=["plain", "act-on-host"])
+def test_members_make_the_runs_they_make_alone(tmp_path, extra):
     """Without a camera (the privileged reward) a member's run on the CPU is the same command's
-    run alone, number for number, at every place in the group; members of one seed too."""
+    run alone, number for number, at every place in the group; members of one seed too; also
+    with the policy acting on the host from published weights (``--act-on-host``)."""
     seeds = [1, 0, 1]
     for s in sorted(set(seeds)):
-        rapid.main(PRIVILEGED + ["--seed", str(s), "--run-dir", str(tmp_path / f"alone{s}")])
+        rapid.main(PRIVILEGED + extra + ["--seed", str(s), "--run-dir", str(tmp_path / f"alone{s}")])
     argv = []
     for i, s in enumerate(seeds):
         argv += ["--run", f"--seed {s} --run-dir {tmp_path / f'm{i}'}"]
-    results = group.main(argv + ["--", *PRIVILEGED])
+    results = group.main(argv + ["--", *PRIVILEGED, *extra])
     assert group.group_exit_code(results) == 0
     for i, s in enumerate(seeds):
         member, alone = tmp_path / f"m{i}", tmp_path / f"alone{s}"
@@ -72,6 +74,7 @@ def test_members_make_the_runs_they_make_alone(tmp_path):
         assert summary["complete"] and summary["group"]["size"] == 3 and summary["group"]["index"] == i
         config = json.loads((member / "config.json").read_text())
         assert config["group"]["run_dirs"][i] == str(member) and config["group"]["envs_in_batch"] == 6
+        assert config["speed"]["act_on_host"] is bool(extra)
         start = [e for e in records(member, "events.jsonl") if e["event"] == "start"][0]
         assert start["num_envs"] == 2 and start["group"]["index"] == i
 
