@@ -347,6 +347,7 @@ def table_success_by_task(runs: list[Run], paper: dict | None = None) -> Table:
     notes = with_footnotes(incomplete_notes(cells, lambda k: f"{k[0]} / {k[1]}"))
     notes += coverage_note(by_label)
     notes += length_note(runs)
+    notes += host_acting_note(runs)
     if paper is not None:
         notes.append(PAPER_LEGEND + " The paper gives C3-two per task for Open Window and Push Button only.")
     return Table("success_by_task", "Final success (%) per task and configuration "
@@ -382,6 +383,22 @@ def length_note(runs: list[Run]) -> list[str]:
             f"'Success at {min(lengths.values()):,.0f} env steps' compares every configuration at the shortest."]
 
 
+def host_acting_note(runs: list[Run]) -> list[str]:
+    """A footnote naming, per configuration, how many of its runs acted on the host
+    (``--act-on-host``), when any did."""
+    parts = []
+    for label, rs in group(runs, lambda r: r.label).items():
+        n = sum(r.acted_on_host for r in rs)
+        if n:
+            parts.append((label, f"{label} {n} of {len(rs)}"))
+    if not parts:
+        return []
+    order = {lab: i for i, lab in enumerate(rundata.label_order({lab for lab, _ in parts}))}
+    named = "; ".join(text for lab, text in sorted(parts, key=lambda x: order[x[0]]))
+    return [f"Runs whose policy acted on the host with the actor's weights of two update calls ago (--act-on-host, "
+            f"a speed setting for one-env runs on the CPU backend, beyond the paper): {named}."]
+
+
 def table_success_at_steps(runs: list[Run], paper: dict | None = None) -> Table | None:
     """Success per task and configuration at the shortest run length, where lengths differ: every
     run's mean success over its last 10 evaluations up to that step (``Run.success_at``). None
@@ -402,7 +419,7 @@ def table_success_at_steps(runs: list[Run], paper: dict | None = None) -> Table 
             records.append({"task": name, "config": c, "env_steps": int(steps), "runs": st.runs, "n": st.n,
                             "success_pct_mean": _pct(st.mean), "success_pct_std": _pct(st.std)})
         rows.append(row)
-    notes = length_note(runs)
+    notes = length_note(runs) + host_acting_note(runs)
     return Table("success_at_steps", f"Success (%) at {steps:,.0f} env steps per task and configuration (mean "
                  f"of the last 10 evaluations up to that step per run; mean ± sample std over seeds; ours only: the "
                  f"paper reports its 1M runs)", ["task"] + labels, rows, records, notes)
@@ -460,6 +477,7 @@ def table_components(runs: list[Run], paper: dict | None = None) -> Table:
     notes = with_footnotes(incomplete_notes(by_label, str, compare_counts=False)) + coverage_note(by_label)
     notes += _derived_calls_note(runs)
     notes += _card_sharing_note(runs)
+    notes += host_acting_note(runs)
     if paper is not None:
         notes.append(PAPER_SHORT + " Labeller calls are the labeller's own requests (an oracle answers each "
                      "comparison with one); VLM API calls are what a VLM made, or would have made in the oracle's "

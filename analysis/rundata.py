@@ -194,6 +194,14 @@ class Run:
         return self.config.get("prompt")
 
     @property
+    def acted_on_host(self) -> bool:
+        """The policy acted on the host with the actor's weights of two update calls ago
+        (``--act-on-host``, config.json ``speed.act_on_host``; beyond the paper, a speed setting for
+        one-env runs on the CPU backend): the same configuration, its acting policy two updates
+        behind; the tables name such runs in a note rather than give them rows of their own."""
+        return bool((self.config.get("speed") or {}).get("act_on_host"))
+
+    @property
     def privileged(self) -> bool:
         """SAC learned from the env's own progress (``--reward privileged``, the upper bound): no
         labels, so no query sampling and no stability stopping took part."""
