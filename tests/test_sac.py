@@ -46,6 +46,28 @@ def test_log_prob_matches_torch_distributions():
     assert torch.allclose(logp[ok], ref[ok], atol=1e-3)
 
 
+def test_sample_action_is_the_forward_action_with_the_same_draws():
+    """Acting uses ``sample_action`` (no log-probability): the same action as ``forward`` from the
+    same generator state, and the generator left where ``forward`` leaves it, so a run's random
+    stream is unchanged by the shortcut."""
+    torch.manual_seed(0)
+    actor = sac.Actor(6, 3, 64, 2, (-5.0, 2.0))
+    obs = torch.randn(17, 6)
+    torch.manual_seed(5)
+    ref = actor(obs)[0]
+    after_ref = torch.randn(4)
+    torch.manual_seed(5)
+    got = actor.sample_action(obs)
+    after_got = torch.randn(4)
+    assert torch.equal(got, ref) and torch.equal(after_got, after_ref)
+    agent = SAC(6, 3, SACConfig(hidden=64, depth=2))
+    agent.actor.load_state_dict(actor.state_dict())
+    torch.manual_seed(9)
+    acted = agent.act(obs.numpy())
+    torch.manual_seed(9)
+    assert np.array_equal(acted, actor(obs)[0].detach().numpy())
+
+
 def _batch(n, obs_dim=4, act_dim=2, seed=0):
     g = torch.Generator().manual_seed(seed)
     return {"obs": torch.randn(n, obs_dim, generator=g), "action": torch.rand(n, act_dim, generator=g) * 2 - 1,

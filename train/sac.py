@@ -70,13 +70,18 @@ class Actor(nn.Module):
         self.log_std_min, self.log_std_max = log_std_bounds
         self.apply(orthogonal_init)
 
-    def forward(self, obs: torch.Tensor, noise: torch.Tensor | None = None):
-        """``noise``: the standard-normal sample (B, act_dim) to use (drawn here when None)."""
+    def _pre_tanh(self, obs: torch.Tensor, noise: torch.Tensor | None):
+        """mu, log_std, std and the sampled pre-tanh action (``noise`` or a fresh standard-normal draw)."""
         mu, raw_log_std = self.net(obs).chunk(2, dim=-1)
         # Smoothly bound log-std into [min, max].
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(raw_log_std) + 1)
         std = log_std.exp()
         pre_tanh = mu + std * (torch.randn_like(mu) if noise is None else noise)
+        return mu, log_std, std, pre_tanh
+
+    def forward(self, obs: torch.Tensor, noise: torch.Tensor | None = None):
+        """``noise``: the standard-normal sample (B, act_dim) to use (drawn here when None)."""
+        mu, log_std, std, pre_tanh = self._pre_tanh(obs, noise)
         action = torch.tanh(pre_tanh)
         # log N(pre_tanh; mu, std) minus the log-det of the tanh Jacobian (numerically stable form:
         # log(1 - tanh(x)^2) = 2 * (log 2 - x - softplus(-2x))).
@@ -84,6 +89,12 @@ class Actor(nn.Module):
         log_det = 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
         log_prob = (gauss - log_det).sum(-1)
         return action, log_prob, torch.tanh(mu)
+
+    def sample_action(self, obs: torch.Tensor) -> torch.Tensor:
+        """The sampled action of ``forward`` (the same random draw, the same value) without its
+        log-probability: what acting needs, at about half the work (fewer kernels on a GPU, ~half
+        the host time of a one-env step on the CPU)."""
+        return torch.tanh(self._pre_tanh(obs, None)[3])
 
     def mean_action(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action tanh(mu) (draws no random numbers)."""
@@ -320,10 +331,10 @@ class SAC:
         if self.act_on_host and not torch.is_tensor(obs):
             actor = self.host_actor()
             obs_t = torch.as_tensor(obs, dtype=torch.float32)
-            out = actor.mean_action(obs_t) if deterministic else actor(obs_t)[0]
+            out = actor.mean_action(obs_t) if deterministic else actor.sample_action(obs_t)
             return out.numpy()
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        out = self.actor.mean_action(obs_t) if deterministic else self.actor(obs_t)[0]
+        out = self.actor.mean_action(obs_t) if deterministic else self.actor.sample_action(obs_t)
         return out if torch.is_tensor(obs) else out.cpu().numpy()
 
     # -- act_on_host: the actor's weights published by the updates, acted on by a host copy
