@@ -75,6 +75,17 @@ def _batch(n, obs_dim=4, act_dim=2, seed=0):
             "terminated": torch.zeros(n, dtype=torch.bool)}
 
 
+def test_grad_clip_zero_means_no_clipping():
+    """``--grad-clip 0`` is documented as no clipping; a max norm of 0 passed to torch's
+    clip_grad_norm_ would zero every gradient and leave the networks where they were."""
+    torch.manual_seed(0)
+    agent = SAC(4, 2, SACConfig(hidden=16, depth=1, grad_clip=0.0))
+    before = [p.detach().clone() for p in list(agent.critic.parameters()) + list(agent.actor.parameters())]
+    agent.update(_batch(64))
+    after = list(agent.critic.parameters()) + list(agent.actor.parameters())
+    assert all(float((p - q).abs().max()) > 0 for p, q in zip(after, before) if p.dim() > 1)
+
+
 def test_target_critic_updates_every_second_step():
     agent = SAC(4, 2, SACConfig(hidden=32, batch_size=16))
     target0 = [p.clone() for p in agent.critic_target.parameters()]

@@ -441,11 +441,13 @@ class SAC:
 
     # The optimiser steps, gradient clipping included, as functions that ``compile`` compiles too.
     def _critic_opt_step(self) -> None:
-        nn.utils.clip_grad_norm_(self.critic.parameters(), self.cfg.grad_clip, foreach=True)
+        if self.cfg.grad_clip:    # 0 = no clipping (a max norm of 0 would zero every gradient)
+            nn.utils.clip_grad_norm_(self.critic.parameters(), self.cfg.grad_clip, foreach=True)
         self.critic_opt.step()
 
     def _actor_opt_step(self) -> None:
-        nn.utils.clip_grad_norm_(self.actor.parameters(), self.cfg.grad_clip, foreach=True)
+        if self.cfg.grad_clip:
+            nn.utils.clip_grad_norm_(self.actor.parameters(), self.cfg.grad_clip, foreach=True)
         self.actor_opt.step()
         self.alpha_opt.step()
 
