@@ -152,6 +152,7 @@ def test_bench_sac_streams_part_times_each_agent_count():
     assert all(r["serial_ms_per_round"] > 0 and r["streams_ms_per_round"] > 0 for r in got)
     assert got[0]["streams_vs_m_alone"] > 0 and got[1]["streams_speedup"] > 0
     assert "one_agent_m_rows_ms_per_round" not in got[0] and got[1]["one_agent_m_rows_ms_per_round"] > 0
+    assert all(r["stacked_ms_per_round"] > 0 and r["stacked_speedup"] > 0 for r in got)   # StackedSAC of m
     with pytest.raises(SystemExit, match="agent counts"):
         bench.main(["--device", "cpu", "--parts", "sac_streams", "--stream-members", "0"])
 

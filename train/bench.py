@@ -15,7 +15,9 @@ Parts (``--parts``, comma separated):
           small kernels side by side (``streams`` well under ``serial`` at K > 1) or in turns
           decides what a group of runs (train/group.py) gains without stacking their networks;
           ``one_agent_m_rows``: one agent's updates on K times the batch, what stacking the K
-          agents' networks into one set of kernels would come near.
+          agents' networks into one set of kernels would come near; ``stacked``: the K agents as
+          one ``StackedSAC`` (train/stacked_sac.py: each member's minibatch from its own buffer,
+          CUDA graphs, no torch.compile), one update of all K at a time.
   reward  the reward ensemble's inference: scoring one step's frames (``--num-envs`` images)
           and relabelling ``--relabel-images`` stored images (images/s); float32 and bfloat16
           autocast, contiguous and channels-last (the last three on CUDA only).
@@ -68,6 +70,7 @@ import fast  # noqa: E402
 from replay import ReplayBuffer  # noqa: E402
 from reward_model import RewardEnsemble  # noqa: E402
 from sac import SAC, SACConfig  # noqa: E402
+from stacked_sac import StackedSAC  # noqa: E402
 
 OBS_DIM, ACT_DIM, IMAGE = 33, 8, (128, 128, 3)
 
@@ -194,6 +197,11 @@ def bench_sac_streams(args, device) -> list[dict]:
             wide.update_from(buffers[0], 10)
             secs = timed(lambda: wide.update_from(buffers[0], k), device, args.repeats)
             row["one_agent_m_rows_ms_per_round"] = round(1000 * statistics.median(secs), 3)
+        stacked = StackedSAC(m, OBS_DIM, ACT_DIM, cfg, device, speed=speed)
+        stacked.update_from(buffers[:m], 10)     # warm-up and captures
+        secs = timed(lambda: stacked.update_from(buffers[:m], k), device, args.repeats)
+        row["stacked_ms_per_round"] = round(1000 * statistics.median(secs), 3)
+        row["stacked_speedup"] = round(row["serial_ms_per_round"] / row["stacked_ms_per_round"], 3)
         rows.append(row)
     torch.backends.cuda.matmul.allow_tf32 = False
     one = rows[0]["serial_ms_per_round"] / rows[0]["agents"]
@@ -585,7 +593,8 @@ def table(rows: list[dict]) -> str:
                          f"each on its own stream {r['streams_ms_per_round']:.2f} ms ({r['streams_speedup']:.2f}x; "
                          f"{r['streams_vs_m_alone']:.2f} of {r['agents']} x one agent alone)"
                          + (f"; one agent on {r['agents']}x the rows {r['one_agent_m_rows_ms_per_round']:.2f} ms"
-                            if "one_agent_m_rows_ms_per_round" in r else ""))
+                            if "one_agent_m_rows_ms_per_round" in r else "")
+                         + f"; stacked (StackedSAC) {r['stacked_ms_per_round']:.2f} ms ({r['stacked_speedup']:.2f}x)")
         elif p == "reward":
             lines.append(f"reward model ({r['dtype']}, cudnn.benchmark {r['cudnn_benchmark']}): scoring {r['step_images']} frames {r['score_step_ms']:.2f} ms; "
                          f"relabel {r['relabel_images_per_s']:,} images/s")
