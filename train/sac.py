@@ -60,6 +60,27 @@ def orthogonal_init(module: nn.Module) -> None:
         nn.init.zeros_(module.bias)
 
 
+def tanh_gaussian(out: torch.Tensor, noise: torch.Tensor | None, log_std_bounds: tuple[float, float],
+                  log_prob: bool = True):
+    """The tanh-Gaussian policy head on a network's output ``out`` (..., 2A: mean, raw log-std):
+    ``(action, log_prob or None, mu)``. The raw log-std is bounded smoothly into ``log_std_bounds``
+    (a tanh, so the bound never kills the gradient); ``noise`` is the standard-normal sample
+    (drawn here when None). Shared by ``Actor`` and train/stacked_sac.py."""
+    mu, raw_log_std = out.chunk(2, dim=-1)
+    lo, hi = log_std_bounds
+    log_std = lo + 0.5 * (hi - lo) * (torch.tanh(raw_log_std) + 1)
+    std = log_std.exp()
+    pre_tanh = mu + std * (torch.randn_like(mu) if noise is None else noise)
+    action = torch.tanh(pre_tanh)
+    if not log_prob:
+        return action, None, mu
+    # log N(pre_tanh; mu, std) minus the log-det of the tanh Jacobian (numerically stable form:
+    # log(1 - tanh(x)^2) = 2 * (log 2 - x - softplus(-2x))).
+    gauss = -0.5 * ((pre_tanh - mu) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+    log_det = 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
+    return action, (gauss - log_det).sum(-1), mu
+
+
 class Actor(nn.Module):
     """Tanh-Gaussian policy. ``forward`` returns (action, log_prob, deterministic action)."""
 
@@ -70,31 +91,16 @@ class Actor(nn.Module):
         self.log_std_min, self.log_std_max = log_std_bounds
         self.apply(orthogonal_init)
 
-    def _pre_tanh(self, obs: torch.Tensor, noise: torch.Tensor | None):
-        """mu, log_std, std and the sampled pre-tanh action (``noise`` or a fresh standard-normal draw)."""
-        mu, raw_log_std = self.net(obs).chunk(2, dim=-1)
-        # Smoothly bound log-std into [min, max].
-        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(raw_log_std) + 1)
-        std = log_std.exp()
-        pre_tanh = mu + std * (torch.randn_like(mu) if noise is None else noise)
-        return mu, log_std, std, pre_tanh
-
     def forward(self, obs: torch.Tensor, noise: torch.Tensor | None = None):
         """``noise``: the standard-normal sample (B, act_dim) to use (drawn here when None)."""
-        mu, log_std, std, pre_tanh = self._pre_tanh(obs, noise)
-        action = torch.tanh(pre_tanh)
-        # log N(pre_tanh; mu, std) minus the log-det of the tanh Jacobian (numerically stable form:
-        # log(1 - tanh(x)^2) = 2 * (log 2 - x - softplus(-2x))).
-        gauss = -0.5 * ((pre_tanh - mu) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
-        log_det = 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
-        log_prob = (gauss - log_det).sum(-1)
+        action, log_prob, mu = tanh_gaussian(self.net(obs), noise, (self.log_std_min, self.log_std_max))
         return action, log_prob, torch.tanh(mu)
 
     def sample_action(self, obs: torch.Tensor) -> torch.Tensor:
         """The sampled action of ``forward`` (the same random draw, the same value) without its
         log-probability: what acting needs, at about half the work (fewer kernels on a GPU, ~half
         the host time of a one-env step on the CPU)."""
-        return torch.tanh(self._pre_tanh(obs, None)[3])
+        return tanh_gaussian(self.net(obs), None, (self.log_std_min, self.log_std_max), log_prob=False)[0]
 
     def mean_action(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action tanh(mu) (draws no random numbers)."""

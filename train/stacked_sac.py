@@ -33,7 +33,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import fast  # noqa: E402
-from sac import GRAPH_WARMUP, SAC, SACConfig, StackedMLP  # noqa: E402
+from sac import GRAPH_WARMUP, SAC, SACConfig, StackedMLP, tanh_gaussian  # noqa: E402
 
 
 class StackedSAC:
@@ -58,6 +58,7 @@ class StackedSAC:
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.full((self.k,), math.log(c.init_temperature), device=self.device, requires_grad=True)
         self.target_entropy = -float(act_dim)
+        self._bounds = (c.log_std_min, c.log_std_max)
         self.actor_opt = fast.adam(self.actor.parameters(), c.actor_lr, self.device)
         self.critic_opt = fast.adam(self.critic.parameters(), c.critic_lr, self.device)
         self.alpha_opt = fast.adam([self.log_alpha], c.alpha_lr, self.device)
@@ -109,15 +110,8 @@ class StackedSAC:
     def _policy(self, obs: torch.Tensor, noise: torch.Tensor | None, detach: bool = False):
         """Every member's sampled action and its log-probability, (K, B, A) and (K, B), as
         ``sac.Actor.forward`` computes them (``noise`` (K, B, A) or drawn here)."""
-        mu, raw_log_std = self.actor(obs, detach).chunk(2, dim=-1)
-        c = self.cfg
-        log_std = c.log_std_min + 0.5 * (c.log_std_max - c.log_std_min) * (torch.tanh(raw_log_std) + 1)
-        std = log_std.exp()
-        pre_tanh = mu + std * (torch.randn_like(mu) if noise is None else noise)
-        action = torch.tanh(pre_tanh)
-        gauss = -0.5 * ((pre_tanh - mu) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
-        log_det = 2.0 * (math.log(2.0) - pre_tanh - F.softplus(-2.0 * pre_tanh))
-        return action, (gauss - log_det).sum(-1)
+        action, log_prob, _ = tanh_gaussian(self.actor(obs, detach), noise, self._bounds)
+        return action, log_prob
 
     def _q(self, net: StackedMLP, obs: torch.Tensor, action: torch.Tensor, detach: bool = False) -> torch.Tensor:
         """Member k's twin Q values as row k of (K, 2, B)."""
@@ -133,12 +127,9 @@ class StackedSAC:
             h = torch.addmm(b[i, 0], h, w[i])
             if layer < last:
                 h = F.relu(h)
-        mu, raw_log_std = h.chunk(2, dim=-1)
         if deterministic:
-            return torch.tanh(mu).cpu().numpy()
-        c = self.cfg
-        log_std = c.log_std_min + 0.5 * (c.log_std_max - c.log_std_min) * (torch.tanh(raw_log_std) + 1)
-        return torch.tanh(mu + log_std.exp() * torch.randn_like(mu)).cpu().numpy()
+            return torch.tanh(h.chunk(2, dim=-1)[0]).cpu().numpy()
+        return tanh_gaussian(h, None, self._bounds, log_prob=False)[0].cpu().numpy()
 
     # -- the update
     def _schedule(self) -> tuple[bool, bool]:
