@@ -383,20 +383,30 @@ def length_note(runs: list[Run]) -> list[str]:
             f"'Success at {min(lengths.values()):,.0f} env steps' compares every configuration at the shortest."]
 
 
-def host_acting_note(runs: list[Run]) -> list[str]:
-    """A footnote naming, per configuration, how many of its runs acted on the host
-    (``--act-on-host``), when any did."""
+def _runs_named_note(runs: list[Run], chosen, text: str) -> list[str]:
+    """A footnote naming, per configuration, how many of its runs ``chosen(run)`` holds for (none
+    when no run does): ``text`` then "C1 k of n; ..."."""
     parts = []
     for label, rs in group(runs, lambda r: r.label).items():
-        n = sum(r.acted_on_host for r in rs)
+        n = sum(bool(chosen(r)) for r in rs)
         if n:
             parts.append((label, f"{label} {n} of {len(rs)}"))
     if not parts:
         return []
     order = {lab: i for i, lab in enumerate(rundata.label_order({lab for lab, _ in parts}))}
-    named = "; ".join(text for lab, text in sorted(parts, key=lambda x: order[x[0]]))
-    return [f"Runs whose policy acted on the host with the actor's weights of two update calls ago (--act-on-host, "
-            f"a speed setting for one-env runs on the CPU backend, beyond the paper): {named}."]
+    return [text + "; ".join(t for lab, t in sorted(parts, key=lambda x: order[x[0]])) + "."]
+
+
+def host_acting_note(runs: list[Run]) -> list[str]:
+    """Runs whose policy acted on the host (``--act-on-host``) and runs whose SAC updates ran
+    stacked with their group's (``group.py --stacked-updates``), per configuration, when any did:
+    speed settings that keep the configuration but change its arithmetic."""
+    return (_runs_named_note(runs, lambda r: r.acted_on_host,
+                             "Runs whose policy acted on the host with the actor's weights of two update calls ago "
+                             "(--act-on-host, a speed setting for one-env runs on the CPU backend, beyond the paper): ")
+            + _runs_named_note(runs, lambda r: r.stacked_updates,
+                               "Runs whose SAC updates ran as one stacked update with their group's (group.py "
+                               "--stacked-updates, a speed setting; the same updates, batched): "))
 
 
 def table_success_at_steps(runs: list[Run], paper: dict | None = None) -> Table | None:

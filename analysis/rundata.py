@@ -202,6 +202,12 @@ class Run:
         return bool((self.config.get("speed") or {}).get("act_on_host"))
 
     @property
+    def stacked_updates(self) -> bool:
+        """The run's SAC updates ran as one stacked update with the other members of its
+        train/group.py process (``--stacked-updates``, config.json ``group.stacked_updates``)."""
+        return bool((self.config.get("group") or {}).get("stacked_updates"))
+
+    @property
     def privileged(self) -> bool:
         """SAC learned from the env's own progress (``--reward privileged``, the upper bound): no
         labels, so no query sampling and no stability stopping took part."""

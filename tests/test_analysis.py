@@ -1578,3 +1578,25 @@ def test_runs_that_acted_on_host_are_named_in_a_note(runs_root, tmp_path):
         (r.path / "config.json").write_text(json.dumps(cfg))
     make_tables.main(["--runs", str(root), "--out", str(out), "--format", "md", "--quiet"])
     assert "--act-on-host" not in (out / "tables.md").read_text()
+
+
+def test_runs_with_stacked_updates_are_named_in_a_note(runs_root, tmp_path):
+    """A run whose config.json ``group.stacked_updates`` is true (group.py --stacked-updates) stays
+    in its configuration's row; the tables name it in a note; without it no such note."""
+    root = tmp_path / "runs"
+    for name in ("a-s0", "a-s1"):
+        shutil.copytree(runs_root / name, root / name)
+    cfg_path = root / "a-s0" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["group"] = {"size": 2, "stacked_updates": True}
+    cfg_path.write_text(json.dumps(cfg))
+    runs = rundata.load_runs([str(root)])
+    assert sorted(r.stacked_updates for r in runs) == [False, True] and len({r.label for r in runs}) == 1
+    out = tmp_path / "out"
+    make_tables.main(["--runs", str(root), "--out", str(out), "--format", "md", "--quiet"])
+    text = (out / "tables.md").read_text()
+    assert text.count(f"(group.py --stacked-updates, a speed setting; the same updates, batched): {runs[0].label} 1 of 2.") >= 2
+    cfg["group"]["stacked_updates"] = False
+    cfg_path.write_text(json.dumps(cfg))
+    make_tables.main(["--runs", str(root), "--out", str(out), "--format", "md", "--quiet"])
+    assert "--stacked-updates" not in (out / "tables.md").read_text()

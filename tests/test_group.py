@@ -260,3 +260,33 @@ def test_compiled_members_on_the_fast_schedule(tmp_path, monkeypatch):
     for d in ("a", "b"):
         rec = json.loads((tmp_path / d / "config.json").read_text())["speed"]
         assert rec["compile"] and rec["overlap_updates"] and rec["compile_backend"] == "aot_eager"
+
+
+def test_stacked_updates_group_runs_its_members_schedules(tmp_path):
+    """``--stacked-updates``: the members' SAC updates as one StackedSAC (train/stacked_sac.py).
+    Each member still labels, trains its reward and evaluates as alone, and makes the same number
+    of SAC updates as its run alone (the numbers differ: one batched update rounds otherwise and the
+    round draws from one generator); members of different schedules, or without the updates queued
+    before the env step, are refused."""
+    fast_tiny = TINY + ["--fast-schedule"]
+    rapid.main(fast_tiny + ["--seed", "1", "--run-dir", str(tmp_path / "alone")])
+    results = group.main(["--stacked-updates", "--run", f"--seed 0 --run-dir {tmp_path / 'm0'}",
+                          "--run", f"--seed 1 --run-dir {tmp_path / 'm1'}", "--", *fast_tiny])
+    assert group.group_exit_code(results) == 0
+    ref = json.loads((tmp_path / "alone" / "summary.json").read_text())
+    for m in ("m0", "m1"):
+        summary = json.loads((tmp_path / m / "summary.json").read_text())
+        assert summary["complete"]
+        for key in ("env_steps", "sac_updates", "labels", "label_rounds", "evaluations"):
+            assert summary[key] == ref[key], (m, key)
+    # the members' own networks moved (their checkpoints hold trained, differing actors)
+    import torch
+    a0, a1 = (torch.load(tmp_path / m / "checkpoint.pt", weights_only=False)["sac"] for m in ("m0", "m1"))
+    assert not torch.equal(a0["actor"]["net.0.weight"], a1["actor"]["net.0.weight"])
+    assert a0["actor_opt"]["state"][0]["exp_avg"].shape == a0["actor"]["net.0.weight"].shape
+    with pytest.raises(SystemExit, match="fast-schedule"):
+        group.main(["--stacked-updates", "--run", f"--seed 0 --run-dir {tmp_path / 'x0'}",
+                    "--run", f"--seed 1 --run-dir {tmp_path / 'x1'}", "--", *TINY, "--no-fast-schedule"])
+    with pytest.raises(SystemExit, match="schedules differ"):
+        group.main(["--stacked-updates", "--run", f"--seed 0 --run-dir {tmp_path / 'y0'}",
+                    "--run", f"--seed 1 --update-cap 2 --run-dir {tmp_path / 'y1'}", "--", *fast_tiny])

@@ -2,6 +2,7 @@
 minibatch, same noise), per-member gradient clipping included; weights round-trip to SAC agents;
 the replay-sampling path and acting."""
 
+import copy
 import pathlib
 import sys
 
@@ -140,3 +141,117 @@ def test_stacked_update_through_cuda_graphs_matches_eager():
     eager.update_from(buffers, 12)
     for p, q in zip(graphed.critic.parameters(), eager.critic.parameters()):
         assert torch.allclose(p, q, atol=1e-4)
+
+
+# -- the group's coordinator (StackedUpdates) and its member facades
+from stacked_sac import StackedUpdates  # noqa: E402
+
+
+def _filled(reward: float, n: int = 120) -> ReplayBuffer:
+    buf = ReplayBuffer(200, OBS, ACT, image_shape=None)
+    g = np.random.default_rng(int(reward * 10) + 1)
+    buf.add(g.standard_normal((n, OBS)).astype(np.float32), np.zeros((n, ACT), np.float32),
+            np.full(n, reward, np.float32), g.standard_normal((n, OBS)).astype(np.float32), np.zeros(n, bool))
+    return buf
+
+
+def _coordinated(cfg: SACConfig, k: int = 2):
+    agents = _members(cfg, k)
+    start = [(copy.deepcopy(a.actor.state_dict()), copy.deepcopy(a.critic.state_dict())) for a in agents]
+    updates = StackedUpdates(agents)
+    return agents, updates, [updates.member(i) for i in range(k)], start
+
+
+def test_members_updates_run_as_one_stacked_round_once_every_member_has_asked():
+    cfg = SACConfig(hidden=16, depth=1, batch_size=16)
+    agents, updates, members, start = _coordinated(cfg)
+    ref = StackedSAC(2, OBS, ACT, cfg)
+    for i, a in enumerate(_members(cfg, 2)):
+        ref.load_member(i, a)
+    bufs = [_filled(0.0), _filled(1.0)]
+    before = agents[0].actor.net[0].weight.clone()
+    members[0].queue_updates(bufs[0], 3)
+    assert agents[0].num_updates == 0 and torch.equal(agents[0].actor.net[0].weight, before)   # deferred
+    torch.manual_seed(7)
+    members[1].queue_updates(bufs[1], 3)                                                       # the round
+    torch.manual_seed(7)
+    ref.update_from(bufs, 3)
+    assert [a.num_updates for a in agents] == [3, 3] and updates.rounds == 1
+    for i, a in enumerate(agents):   # the members' own networks are the stacked slices
+        probe = SAC(OBS, ACT, cfg)
+        ref.member_into(i, probe)
+        for p, q in zip(list(a.actor.parameters()) + list(a.critic.parameters()) + list(a.critic_target.parameters()),
+                        list(probe.actor.parameters()) + list(probe.critic.parameters()) + list(probe.critic_target.parameters())):
+            assert torch.allclose(p, q, atol=1e-6)
+        assert float(a.info["critic_loss"]) == pytest.approx(float(ref.info["critic_loss"][i]))
+    assert not torch.equal(agents[0].actor.net[0].weight, before)
+    obs = np.zeros((3, OBS), np.float32)
+    assert members[1].act(obs, deterministic=True).shape == (3, ACT)   # the SAC's own act, on the aliases
+    # out of step: different counts at once
+    members[0].queue_updates(bufs[0], 2)
+    with pytest.raises(RuntimeError, match="out of step"):
+        members[1].queue_updates(bufs[1], 5)
+
+
+def test_a_member_that_leaves_no_longer_holds_the_round_and_resets_are_joint():
+    cfg = SACConfig(hidden=16, depth=1, batch_size=16)
+    agents, updates, members, start = _coordinated(cfg, 3)
+    bufs = [_filled(0.0), _filled(1.0), _filled(2.0)]
+    for i in range(3):
+        members[i].update_from(bufs[i], 2)
+    for i in range(3):
+        members[i].reset_critic()
+    assert updates.resets == {0, 1, 2}
+    critic_before = agents[1].critic.q.weights[0].clone()
+    assert not torch.equal(critic_before, torch.as_tensor(start[1][1]["q.weights.0"]))    # fresh weights, aliased
+    assert torch.equal(updates.stacked.critic.weights[0][2:4], critic_before)
+    for i in range(3):
+        members[i].update_from(bufs[i], 2)
+    s = updates.stacked
+    assert updates.resets == set() and s.critic_updates == 2
+    step = lambda opt: float(next(iter(opt.state.values()))["step"])   # noqa: E731
+    assert step(s.critic_opt) == 2 and step(s.actor_opt) == 4          # the critics' Adam restarted, the actors' not
+    updates.leave(2)
+    members[0].update_from(bufs[0], 1)
+    members[1].update_from(bufs[1], 1)
+    assert [a.num_updates for a in agents] == [5, 5, 4]
+    members[0].reset_critic()
+    members[0].update_from(bufs[0], 1)
+    with pytest.raises(RuntimeError, match="reset their critics"):
+        members[1].update_from(bufs[1], 1)
+
+
+def test_a_members_checkpoint_holds_its_slices_and_resumes_exactly():
+    """A member's ``state_dict`` is ``SAC.state_dict``'s layout with its slices of the stacked Adam
+    state; loaded into a fresh stacked group, the next round makes the same weights."""
+    cfg = SACConfig(hidden=16, depth=1, batch_size=16)
+    agents, updates, members, _ = _coordinated(cfg)
+    bufs = [_filled(0.0), _filled(1.0)]
+    for _ in range(2):
+        members[0].update_from(bufs[0], 2)
+        members[1].update_from(bufs[1], 2)
+    states = [m.state_dict() for m in members]
+    w = states[0]["actor"]["net.0.weight"]
+    assert w.untyped_storage().nbytes() == w.numel() * 4          # a copy, not a view of the stack
+    assert states[1]["actor_opt"]["state"][0]["exp_avg"].shape == agents[1].actor.net[0].weight.shape
+    # the same SAC layout loads into a lone agent too
+    lone = SAC(OBS, ACT, cfg)
+    lone.load_state_dict(states[1])
+    assert torch.equal(lone.actor.net[0].weight, agents[1].actor.net[0].weight)
+    agents2, updates2, members2, _ = _coordinated(cfg)
+    for m, st in zip(members2, states):
+        m.load_state_dict(st)
+    for p, q in zip(updates.stacked.critic.parameters(), updates2.stacked.critic.parameters()):
+        assert torch.equal(p, q)
+    for opt, opt2 in ((updates.stacked.actor_opt, updates2.stacked.actor_opt),
+                      (updates.stacked.critic_opt, updates2.stacked.critic_opt)):
+        for p, p2 in zip(opt.param_groups[0]["params"], opt2.param_groups[0]["params"]):
+            for name in ("exp_avg", "exp_avg_sq"):
+                assert torch.equal(opt.state[p][name], opt2.state[p2][name])
+    for u, ms in ((updates, members), (updates2, members2)):
+        torch.manual_seed(3)
+        ms[0].update_from(bufs[0], 2)
+        ms[1].update_from(bufs[1], 2)
+    for p, q in zip(updates.stacked.actor.parameters(), updates2.stacked.actor.parameters()):
+        assert torch.allclose(p, q, atol=1e-7)
+    assert agents2[0].num_updates == agents[0].num_updates == 6

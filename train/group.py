@@ -64,6 +64,7 @@ import fast  # noqa: E402
 import rapid  # noqa: E402
 from components import IMAGE_SIZE  # noqa: E402
 from sac import SCENE_DEFAULTS, make_vec_env, scene_from_args  # noqa: E402
+from stacked_sac import StackedUpdates  # noqa: E402
 
 EXIT_STALLED = 70    # --stall-s: the batch stood still that long
 
@@ -398,7 +399,7 @@ class Group:
     summaries (an exception of a member stands in for its summary)."""
 
     def __init__(self, members: list[argparse.Namespace], speed: dict | None = None,
-                 profile_steps: str | None = None):
+                 profile_steps: str | None = None, stacked_updates: bool = False):
         """``profile_steps`` ``START:STOP``: torch.profiler over member 0's env steps START to STOP;
         the profiler sees the whole process, so member 0's profile.txt / profile.json.gz hold
         every member's GPU work in that window, and its ``gpu_overlap`` (events.jsonl) how far
@@ -420,12 +421,35 @@ class Group:
             if a.run_dir is None and a.resume is None:
                 a.run_dir = str(common.default_run_dir(a.env, a.config, a.seed)) + f"-m{i}"
         record = {"size": k, "run_dirs": [str(a.resume or a.run_dir) for a in members],
-                  "envs_in_batch": k * n}
+                  "envs_in_batch": k * n, "stacked_updates": bool(stacked_updates)}
         for i, a in enumerate(members):
             own = dict(speed or {}, profile_steps=profile_steps) if i == 0 and profile_steps else speed
             trainer = rapid.Trainer(a, own, env=EnvSlice(self.shared, i), group=dict(record, index=i))
             self.turns.keep_streams(i)      # its generators as its construction left them
             self.trainers.append(trainer)
+        self.updates = None
+        if stacked_updates:
+            self._stack_updates(members)
+
+    def _stack_updates(self, members: list[argparse.Namespace]) -> None:
+        """``--stacked-updates``: the members' SAC updates as one ``StackedSAC`` (train/stacked_sac.py);
+        they must update in lockstep: one SAC shape and config, one update schedule, the updates
+        queued before the env step (``--fast-schedule``)."""
+        keys = ("updates_per_step", "update_cap", "seed_steps", "first_updates", "query_every", "reward")
+        first = members[0]
+        for a, t in zip(members, self.trainers):
+            if not t.speed.overlap_updates:
+                raise SystemExit("group.py --stacked-updates: every member needs its updates queued before "
+                                 "the env step (--fast-schedule)")
+            differ = [k for k in keys if getattr(a, k, None) != getattr(first, k, None)]
+            if differ:
+                raise SystemExit(f"group.py --stacked-updates: the members' update schedules differ ({', '.join(differ)})")
+        try:
+            self.updates = StackedUpdates([t.agent for t in self.trainers])
+        except ValueError as exc:
+            raise SystemExit(f"group.py --stacked-updates: {exc}") from None
+        for i, t in enumerate(self.trainers):
+            t.agent = self.updates.member(i)
 
     def train(self, stops=None, stall_s: float | None = None) -> list:
         """Run the members to their ends. ``stall_s``: if the batch was not stepped for that long
@@ -444,6 +468,8 @@ class Group:
                 out[i] = exc
                 traceback.print_exc()
             finally:
+                if self.updates is not None:     # still its turn: the others' rounds stop waiting for it
+                    self.updates.leave(i)
                 self.turns.finish(i, [self.shared])
 
         for t in self.trainers:
@@ -478,6 +504,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stall-s", type=float, default=None, metavar="S",
                    help=f"exit (code {EXIT_STALLED}, the threads' stacks on stderr) when the batch was not "
                         "stepped for S seconds while a member still runs (default: never)")
+    p.add_argument("--stacked-updates", action="store_true",
+                   help="run the members' SAC updates as one stacked update (train/stacked_sac.py: one set of "
+                        "kernels for all members); needs members of one SAC config and update schedule and "
+                        "--fast-schedule; beyond the paper's code path, not its method")
     p.add_argument("--profile-steps", default=None, metavar="START:STOP", type=fast.step_window,
                    help="torch.profiler from member 0's env step START to STOP: every member's work in that "
                         "window (the profiler sees the whole process) in member 0's profile.txt and "
@@ -507,7 +537,7 @@ def main(argv=None, speed: dict | None = None) -> list:
     if opts.root and not opts.seeds:
         raise SystemExit("group.py: --root goes with --seeds")
     members = [rapid.parse_args(m) for m in member_argvs(opts, shared_argv)]
-    group = Group(members, speed, profile_steps=opts.profile_steps)
+    group = Group(members, speed, profile_steps=opts.profile_steps, stacked_updates=opts.stacked_updates)
     with common.StopRequests() as stops:
         results = group.train(stops, opts.stall_s)
     for i, r in enumerate(results):

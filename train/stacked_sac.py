@@ -12,13 +12,13 @@ disjoint parameters), its gradient norm is clipped over its own slices, and Adam
 so each member's update is what its own ``SAC`` would do with the same minibatch and noise (up to
 the rounding of a batched matmul; tests/test_stacked_sac.py).
 
-What is built: the stacked update (``update`` on (K, B, ...) minibatches, ``update_from`` sampling
-each member's minibatch from its own replay, CUDA graphs as ``SAC``'s), loading a member's
-weights from a ``SAC`` and writing them back (``load_member``, ``member_into``), and acting for one
-member (``act``). Not built yet: the group's coordinator that runs the members' queued updates as
-one stacked update, per-member masks (members granted different update counts, or resetting
-their critics at different steps), and per-member optimiser state in checkpoints; until then
-``train/group.py`` keeps one ``SAC`` per member.
+``StackedUpdates`` runs a train/group.py process's members' updates this way
+(``group.py --stacked-updates``): each member keeps its ``SAC``, whose networks become aliases of
+its slices (acting, evaluation and checkpointed weights read them with no copies), and a facade
+(``StackedMember``) queues its update calls; whenever every member still running has one waiting,
+they run as one stacked update. The members must update in lockstep (one SAC config and update
+schedule, the updates queued before the env step: ``--fast-schedule``); a member's checkpoint holds
+its slices of the stacked Adam state in ``SAC.state_dict``'s layout, so it resumes alone or stacked.
 """
 
 from __future__ import annotations
@@ -229,3 +229,223 @@ class StackedSAC:
     def _drop_graphs(self) -> None:
         if self._graphs is not None:
             self._graphs.drop()
+
+
+# --------------------------------------------------------------------------------------------
+# a group's members updated as one StackedSAC (train/group.py --stacked-updates)
+# --------------------------------------------------------------------------------------------
+def _alias(tensor: torch.Tensor) -> torch.nn.Parameter:
+    """A parameter that shares ``tensor``'s storage (no gradient of its own)."""
+    return torch.nn.Parameter(tensor.detach(), requires_grad=False)
+
+
+class StackedUpdates:
+    """The SAC updates of a group's members (one ``SAC`` each, of one shape and config) run as
+    one ``StackedSAC``. Each member's networks become aliases of its slices of the stacked
+    tensors, so its acting, evaluation, ``td_profile`` and checkpointed weights read the stacked
+    values without copies; its update calls go through ``member(i)``, a facade that queues them
+    here. Every member issues the same sequence of update calls; whenever every member still
+    running has one waiting, all of them run as one stacked update (differing counts are an
+    error: the members went out of step). Needs the updates queued before the env step and joined
+    after it (``overlap_updates``, ``--fast-schedule``), so that a member's deferred updates land
+    before it reads its networks again. A member that ends stops counting (its slices go on
+    being updated from its buffer, which costs the others nothing)."""
+
+    def __init__(self, agents: list[SAC]):
+        first = agents[0]
+        for a in agents[1:]:
+            if (a.obs_dim, a.act_dim, a.cfg) != (first.obs_dim, first.act_dim, first.cfg):
+                raise ValueError("stacked updates need members of one SAC shape and config")
+        self.agents = list(agents)
+        self.k = len(agents)
+        self.device = first.device
+        self.stacked = StackedSAC(self.k, first.obs_dim, first.act_dim, first.cfg, first.device, first.speed)
+        for i, a in enumerate(agents):
+            self.stacked.load_member(i, a)
+            self._alias_member(i, a)
+        self.queues: list[list] = [[] for _ in agents]
+        self.running = set(range(self.k))
+        self.buffers: list = [None] * self.k
+        self.resets: set[int] = set()
+        self.rounds = 0
+        self._stream = None
+
+    def _alias_member(self, i: int, sac: SAC) -> None:
+        s = self.stacked
+        for layer, lin in enumerate(StackedSAC._linears(sac)):
+            lin.weight = _alias(s.actor.weights[layer][i].T)
+            lin.bias = _alias(s.actor.biases[layer][i, 0])
+        rows = slice(2 * i, 2 * i + 2)
+        for mine, theirs in ((s.critic, sac.critic.q), (s.critic_target, sac.critic_target.q)):
+            for name, lst in (("weights", mine.weights), ("biases", mine.biases),
+                              ("norm_gains", mine.norm_gains), ("norm_shifts", mine.norm_shifts)):
+                target = getattr(theirs, name)
+                for j in range(len(lst)):
+                    target[j] = _alias(lst[j][rows])
+        sac.log_alpha = s.log_alpha.detach()[i]
+        if sac.act_on_host:
+            sac._published, sac._host_loaded = [], None
+
+    def member(self, i: int) -> "StackedMember":
+        return StackedMember(self, i)
+
+    # -- the members' calls
+    def request(self, i: int, buffer, n: int) -> None:
+        self.queues[i].append((buffer, int(n)))
+        self._run_ready()
+
+    def reset_critic(self, i: int) -> None:
+        self.agents[i].reset_critic()      # fresh weights through the aliases (its own generator)
+        self.resets.add(i)
+
+    def join(self, i: int) -> None:
+        if self._stream is not None:
+            torch.cuda.current_stream(self.device).wait_stream(self._stream)
+
+    def leave(self, i: int) -> None:
+        """Member ``i``'s loop ended: the others' rounds no longer wait for it."""
+        self.running.discard(i)
+        self.queues[i].clear()
+        self.resets.discard(i)
+        self._run_ready()
+
+    # -- the rounds
+    def _run_ready(self) -> None:
+        while self.running and all(self.queues[j] for j in self.running):
+            heads = {j: self.queues[j].pop(0) for j in sorted(self.running)}
+            counts = {n for _, n in heads.values()}
+            if len(counts) != 1:
+                raise RuntimeError(f"stacked updates: the members asked for different update counts at once "
+                                   f"({ {j: n for j, (_, n) in heads.items()} }): they went out of step")
+            n = counts.pop()
+            for j, (buf, _) in heads.items():
+                self.buffers[j] = buf
+            stand_in = self.buffers[min(heads)]
+            buffers = [b if b is not None else stand_in for b in self.buffers]
+            if self.resets:
+                if not self.resets >= self.running:
+                    raise RuntimeError("stacked updates: some members reset their critics and others did not")
+                self._reset_critic_state()
+            if n > 0:
+                self._update(buffers, n, sorted(heads))
+            self.rounds += 1
+
+    def _reset_critic_state(self) -> None:
+        s = self.stacked
+        s.critic_opt = fast.adam(s.critic.parameters(), s.cfg.critic_lr, s.device)
+        s.critic_updates = 0
+        s._drop_graphs()
+        self.resets.clear()
+
+    def _update(self, buffers: list, n: int, members: list[int]) -> None:
+        cuda = self.device.type == "cuda"
+        if cuda:
+            if self._stream is None:
+                self._stream = torch.cuda.Stream(self.device)
+            self._stream.wait_stream(torch.cuda.current_stream(self.device))
+        with torch.cuda.stream(self._stream) if cuda else _nothing():
+            self.stacked.update_from(buffers, n)
+            for j in members:
+                a = self.agents[j]
+                a.num_updates += n
+                a.critic_updates += n
+                a.info.update({key: v[j] for key, v in self.stacked.info.items()})
+                if a.act_on_host:
+                    a.publish_actor()
+
+    # -- checkpoints: a member's optimiser state in its own SAC's layout
+    def member_optimizer_states(self, i: int) -> dict:
+        """``actor_opt``, ``critic_opt`` and ``alpha_opt`` state dicts of member ``i`` as its own
+        ``SAC`` would hold them (its slices of the stacked Adam moments; the shared step)."""
+        s, sac = self.stacked, self.agents[i]
+        out = {}
+        for key, opt, pairs in self._layouts(i):
+            state = getattr(sac, key).state_dict()
+            stacked_state = opt.state
+            state["state"] = {}
+            for idx, (param, view) in enumerate(pairs):
+                st = stacked_state.get(param)
+                if st:
+                    state["state"][idx] = {name: (v.clone() if name == "step" else view(v).clone())
+                                           for name, v in st.items()}
+            out[key] = state
+        return out
+
+    def load_member_optimizer_states(self, i: int, states: dict) -> None:
+        """Write member ``i``'s optimiser states (``SAC.state_dict``'s layout) into its slices."""
+        for key, opt, pairs in self._layouts(i):
+            per_param = states[key]["state"]
+            for idx, (param, view) in enumerate(pairs):
+                if idx not in per_param:
+                    continue
+                st = opt.state[param]
+                for name, v in per_param[idx].items():
+                    if name == "step":
+                        st["step"] = v.clone().to(param.device) if torch.is_tensor(v) else torch.tensor(float(v))
+                        continue
+                    if name not in st:
+                        st[name] = torch.zeros_like(param)
+                    with torch.no_grad():
+                        view(st[name]).copy_(v.to(param.device))
+        self.stacked._drop_graphs()
+
+    def _layouts(self, i: int):
+        """Per optimiser of member ``i``'s SAC: (its attribute, the stacked optimiser, for each of
+        its parameters in order (stacked parameter, the view of a stacked tensor that is its))."""
+        s = self.stacked
+        actor = []
+        for layer in range(len(s.actor.weights)):
+            actor.append((s.actor.weights[layer], lambda t, l=layer: t[i].T))
+            actor.append((s.actor.biases[layer], lambda t: t[i, 0]))
+        rows = slice(2 * i, 2 * i + 2)
+        critic = [(p, lambda t: t[rows]) for p in s.critic.parameters()]
+        alpha = [(s.log_alpha, lambda t: t[i])]
+        return (("actor_opt", s.actor_opt, actor), ("critic_opt", s.critic_opt, critic),
+                ("alpha_opt", s.alpha_opt, alpha))
+
+
+class _nothing:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *exc):
+        return False
+
+
+class StackedMember:
+    """Member ``i``'s agent in a stacked group: its ``SAC`` (every attribute and method) but for
+    the update calls, which ``StackedUpdates`` queues and runs stacked, and the checkpoints, whose
+    optimiser state is the member's slice of the stacked optimisers."""
+
+    def __init__(self, updates: StackedUpdates, i: int):
+        self._updates, self._i = updates, i
+        self._sac = updates.agents[i]
+
+    def __getattr__(self, name):
+        return getattr(self._sac, name)
+
+    def update_from(self, buffer, n: int) -> dict:
+        self._updates.request(self._i, buffer, n)
+        return self._sac.info
+
+    queue_updates = update_from
+
+    def join_updates(self) -> None:
+        self._updates.join(self._i)
+
+    def reset_critic(self) -> None:
+        self._updates.reset_critic(self._i)
+
+    def state_dict(self) -> dict:
+        """``SAC.state_dict`` of the member: its weights copied out of the stacked tensors (a
+        view would save the whole stack), its optimiser states from the stacked optimisers."""
+        state = self._sac.state_dict()
+        for key in ("actor", "critic", "critic_target"):
+            state[key] = {name: v.clone() for name, v in state[key].items()}
+        state["log_alpha"] = state["log_alpha"].clone()
+        state.update(self._updates.member_optimizer_states(self._i))
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        self._sac.load_state_dict(state)
+        self._updates.load_member_optimizer_states(self._i, state)
