@@ -255,3 +255,26 @@ def test_a_members_checkpoint_holds_its_slices_and_resumes_exactly():
     for p, q in zip(updates.stacked.actor.parameters(), updates2.stacked.actor.parameters()):
         assert torch.allclose(p, q, atol=1e-7)
     assert agents2[0].num_updates == agents[0].num_updates == 6
+
+
+def test_compiled_stacked_update_matches_the_eager_one():
+    """With ``compile`` (here the aot_eager backend, which traces without generating kernels) the
+    stacked losses and optimiser steps go through torch.compile as SAC's do; the update is the
+    eager one's."""
+    cfg = SACConfig(hidden=16, depth=1, critic_norm="layer", grad_clip=0.05)
+    torch.manual_seed(0)
+    eager = StackedSAC(2, OBS, ACT, cfg)
+    compiled = StackedSAC(2, OBS, ACT, cfg, compile=True, compile_backend="aot_eager")
+    assert compiled.compiled and compiled.compiled_optimizer and not eager.compiled
+    for mine, theirs in ((eager.actor, compiled.actor), (eager.critic, compiled.critic),
+                         (eager.critic_target, compiled.critic_target)):
+        theirs.load_state_dict(mine.state_dict())
+    for step in range(3):
+        batch = _stack([_batch(50 + 2 * step), _batch(51 + 2 * step)])
+        g = torch.Generator().manual_seed(step)
+        nn_, n = torch.randn(2, B, ACT, generator=g), torch.randn(2, B, ACT, generator=g)
+        eager.update(batch, nn_, n)
+        compiled.update(batch, nn_, n)
+    for p, q in zip(list(eager.actor.parameters()) + list(eager.critic.parameters()),
+                    list(compiled.actor.parameters()) + list(compiled.critic.parameters())):
+        assert torch.allclose(p, q, atol=1e-6)

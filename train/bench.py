@@ -17,7 +17,7 @@ Parts (``--parts``, comma separated):
           ``one_agent_m_rows``: one agent's updates on K times the batch, what stacking the K
           agents' networks into one set of kernels would come near; ``stacked``: the K agents as
           one ``StackedSAC`` (train/stacked_sac.py: each member's minibatch from its own buffer,
-          CUDA graphs, no torch.compile), one update of all K at a time.
+          CUDA graphs and torch.compile as SAC's), one update of all K at a time.
   reward  the reward ensemble's inference: scoring one step's frames (``--num-envs`` images)
           and relabelling ``--relabel-images`` stored images (images/s); float32 and bfloat16
           autocast, contiguous and channels-last (the last three on CUDA only).

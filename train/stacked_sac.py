@@ -10,7 +10,8 @@ their temperatures as one (K,) tensor, so one update of all K is the kernels of 
 times the rows. Each member's loss is its own (the total is a sum of per-member terms over
 disjoint parameters), its gradient norm is clipped over its own slices, and Adam is elementwise,
 so each member's update is what its own ``SAC`` would do with the same minibatch and noise (up to
-the rounding of a batched matmul; tests/test_stacked_sac.py).
+the rounding of a batched matmul; tests/test_stacked_sac.py). The losses and optimiser steps go
+through torch.compile and the update through CUDA graphs as ``SAC``'s do.
 
 ``StackedUpdates`` runs a train/group.py process's members' updates this way
 (``group.py --stacked-updates``): each member keeps its ``SAC``, whose networks become aliases of
@@ -44,13 +45,27 @@ class StackedSAC:
     target step every ``target_update_every``) is shared: the members update together."""
 
     def __init__(self, k: int, obs_dim: int, act_dim: int, config: SACConfig | None = None,
-                 device: torch.device | str = "cpu", speed: fast.SpeedConfig | None = None):
+                 device: torch.device | str = "cpu", speed: fast.SpeedConfig | None = None, **speed_fields):
         if k < 1:
             raise ValueError("StackedSAC needs at least one member")
         self.k = int(k)
         self.cfg = c = config or SACConfig()
         self.device = torch.device(device)
-        self.speed = fast.resolve(self.device, speed, {})
+        self.speed = speed = fast.resolve(self.device, speed, speed_fields)
+        # torch.compile as SAC uses it (the losses; the clipping and optimiser steps too unless
+        # compile_optimizer is off): the same fused kernels per update, on K times the rows
+        self.compiled = fast.compiles(speed, self.device)
+        self.compiled_optimizer = self.compiled and bool(speed.compile_optimizer)
+        self._critic_fn, self._actor_fn = self._critic_loss, self._actor_losses
+        self._critic_step_fn, self._actor_step_fn, self._target_fn = \
+            self._critic_opt_step, self._actor_opt_step, self._target_step
+        if self.compiled:
+            self._critic_fn = fast.compile_fn(self._critic_loss, speed)
+            self._actor_fn = fast.compile_fn(self._actor_losses, speed)
+            if self.compiled_optimizer:
+                self._critic_step_fn = fast.compile_fn(self._critic_opt_step, speed, elementwise=True)
+                self._actor_step_fn = fast.compile_fn(self._actor_opt_step, speed, elementwise=True)
+                self._target_fn = fast.compile_fn(self._target_step, speed, elementwise=True)
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.actor = StackedMLP(self.k, obs_dim, 2 * act_dim, c.hidden, c.depth).to(self.device)
         self.critic = StackedMLP(2 * self.k, obs_dim + act_dim, 1, c.hidden, c.depth,
@@ -59,14 +74,17 @@ class StackedSAC:
         self.log_alpha = torch.full((self.k,), math.log(c.init_temperature), device=self.device, requires_grad=True)
         self.target_entropy = -float(act_dim)
         self._bounds = (c.log_std_min, c.log_std_max)
-        self.actor_opt = fast.adam(self.actor.parameters(), c.actor_lr, self.device)
-        self.critic_opt = fast.adam(self.critic.parameters(), c.critic_lr, self.device)
-        self.alpha_opt = fast.adam([self.log_alpha], c.alpha_lr, self.device)
+        self.actor_opt = self._adam(self.actor.parameters(), c.actor_lr)
+        self.critic_opt = self._adam(self.critic.parameters(), c.critic_lr)
+        self.alpha_opt = self._adam([self.log_alpha], c.alpha_lr)
         self.num_updates = 0
         self.critic_updates = 0
         self.info: dict = {}
         self.cuda_graphs = bool(self.speed.cuda_graphs) and self.device.type == "cuda"
         self._graphs = fast.CudaGraphs(self.device, GRAPH_WARMUP) if self.cuda_graphs else None
+
+    def _adam(self, params, lr: float) -> torch.optim.Adam:
+        return fast.adam(params, lr, self.device, compiled_step=self.compiled_optimizer)
 
     # -- members' weights to and from their own SAC agents
     @staticmethod
@@ -149,47 +167,66 @@ class StackedSAC:
         for p in params:
             p.grad.mul_(coef.view(-1, *([1] * (p.grad.dim() - 1))))
 
+    # the pure parts of an update (what ``compile`` compiles), as SAC's
+    def _critic_loss(self, obs, action, reward, next_obs, terminated, noise_next):
+        """Per member the soft Bellman error of its twin critics (K,) and its Q1 mean (K,)."""
+        c = self.cfg
+        with torch.no_grad():
+            next_action, next_logp = self._policy(next_obs, noise_next)
+            target_v = self._q(self.critic_target, next_obs, next_action).min(1).values \
+                - self.log_alpha.exp()[:, None] * next_logp
+            target_q = reward + c.discount * (1.0 - terminated.float()) * target_v
+        q = self._q(self.critic, obs, action)
+        return (q - target_q[:, None]).square().mean(2).sum(1), q[:, 0].detach().mean(1)   # MSE1 + MSE2
+
+    def _actor_losses(self, obs, noise):
+        """Per member the actor loss (critics as constants), the temperature loss and the entropy."""
+        new_action, logp = self._policy(obs, noise)
+        q_new = self._q(self.critic, obs, new_action, detach=True).min(1).values
+        alpha = self.log_alpha.exp()
+        actor_losses = (alpha.detach()[:, None] * logp - q_new).mean(1)
+        alpha_losses = (alpha[:, None] * (-logp.detach() - self.target_entropy)).mean(1)
+        return actor_losses, alpha_losses, -logp.detach().mean(1)
+
+    def _critic_opt_step(self) -> None:
+        self._clip(list(self.critic.parameters()), 2)
+        self.critic_opt.step()
+
+    def _actor_opt_step(self) -> None:
+        self._clip(list(self.actor.parameters()), 1)
+        self.actor_opt.step()
+        self.alpha_opt.step()
+
+    @torch.no_grad()
+    def _target_step(self) -> None:
+        torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.cfg.tau)
+
     def _update_step(self, batch: dict, update_actor: bool, update_target: bool,
                      noise_next: torch.Tensor | None = None, noise: torch.Tensor | None = None) -> dict:
         """One update of every member on ``batch`` ((K, B, ...) tensors), without host
         synchronisation. ``noise_next`` / ``noise``: the (K, B, A) standard-normal draws of the
         target's next action and of the actor update (drawn here when None)."""
-        c = self.cfg
-        obs, action, reward = batch["obs"], batch["action"], batch["reward"]
+        obs = batch["obs"]
         k, b = obs.shape[0], obs.shape[1]
         if noise_next is None:
             noise_next = torch.randn(k, b, self.act_dim, device=obs.device)
         if update_actor and noise is None:
             noise = torch.randn(k, b, self.act_dim, device=obs.device)
-        alpha = self.log_alpha.exp()
-        with torch.no_grad():
-            next_action, next_logp = self._policy(batch["next_obs"], noise_next)
-            target_v = self._q(self.critic_target, batch["next_obs"], next_action).min(1).values \
-                - alpha[:, None] * next_logp
-            target_q = reward + c.discount * (1.0 - batch["terminated"].float()) * target_v
-        q = self._q(self.critic, obs, action)
-        critic_losses = (q - target_q[:, None]).square().mean(2).sum(1)       # (K,): MSE1 + MSE2
+        critic_losses, q1_mean = self._critic_fn(obs, batch["action"], batch["reward"], batch["next_obs"],
+                                                 batch["terminated"], noise_next)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_losses.sum().backward()
-        self._clip(list(self.critic.parameters()), 2)
-        self.critic_opt.step()
-        info = {"critic_loss": critic_losses.detach(), "q": q[:, 0].detach().mean(1)}
+        self._critic_step_fn()
+        info = {"critic_loss": critic_losses.detach(), "q": q1_mean}
         if update_actor:
-            new_action, logp = self._policy(obs, noise)
-            q_new = self._q(self.critic, obs, new_action, detach=True).min(1).values
-            actor_losses = (alpha.detach()[:, None] * logp - q_new).mean(1)
-            alpha_losses = (alpha[:, None] * (-logp.detach() - self.target_entropy)).mean(1)
+            actor_losses, alpha_losses, entropy = self._actor_fn(obs, noise)
             self.actor_opt.zero_grad(set_to_none=True)
             self.alpha_opt.zero_grad(set_to_none=True)
             (actor_losses.sum() + alpha_losses.sum()).backward()
-            self._clip(list(self.actor.parameters()), 1)
-            self.actor_opt.step()
-            self.alpha_opt.step()
-            info.update(actor_loss=actor_losses.detach(), alpha=self.log_alpha.detach().exp(),
-                        entropy=-logp.detach().mean(1))
+            self._actor_step_fn()
+            info.update(actor_loss=actor_losses.detach(), alpha=self.log_alpha.detach().exp(), entropy=entropy)
         if update_target:
-            with torch.no_grad():
-                torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), c.tau)
+            self._target_fn()
         return info
 
     def _count(self) -> None:
@@ -332,7 +369,7 @@ class StackedUpdates:
 
     def _reset_critic_state(self) -> None:
         s = self.stacked
-        s.critic_opt = fast.adam(s.critic.parameters(), s.cfg.critic_lr, s.device)
+        s.critic_opt = s._adam(s.critic.parameters(), s.cfg.critic_lr)
         s.critic_updates = 0
         s._drop_graphs()
         self.resets.clear()
