@@ -1554,49 +1554,39 @@ def test_short_number_keeps_bar_labels_short():
     assert all(len(make_figures.short_number(v)) <= 6 for v in (0.05, 7.5, 12345.6, 99999, 5e8))
 
 
-def test_runs_that_acted_on_host_are_named_in_a_note(runs_root, tmp_path):
-    """A run with ``speed.act_on_host`` in its config.json (``--act-on-host``) stays in its
-    configuration's row; the success, success-at-steps and ablation tables name it in a note."""
+def _set_act_on_host(cfg: dict, on: bool) -> None:
+    cfg.setdefault("speed", {})["act_on_host"] = on
+
+
+def _set_stacked(cfg: dict, on: bool) -> None:
+    cfg["group"] = {**(cfg.get("group") or {}), "size": 2, "stacked_updates": on}
+
+
+@pytest.mark.parametrize("setting,flag,note", [
+    (_set_act_on_host, "acted_on_host",
+     "(--act-on-host, a speed setting for one-env runs on the CPU backend, beyond the paper): {label} 1 of 2."),
+    (_set_stacked, "stacked_updates",
+     "(group.py --stacked-updates, a speed setting; the same updates, batched): {label} 1 of 2."),
+], ids=["act-on-host", "stacked-updates"])
+def test_runs_with_a_speed_setting_are_named_in_a_note(runs_root, tmp_path, setting, flag, note):
+    """A run with a speed setting that keeps its configuration but changes its arithmetic
+    (config.json ``speed.act_on_host``: ``--act-on-host``; ``group.stacked_updates``: group.py
+    ``--stacked-updates``) stays in its configuration's row; the success, success-at-steps and
+    ablation tables name it in a note; without it no such note."""
     root = tmp_path / "runs"
     for name in ("a-s0", "a-s1"):
         shutil.copytree(runs_root / name, root / name)
     cfg_path = root / "a-s1" / "config.json"
     cfg = json.loads(cfg_path.read_text())
-    cfg.setdefault("speed", {})["act_on_host"] = True
+    setting(cfg, True)
     cfg_path.write_text(json.dumps(cfg))
     runs = rundata.load_runs([str(root)])
-    assert sorted(r.acted_on_host for r in runs) == [False, True] and len({r.label for r in runs}) == 1
+    assert sorted(getattr(r, flag) for r in runs) == [False, True] and len({r.label for r in runs}) == 1
     out = tmp_path / "out"
     make_tables.main(["--runs", str(root), "--out", str(out), "--format", "md", "--quiet"])
     text = (out / "tables.md").read_text()
-    label = runs[0].label
-    note = f"(--act-on-host, a speed setting for one-env runs on the CPU backend, beyond the paper): {label} 1 of 2."
-    assert text.count(note) >= 2, text           # the success table and the ablation summary
-    for r in runs:                                # without it: no such note
-        cfg = json.loads((r.path / "config.json").read_text())
-        cfg["speed"]["act_on_host"] = False
-        (r.path / "config.json").write_text(json.dumps(cfg))
-    make_tables.main(["--runs", str(root), "--out", str(out), "--format", "md", "--quiet"])
-    assert "--act-on-host" not in (out / "tables.md").read_text()
-
-
-def test_runs_with_stacked_updates_are_named_in_a_note(runs_root, tmp_path):
-    """A run whose config.json ``group.stacked_updates`` is true (group.py --stacked-updates) stays
-    in its configuration's row; the tables name it in a note; without it no such note."""
-    root = tmp_path / "runs"
-    for name in ("a-s0", "a-s1"):
-        shutil.copytree(runs_root / name, root / name)
-    cfg_path = root / "a-s0" / "config.json"
-    cfg = json.loads(cfg_path.read_text())
-    cfg["group"] = {"size": 2, "stacked_updates": True}
-    cfg_path.write_text(json.dumps(cfg))
-    runs = rundata.load_runs([str(root)])
-    assert sorted(r.stacked_updates for r in runs) == [False, True] and len({r.label for r in runs}) == 1
-    out = tmp_path / "out"
-    make_tables.main(["--runs", str(root), "--out", str(out), "--format", "md", "--quiet"])
-    text = (out / "tables.md").read_text()
-    assert text.count(f"(group.py --stacked-updates, a speed setting; the same updates, batched): {runs[0].label} 1 of 2.") >= 2
-    cfg["group"]["stacked_updates"] = False
+    assert text.count(note.format(label=runs[0].label)) >= 2, text   # the success table and the ablation summary
+    setting(cfg, False)
     cfg_path.write_text(json.dumps(cfg))
     make_tables.main(["--runs", str(root), "--out", str(out), "--format", "md", "--quiet"])
-    assert "--stacked-updates" not in (out / "tables.md").read_text()
+    assert note.split(":")[0] not in (out / "tables.md").read_text()

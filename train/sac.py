@@ -224,6 +224,29 @@ def sac_config_from_args(args: argparse.Namespace) -> SACConfig:
 GRAPH_WARMUP = 3   # eager updates (real, counted ones) on the capture stream before the first capture
 
 
+def compile_update_fns(agent, speed: SpeedConfig) -> None:
+    """The one site where an agent's pure update functions are wrapped (LeanRL's way; ``SAC`` and
+    train/stacked_sac.py's ``StackedSAC``): sets ``compiled``, ``compiled_optimizer`` and
+    ``_critic_fn``, ``_actor_fn``, ``_critic_step_fn``, ``_actor_step_fn``, ``_target_fn`` from the
+    agent's ``_critic_loss``, ``_actor_losses``, ``_critic_opt_step``, ``_actor_opt_step`` and
+    ``_target_step``. torch.compile on CUDA (inductor); on any device where a backend is named
+    (tests use "aot_eager": Dynamo and AOTAutograd trace the functions, no kernels are generated).
+    With compile the gradient clipping and the optimiser steps are compiled too (foreach Adam that
+    inductor fuses, instead of the fused kernel, whose few thread blocks leave the GPU idle)."""
+    agent.compiled = fast.compiles(speed, agent.device)
+    agent.compiled_optimizer = agent.compiled and bool(speed.compile_optimizer)
+    agent._critic_fn, agent._actor_fn = agent._critic_loss, agent._actor_losses
+    agent._critic_step_fn, agent._actor_step_fn, agent._target_fn = \
+        agent._critic_opt_step, agent._actor_opt_step, agent._target_step
+    if agent.compiled:
+        agent._critic_fn = fast.compile_fn(agent._critic_loss, speed)
+        agent._actor_fn = fast.compile_fn(agent._actor_losses, speed)
+        if agent.compiled_optimizer:     # elementwise work only: the default mode
+            agent._critic_step_fn = fast.compile_fn(agent._critic_opt_step, speed, elementwise=True)
+            agent._actor_step_fn = fast.compile_fn(agent._actor_opt_step, speed, elementwise=True)
+            agent._target_fn = fast.compile_fn(agent._target_step, speed, elementwise=True)
+
+
 class SAC:
     """Soft Actor-Critic on state observations.
 
@@ -255,23 +278,7 @@ class SAC:
         self.speed = speed = fast.resolve(self.device, speed, speed_fields)
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.cuda_graphs = bool(speed.cuda_graphs) and self.device.type == "cuda"
-        # torch.compile on CUDA (inductor); on any device where a backend is named (tests use
-        # "aot_eager": Dynamo and AOTAutograd trace the functions, no kernels are generated)
-        self.compiled = fast.compiles(speed, self.device)
-        # with compile: the gradient clipping and the optimiser steps compiled too (foreach Adam that
-        # inductor fuses, instead of the fused kernel, whose few thread blocks leave the GPU idle)
-        self.compiled_optimizer = self.compiled and bool(speed.compile_optimizer)
-        # the one site where the pure update functions are wrapped (LeanRL's way)
-        self._critic_fn, self._actor_fn = self._critic_loss, self._actor_losses
-        self._critic_step_fn, self._actor_step_fn, self._target_fn = \
-            self._critic_opt_step, self._actor_opt_step, self._target_step
-        if self.compiled:
-            self._critic_fn = fast.compile_fn(self._critic_loss, speed)
-            self._actor_fn = fast.compile_fn(self._actor_losses, speed)
-            if self.compiled_optimizer:     # elementwise work only: the default mode
-                self._critic_step_fn = fast.compile_fn(self._critic_opt_step, speed, elementwise=True)
-                self._actor_step_fn = fast.compile_fn(self._actor_opt_step, speed, elementwise=True)
-                self._target_fn = fast.compile_fn(self._target_step, speed, elementwise=True)
+        compile_update_fns(self, speed)
         c = self.cfg
         self.actor = Actor(obs_dim, act_dim, c.hidden, c.depth, (c.log_std_min, c.log_std_max)).to(self.device)
         self.actor_opt = self._adam(self.actor.parameters(), c.actor_lr)

@@ -34,7 +34,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import fast  # noqa: E402
-from sac import GRAPH_WARMUP, SAC, SACConfig, StackedMLP, tanh_gaussian  # noqa: E402
+from sac import GRAPH_WARMUP, SAC, SACConfig, StackedMLP, compile_update_fns, tanh_gaussian  # noqa: E402
 
 
 class StackedSAC:
@@ -52,20 +52,7 @@ class StackedSAC:
         self.cfg = c = config or SACConfig()
         self.device = torch.device(device)
         self.speed = speed = fast.resolve(self.device, speed, speed_fields)
-        # torch.compile as SAC uses it (the losses; the clipping and optimiser steps too unless
-        # compile_optimizer is off): the same fused kernels per update, on K times the rows
-        self.compiled = fast.compiles(speed, self.device)
-        self.compiled_optimizer = self.compiled and bool(speed.compile_optimizer)
-        self._critic_fn, self._actor_fn = self._critic_loss, self._actor_losses
-        self._critic_step_fn, self._actor_step_fn, self._target_fn = \
-            self._critic_opt_step, self._actor_opt_step, self._target_step
-        if self.compiled:
-            self._critic_fn = fast.compile_fn(self._critic_loss, speed)
-            self._actor_fn = fast.compile_fn(self._actor_losses, speed)
-            if self.compiled_optimizer:
-                self._critic_step_fn = fast.compile_fn(self._critic_opt_step, speed, elementwise=True)
-                self._actor_step_fn = fast.compile_fn(self._actor_opt_step, speed, elementwise=True)
-                self._target_fn = fast.compile_fn(self._target_step, speed, elementwise=True)
+        compile_update_fns(self, speed)   # torch.compile as SAC uses it: the same fused kernels, K times the rows
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.actor = StackedMLP(self.k, obs_dim, 2 * act_dim, c.hidden, c.depth).to(self.device)
         self.critic = StackedMLP(2 * self.k, obs_dim + act_dim, 1, c.hidden, c.depth,
