@@ -254,6 +254,9 @@ def test_prepare_thread_gives_a_thread_its_own_cuda_graph_managers(monkeypatch):
         return torch._C._get_obj_in_tls(name)
 
     monkeypatch.setattr(trees, "get_obj", lookup_without_set_up)
+    # the thread that first imported the module has them; when that was another thread (an earlier
+    # test's group member in this worker), the main thread is set up as a member's would be
+    fast.prepare_thread()
     main_containers = lookup_without_set_up(trees.local, "tree_manager_containers")
     seen = {}
 
@@ -277,7 +280,7 @@ def test_prepare_thread_gives_a_thread_its_own_cuda_graph_managers(monkeypatch):
             assert "error" not in seen and seen["prepared"] is True and seen["again"] is False
             assert seen["containers"] is not main_containers and seen["containers"] == {}
             assert hasattr(seen["lock"], "acquire")
-    assert fast.prepare_thread() is False   # the main thread has them from the import
+    assert fast.prepare_thread() is False   # the main thread has them (from the import or the set-up above)
 
 
 def test_gpu_overlap_of_a_trace():
