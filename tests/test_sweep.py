@@ -68,6 +68,27 @@ def test_only_picks_configuration_seed_pairs_for_one_group(tmp_path):
     assert out["runs"] == 2 and "--only C5:1 C4:0 --run-index" in (tmp_path / "sweep.sbatch").read_text()
 
 
+def test_group_flags_reach_group_py(tmp_path):
+    # --stall-s and --stacked-updates are group.py's own: before the members in the dry run and the
+    # real command, and refused without --together (a lone run has no group to stack)
+    sel = ["--root", str(tmp_path), "--tasks", "FrankaPushButton-v0", "--configs", "C4", "--together", "3",
+           "--stall-s", "300", "--stacked-updates"]
+    lines = sweep.main(sel + ["--dry-run", "--", "--fast-schedule"])
+    assert len(lines) == 1
+    head = lines[0].split("--run ")[0]
+    assert "group.py --stall-s 300 --stacked-updates" in head and lines[0].count("--run ") == 3
+    fake = FakeRunner()
+    runs = sweep.grid(tasks=["FrankaPushButton-v0"], configs=["C4"], seeds=[0, 1, 2])
+    sweep.run_queue(runs, tmp_path / "q", ["--fast-schedule"], jobs=1, gpus=[], runner=fake, together=3,
+                    group_opts=sweep.group_options(300, True))
+    (cmd, _), = fake.calls
+    assert cmd[1].endswith("group.py") and cmd[2:5] == ["--stall-s", "300", "--stacked-updates"]
+    assert sum(a == "--run" for a in cmd) == 3
+    for flags in (["--stacked-updates"], ["--stall-s", "60"]):
+        with pytest.raises(SystemExit, match="need --together"):
+            sweep.main(["--root", str(tmp_path), "--dry-run", *flags])
+
+
 def _fake_runs(root):
     """done, interrupted (checkpoint), dead before its first checkpoint, and new."""
     runs = sweep.grid(tasks=["FrankaOpenDrawer-v0"], configs=["C1", "C3", "C4", "C5"], seeds=[0])

@@ -105,10 +105,9 @@ def profile_block(args, device, label: str, fn) -> None:
 
 
 def device_name(device: torch.device) -> str:
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    import platform
-    return f"CPU ({platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads)"
+    """The card, or the CPU with the torch threads the bench used (common.device_name names runs)."""
+    name = common.device_name(device)
+    return name if device.type == "cuda" else f"{name}, {torch.get_num_threads()} torch threads"
 
 
 def bench_sac(args, device) -> list[dict]:

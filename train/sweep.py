@@ -243,11 +243,17 @@ def groups(runs: list[Run], root: pathlib.Path, extra: list[str], size: int) -> 
     return out
 
 
+def group_options(stall_s: float | None = None, stacked_updates: bool = False) -> list[str]:
+    """group.py's own flags for a sweep's groups (``--stall-s``, ``--stacked-updates``)."""
+    return ([] if stall_s is None else ["--stall-s", f"{stall_s:g}"]) + (["--stacked-updates"] if stacked_updates else [])
+
+
 def execute_group(members: list[Run], root: pathlib.Path, extra: list[str], env: dict | None = None,
-                  runner=None, stall_s: float | None = None) -> dict:
+                  runner=None, group_opts: list[str] | None = None) -> dict:
     """The skip / resume / restart rules for each member, then the ones left in one
-    ``train/group.py`` process. Returns {label: (state, returncode)}: a member's own exit code
-    (its summary.json) where it wrote one, else the group's."""
+    ``train/group.py`` process (with ``group_opts``, see ``group_options``). Returns
+    {label: (state, returncode)}: a member's own exit code (its summary.json) where it wrote one,
+    else the group's."""
     if len(members) == 1:
         return {members[0].label: execute(members[0], root, extra, env=env, runner=runner)}
     runner = runner or subprocess.run
@@ -270,7 +276,7 @@ def execute_group(members: list[Run], root: pathlib.Path, extra: list[str], env:
         r = todo[0][0]
         out[r.label] = execute(r, root, extra, env=env, runner=runner)
         return out
-    cmd = [sys.executable, str(TRAIN_DIR / "group.py")] + ([] if stall_s is None else ["--stall-s", f"{stall_s:g}"])
+    cmd = [sys.executable, str(TRAIN_DIR / "group.py")] + list(group_opts or [])
     for r, state in todo:
         cmd += ["--run", shlex.join(member_argv(r, root, extra, state))]
     logs = pathlib.Path(root) / "logs"
@@ -326,9 +332,11 @@ def visible_gpus() -> list[str]:
 
 
 def run_queue(runs: list[Run], root: pathlib.Path, extra: list[str], jobs: int | None = None,
-              gpus: list[str] | None = None, runner=None, together: int = 1, stall_s: float | None = None) -> dict:
+              gpus: list[str] | None = None, runner=None, together: int = 1,
+              group_opts: list[str] | None = None) -> dict:
     """Run ``runs`` from a queue: one worker per GPU (pinned), or ``jobs`` CPU workers; with
-    ``together`` > 1 each queue entry is a group of runs for one process (``groups``)."""
+    ``together`` > 1 each queue entry is a group of runs for one process (``groups``; group.py's
+    own flags ``group_opts``)."""
     gpus = visible_gpus() if gpus is None else gpus
     slots = gpus if gpus else [None] * max(1, jobs or 1)
     if gpus and jobs:
@@ -354,7 +362,7 @@ def run_queue(runs: list[Run], root: pathlib.Path, extra: list[str], jobs: int |
             except queue.Empty:
                 return
             for label, (state, rc) in execute_group(members, root, more, env=env, runner=runner,
-                                                        stall_s=stall_s).items():
+                                                        group_opts=group_opts).items():
                 with lock:
                     results[label] = {"state": state, "returncode": rc, "gpu": gpu}
                     print(f"{label}: {outcome(state, rc)}", flush=True)
@@ -404,6 +412,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="up to K runs of one task in one process (train/group.py: their envs one batch)")
     p.add_argument("--stall-s", type=float, default=None, metavar="S",
                    help="with --together: group.py --stall-s (a group whose batch stands still S seconds exits)")
+    p.add_argument("--stacked-updates", action="store_true",
+                   help="with --together: group.py --stacked-updates (the members' SAC updates as one stacked "
+                        "update; needs --fast-schedule and equal update schedules)")
     p.add_argument("--slurm", action="store_true", help="write <root>/sweep.sbatch (a job array) instead of running")
     p.add_argument("--partition", default=None, help="SLURM partition")
     p.add_argument("--time-limit", default="24:00:00", help="SLURM time limit per run")
@@ -430,6 +441,9 @@ def main(argv=None) -> dict | list:
 
     if args.together < 1:
         raise SystemExit("--together must be >= 1")
+    if args.together == 1 and (args.stall_s is not None or args.stacked_updates):
+        raise SystemExit("--stall-s and --stacked-updates are group.py's: they need --together K (K > 1)")
+    group_opts = group_options(args.stall_s, args.stacked_updates)
     if args.dry_run:
         lines = []
         for members in (groups(runs, root, extra, args.together) if args.together > 1 else [[r] for r in runs]):
@@ -442,7 +456,7 @@ def main(argv=None) -> dict | list:
                 lines.append(f"[{states[0]}] " + shlex.join(command(members[0], root, extra, python="python",
                                                                       state=states[0], script=script)))
                 continue
-            cmd = ["python", os.path.relpath(TRAIN_DIR / "group.py")]
+            cmd = ["python", os.path.relpath(TRAIN_DIR / "group.py")] + group_opts
             for r, state in zip(members, states):
                 cmd += ["--run", shlex.join(member_argv(r, root, extra, state))]
             lines.append(f"[{' '.join(states)}] " + shlex.join(cmd))
@@ -465,7 +479,7 @@ def main(argv=None) -> dict | list:
         if rc:
             raise SystemExit(rc)
         return {r.label: {"state": state, "returncode": rc}}
-    results = run_queue(runs, root, extra, jobs=args.jobs, together=args.together, stall_s=args.stall_s)
+    results = run_queue(runs, root, extra, jobs=args.jobs, together=args.together, group_opts=group_opts)
     stopped = [k for k, v in results.items() if stopped_early(v["returncode"])]
     failed = [k for k, v in results.items() if v["returncode"] and k not in stopped]
     print(f"{len(results)} runs: {sum(v['state'] == 'done' for v in results.values())} already done, "
