@@ -408,6 +408,8 @@ def time_axis(runs: list[Run], paper: dict | None = None) -> tuple[str, float, b
 
 
 def fig_success_vs_time(runs: list[Run], save: Saver, grid_min: float, paper: dict | None = None) -> list[pathlib.Path]:
+    # a task's configuration on a GPU and on a CPU: the curve is the GPU runs' (rundata.timed_runs)
+    runs = [r for g in rundata.group(runs, lambda r: (r.env, r.label)).values() for r in rundata.timed_runs(g)]
     unit, scale, log_x = time_axis(runs, paper)
 
     def paper_point(task, config):
@@ -966,7 +968,8 @@ def fig_summary_vs_paper(runs: list[Run], paper: dict, save: Saver) -> list[path
     rows = []
     beside = rundata.paper_beside(labels)
     for ax, (title, getter, key) in zip(axes, panels):
-        ours = [stat([r for r in runs if r.label == c], getter) for c in labels]
+        ours = [stat((rundata.timed_runs if key == "time_h" else list)([r for r in runs if r.label == c]), getter)
+                for c in labels]
         mean = [np.nan if s.mean is None else s.mean for s in ours]
         err = [0 if s.std is None else s.std for s in ours]
         ent = [rundata.paper_value(paper, "components", key, config=beside[c]) if c in beside else None

@@ -57,7 +57,7 @@ from dataclasses import dataclass, field
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import rundata  # noqa: E402
-from rundata import FEATURE_VARIANTS, Run, Stat, stat  # noqa: E402
+from rundata import FEATURE_VARIANTS, Run, Stat, group, stat  # noqa: E402
 
 MISSING = "-"
 
@@ -167,13 +167,6 @@ def _tex(text: str) -> str:
 # --------------------------------------------------------------------------------------------
 # grouping and footnotes
 # --------------------------------------------------------------------------------------------
-def group(runs: list[Run], key) -> dict:
-    out: dict = {}
-    for r in runs:
-        out.setdefault(key(r), []).append(r)
-    return out
-
-
 def by_label_and_task(runs: list[Run]):
     """(configuration label, task, its runs) in the tables' order: labels as rundata.label_order
     sorts them, then tasks as rundata.task_order does."""
@@ -468,7 +461,7 @@ def table_components(runs: list[Run], paper: dict | None = None) -> Table:
     for c in labels:
         g = by_label.get(c, [])
         comp = _component_cells(g) if g else {k: MISSING for k in ("labeller", "envs", "prompt", "stability", "representative")}
-        s, h = stat(g, lambda r: r.final_success), stat(g, lambda r: r.wall_h)
+        s, h = stat(g, lambda r: r.final_success), stat(rundata.timed_runs(g), lambda r: r.wall_h)
         k, v = stat(g, lambda r: r.labeler_calls), stat(g, lambda r: r.vlm_calls)
         row = [c, comp["labeller"], comp["envs"], comp["prompt"], comp["stability"], comp["representative"], str(len(g)),
                fmt_stat(s, fmt_pct), fmt_stat(h, fmt_hours), fmt_stat(k, fmt_int), fmt_stat(v, fmt_int)]
@@ -487,6 +480,7 @@ def table_components(runs: list[Run], paper: dict | None = None) -> Table:
     notes = with_footnotes(incomplete_notes(by_label, str, compare_counts=False)) + coverage_note(by_label)
     notes += _derived_calls_note(runs)
     notes += _card_sharing_note(runs)
+    notes += [n for n in [rundata.cpu_time_note(by_label)] if n]
     notes += host_acting_note(runs)
     if paper is not None:
         notes.append(PAPER_SHORT + " Labeller calls are the labeller's own requests (an oracle answers each "
@@ -563,7 +557,7 @@ def table_features(runs: list[Run], paper: dict | None = None) -> Table:
     rows, records = [], []
 
     def ours_row(f: str, g: list[Run]) -> None:
-        s, h = stat(g, lambda r: r.final_success), stat(g, lambda r: r.wall_h)
+        s, h = stat(g, lambda r: r.final_success), stat(rundata.timed_runs(g), lambda r: r.wall_h)
         k, v = stat(g, lambda r: r.labeler_calls), stat(g, lambda r: r.vlm_calls)
         froze = sum(r.freeze_step is not None for r in g)
         cfgs = ", ".join(rundata.label_order(r.config_name for r in g)) or MISSING
@@ -598,6 +592,7 @@ def table_features(runs: list[Run], paper: dict | None = None) -> Table:
             if paper is not None and rundata.paper_entries(paper, "features", features=base):
                 paper_row(base)
     notes = with_footnotes(incomplete_notes(by_feat, str, compare_counts=False)) + coverage_note(by_feat)
+    notes += [n for n in [rundata.cpu_time_note(by_feat)] if n]
     if unknown:
         notes.append(f"{len(unknown)} representative-sampling run(s) do not record their features and are left out.")
     if variants:
@@ -1011,7 +1006,7 @@ def table_differences(runs: list[Run], paper: dict | None) -> Table:
                        stat(g, lambda r: None if r.final_success is None else 100 * r.final_success), e, _pct1))
         checks.append((f"{label}", "VLM API calls", stat(g, lambda r: r.vlm_calls),
                        rundata.paper_value(paper, "components", "api_calls", config=base), fmt_int))
-        checks.append((f"{label}", "time (h)", stat(g, lambda r: r.wall_h),
+        checks.append((f"{label}", "time (h)", stat(rundata.timed_runs(g), lambda r: r.wall_h),
                        rundata.paper_value(paper, "components", "time_h", config=base), _hours2))
         frozen = [r for r in g if r.freeze_step is not None]
         if frozen:

@@ -646,6 +646,41 @@ class Run:
         return f"{self.env} {self.label} seed {self.seed} ({self.path})"
 
 
+def group(runs, key) -> dict:
+    """``runs`` by ``key(run)``, in the order the keys first appear."""
+    out: dict = {}
+    for r in runs:
+        out.setdefault(key(r), []).append(r)
+    return out
+
+
+def timed_runs(runs) -> list:
+    """The runs of one group (a configuration, or a task and configuration) whose wall clock a time
+    statistic pools: those on a GPU where the group has any, else all of them. A run on a CPU takes
+    hours where the card's take minutes (a 200k C1 on a 2-core machine: ~2.5 h, on a lent card
+    ~0.35 h), so pooling both would make the group's time a statement about the mix;
+    ``cpu_time_note`` names the runs it leaves out."""
+    runs = list(runs)
+    gpu = [r for r in runs if r.device_type == "cuda"]
+    return gpu if gpu else runs
+
+
+def cpu_time_note(groups: dict) -> str | None:
+    """A footnote naming the runs ``timed_runs`` leaves out of each group's time (``groups``: name ->
+    runs), where they ran and how long they took; None when it leaves out none."""
+    parts = []
+    for name, g in groups.items():
+        kept = {id(r) for r in timed_runs(g)}
+        for r in g:
+            if id(r) not in kept:
+                h = r.wall_h
+                parts.append(f"{name} {r.env} seed {r.seed} on {r.device}" + ("" if h is None else f", {h:.2f} h"))
+    if not parts:
+        return None
+    return ("Time pools the runs on a GPU where a configuration has any; its runs on a CPU are left out "
+            "of it: " + "; ".join(parts) + ".")
+
+
 def devices(runs) -> str:
     """The cards (or CPUs) of ``runs``, for a figure's title: '' without runs."""
     return ", ".join(sorted({r.device for r in runs}))

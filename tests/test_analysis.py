@@ -1590,3 +1590,33 @@ def test_runs_with_a_speed_setting_are_named_in_a_note(runs_root, tmp_path, sett
     cfg_path.write_text(json.dumps(cfg))
     make_tables.main(["--runs", str(root), "--out", str(out), "--format", "md", "--quiet"])
     assert note.split(":")[0] not in (out / "tables.md").read_text()
+
+
+def test_time_pools_the_gpu_runs_of_a_configuration_and_names_the_cpu_ones(tmp_path):
+    """A configuration run on a card and on a CPU: its time is the card runs' (a CPU run's hours
+    would make the mean a statement about the mix), the CPU run is named under the table, and a
+    configuration run on a CPU only keeps its own time."""
+    done = {"complete": True}
+    common = {"env": DRAWER, "labeler": "oracle", "num_envs": 1}
+    gpu = {"device": "cuda", "device_resolved": "cuda:0", "device_name": "NVIDIA H100 80GB HBM3"}
+    cpu = {"device": "cpu", "device_resolved": "cpu", "device_name": "cpu (2 threads)"}
+    for seed, dev, wall in [(0, gpu, 720.0), (1, gpu, 1080.0), (2, cpu, 9000.0)]:
+        _hand_run(tmp_path / f"c1-s{seed}", {**common, **dev, "config": "C1", "seed": seed},
+                  [{"env_steps": 100, "wall_s": wall, "success": 1.0}], {**done, "wall_s": wall})
+    _hand_run(tmp_path / "c2-s0", {**common, **cpu, "config": "C2", "seed": 0},
+              [{"env_steps": 100, "wall_s": 3600.0, "success": 1.0}], {**done, "wall_s": 3600.0})
+    runs = {r.path.name: r for r in rundata.load_runs([tmp_path])}
+    c1 = [runs[f"c1-s{s}"] for s in range(3)]
+    assert rundata.timed_runs(c1) == c1[:2]
+    assert rundata.timed_runs([runs["c2-s0"]]) == [runs["c2-s0"]]
+    assert rundata.cpu_time_note({"C1": c1, "C2": [runs["c2-s0"]]}).count(" on cpu (2 threads), ") == 1
+    assert rundata.cpu_time_note({"C1": c1[:2]}) is None
+    tables = {t.name: t for t in make_tables.main(["--runs", str(tmp_path), "--out", str(tmp_path / "o"), "--quiet",
+                                                   "--no-paper"])}
+    comp = tables["components"]
+    ours = {r[0]: r for r in comp.rows}
+    assert ours["C1"][6] == "3" and ours["C1"][8].startswith("0.25 ± 0.07")   # 0.2 h and 0.3 h, not 2.5 h
+    assert ours["C2"][8] == "1.00 (n=1)"
+    note = [n for n in comp.notes if n.startswith("Time pools")]
+    assert len(note) == 1 and "C1 FrankaOpenDrawer-v0 seed 2 on cpu (2 threads), 2.50 h" in note[0]
+    assert "C2" not in note[0]
