@@ -419,7 +419,7 @@ class _TableReward:
     def __init__(self, table):
         self.table = torch.as_tensor(table, dtype=torch.float64)
 
-    def reward(self, images, batch_size=256, centred=True):
+    def reward(self, images, batch_size=256, centred=True, ragged=False):
         return self.table[torch.as_tensor(images)[:, 0, 0, 0].long()]
 
 

@@ -132,7 +132,7 @@ def test_monitor_anchors_spread_evenly_and_stay_fixed():
     assert mon.anchor_images[:, 0, 0, 0].tolist() == values
 
     class FakeEnsemble:   # reward = mean pixel value: a function of the image only
-        def reward(self, images, centred=True):
+        def reward(self, images, centred=True, ragged=False):
             return torch.as_tensor(images).float().mean(dim=(1, 2, 3)) / 255.0
     fixed = components.StabilityMonitor(n_anchors=5, patience=1)
     small = _buffer(3, capacity=10)

@@ -193,17 +193,24 @@ def test_stacked_network_equals_separate_members(grouped):
         torch.testing.assert_close(net.head_w.grad[k], m.head.weight.grad[0], rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize("grouped,pair_batch", [(True, False), (False, False), (False, True), ("gemm", False)])
-def test_train_round_matches_separate_members_reference(grouped, pair_batch):
+@pytest.mark.parametrize("grouped,pair_batch,padded", [(True, False, False), (False, False, False), (False, True, False),
+                                                       ("gemm", False, False), (True, False, True), (False, True, True)])
+def test_train_round_matches_separate_members_reference(grouped, pair_batch, padded):
     """A round of the stacked ensemble (both images of a pair in one batch, the members'
     minibatches stacked) takes the same Adam steps as the reference: three separate networks,
     each on its own shuffling, the loss the sum of their Bradley-Terry losses. Two epochs over
-    150 pairs: full minibatches and a partial last one."""
+    150 pairs: full minibatches and a partial last one. ``padded``: that last minibatch padded
+    to the full 64 pairs with rows of weight 0 (``pad_last_minibatch``, CUDA's default), the
+    same steps, loss and accuracy."""
     rng = np.random.default_rng(3)
     a, b, y = _brightness_pairs(150, rng)
     y[:6] = -1
     ens = RewardEnsemble(3, 128, seed=4)
     ens.net.grouped, ens.net.gemm, ens.pair_batch = grouped is True, grouped == "gemm", pair_batch
+    ens.pad_last_minibatch = padded
+    shapes = []
+    step = ens._step
+    ens._step = lambda images, labels, weight=None: (shapes.append(tuple(images.shape)), step(images, labels, weight))
     members = [ens.net.member(k) for k in range(3)]
     params = [p for m in members for p in m.parameters()]
     # plain SGD on both sides: Adam would turn float rounding of near-zero gradients into
@@ -232,6 +239,8 @@ def test_train_round_matches_separate_members_reference(grouped, pair_batch):
             opt.step()
     assert stats["pairs"] == n == 144 and stats["epochs"] == 2
     assert abs(stats["acc"] - correct / (3 * n)) < 1e-9
+    # 144 pairs: two full minibatches and one of 16 a member, padded to 64 or not
+    assert sorted(set(s[1] for s in shapes)) == ([192] if padded else [48, 192])
     for k, m in enumerate(members):
         got = ens.net.member(k)
         for p_got, p_ref in zip(got.parameters(), m.parameters()):
@@ -479,3 +488,27 @@ def test_pessimism_is_the_mean_less_k_times_the_centred_spread():
     torch.testing.assert_close(other.reward(imgs), pess.reward(imgs))
     with pytest.raises(ValueError):
         RewardEnsemble(3, 128, pessimism=-1.0)
+
+
+@pytest.mark.parametrize("n", [1, 5, 16, 17, 40, 100, 256, 300, 513])
+def test_ragged_scoring_takes_few_shapes_and_the_same_rewards(n):
+    """``reward(..., ragged=True)`` with ``pad_last_minibatch`` (CUDA's default; set here on the
+    CPU): the batches the network sees take a few shapes whatever the count (powers of two from
+    16 below the batch size, the batch size above it), so cuDNN's benchmark mode does not tune
+    again for every round's count, and the rewards are those of the plain call."""
+    rng = np.random.default_rng(n)
+    imgs = rng.integers(0, 256, (n, 128, 128, 3), dtype=np.uint8)
+    ens = RewardEnsemble(3, 128, seed=2)
+    plain = ens.reward(imgs, batch_size=64)
+    ens.pad_last_minibatch = True
+    seen = []
+    features = ens.net.features
+    ens.net.features = lambda x, **kw: (seen.append(x.shape[0]), features(x, **kw))[1]
+    got = ens.reward(imgs, batch_size=64, ragged=True)
+    torch.testing.assert_close(got, plain, rtol=1e-5, atol=1e-6)
+    assert set(seen) <= {16, 32, 64}
+    assert seen == ([64] * -(-n // 64) if n >= 64 else [max(16, 1 << (n - 1).bit_length())])
+    # the default stays the plain call (a fixed count, as the loop's per-step scoring, is not padded)
+    seen.clear()
+    ens.reward(imgs[:min(n, 50)], batch_size=64)
+    assert seen == [min(n, 50)]

@@ -193,7 +193,7 @@ class StabilityMonitor:
             return
         frames = self.frames(extra)
         if len(frames) > len(self.previous):
-            before = torch.as_tensor(ensemble.reward(frames, centred=False)).detach().double().flatten().cpu()
+            before = torch.as_tensor(ensemble.reward(frames, centred=False, ragged=True)).detach().double().flatten().cpu()
             self.primed_from = len(self.previous)
             self.previous = torch.cat([self.previous, before[len(self.previous):]])
 
@@ -217,7 +217,7 @@ class StabilityMonitor:
         after the anchors (a prefix of them must be the previous check's extra frames)."""
         if self.anchor_images is None:
             self.set_anchors(buffer)
-        return self.observe(ensemble.reward(self.frames(extra), centred=False))
+        return self.observe(ensemble.reward(self.frames(extra), centred=False, ragged=True))
 
     def skip(self, buffer: ReplayBuffer, reason: str) -> None:
         """A round that is not a check (see the class docstring): the anchors are taken if this

@@ -87,8 +87,10 @@ def to_input(images, device) -> torch.Tensor:
 
 
 def bradley_terry_loss(r_a: torch.Tensor, r_b: torch.Tensor, labels: torch.Tensor,
-                       label_noise: float = 0.0) -> torch.Tensor:
-    """Cross-entropy of the 2-way softmax over (r_a, r_b) with labels in {0, 1} (1: b preferred).
+                       label_noise: float = 0.0, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Cross-entropy of the 2-way softmax over (r_a, r_b) with labels in {0, 1} (1: b preferred),
+    the mean over the pairs; with ``weight`` (one per pair, 0 or 1: a minibatch padded to a fixed
+    size) the mean over the pairs of weight 1, the others contributing nothing.
 
     ``label_noise`` eps > 0: the labeller is taken to flip each answer at random with probability
     eps, so the label's likelihood is P(b) = eps + (1 - 2 eps) sigmoid(r_b - r_a) (the standard
@@ -97,14 +99,21 @@ def bradley_terry_loss(r_a: torch.Tensor, r_b: torch.Tensor, labels: torch.Tenso
     mistakes are not memorised as fast; the ordering the model learns is unchanged in expectation."""
     if label_noise == 0.0:
         logits = torch.stack([r_a, r_b], dim=-1)
-        return F.cross_entropy(logits, labels.long())
-    eps = float(label_noise)
-    d = r_b - r_a
-    y = labels.to(d.dtype)
-    # log P(b) and log P(a) from log-sigmoids (stable for any margin)
-    log_pb = torch.logaddexp(torch.full_like(d, math.log(eps)), math.log1p(-2 * eps) + F.logsigmoid(d))
-    log_pa = torch.logaddexp(torch.full_like(d, math.log(eps)), math.log1p(-2 * eps) + F.logsigmoid(-d))
-    return -(y * log_pb + (1 - y) * log_pa).mean()
+        if weight is None:
+            return F.cross_entropy(logits, labels.long())
+        per_pair = F.cross_entropy(logits, labels.long(), reduction="none")
+    else:
+        eps = float(label_noise)
+        d = r_b - r_a
+        y = labels.to(d.dtype)
+        # log P(b) and log P(a) from log-sigmoids (stable for any margin)
+        log_pb = torch.logaddexp(torch.full_like(d, math.log(eps)), math.log1p(-2 * eps) + F.logsigmoid(d))
+        log_pa = torch.logaddexp(torch.full_like(d, math.log(eps)), math.log1p(-2 * eps) + F.logsigmoid(-d))
+        per_pair = -(y * log_pb + (1 - y) * log_pa)
+        if weight is None:
+            return per_pair.mean()
+    w = weight.to(per_pair.dtype)
+    return (per_pair * w).sum() / w.sum()
 
 
 def check_pessimism(k: float) -> float:
@@ -298,7 +307,10 @@ class RewardEnsemble:
         if self.compiled_optimizer:
             self._opt_step = fast.compile_fn(self._adam_step, speed, elementwise=True)
         self._graphs = fast.CudaGraphs(self.device) if self.cuda_graphs else None
-        self._static: dict = {}        # per minibatch size: the graph's input buffers
+        self._static: dict = {}        # per minibatch size (and padded or not): the graph's input buffers
+        # the last, smaller minibatch of an epoch padded to the full size (``_minibatch``): on CUDA,
+        # where each new input shape costs a cuDNN benchmark; elsewhere it would only add work
+        self.pad_last_minibatch = self.device.type == "cuda"
         self._loss_sum = torch.zeros((), device=self.device)
         self._correct = torch.zeros((), dtype=torch.long, device=self.device)
         self.rounds_trained = 0
@@ -323,23 +335,41 @@ class RewardEnsemble:
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16_inference)
 
     @torch.no_grad()
-    def member_rewards(self, images, batch_size: int = 256) -> torch.Tensor:
-        """(n_members, B) rewards for uint8 images (B, H, W, 3)."""
+    def member_rewards(self, images, batch_size: int = 256, ragged: bool = False) -> torch.Tensor:
+        """(n_members, B) rewards for uint8 images (B, H, W, 3).
+
+        ``ragged``: a call whose B changes from call to call (the labelled pairs of a round, the
+        stability check's growing frames). With ``pad_last_minibatch`` (on CUDA) its batches then
+        take a few shapes only, so cuDNN's benchmark mode does not tune the convolutions for
+        every new B: a last batch that would be smaller ends at B and overlaps the one before
+        (as ``ReplayBuffer.relabel_values``), and a B below ``batch_size`` is padded (with copies
+        of its first image, their rewards dropped) to the next power of two. The same rewards."""
+        n = len(images)
+        if not n:
+            return torch.zeros((self.n_members, 0), device=self.device)
+        fixed = ragged and self.pad_last_minibatch
+        if fixed and n < batch_size:
+            size = min(batch_size, max(16, 1 << (n - 1).bit_length()))
+            if size > n:
+                x = torch.as_tensor(images)
+                pad = x[:1].expand(size - n, *x.shape[1:])
+                return self.member_rewards(torch.cat([x, pad.to(x.device)]), batch_size)[:, :n]
         out = []
-        for start in range(0, len(images), batch_size):
-            x = self._layout(to_input(images[start:start + batch_size], self.device))
+        for start in range(0, n, batch_size):
+            stop = min(start + batch_size, n)
+            first = max(0, stop - batch_size) if fixed else start
+            x = self._layout(to_input(images[first:stop], self.device))
             with self._autocast():
                 feats = self.net.features(x)
-            out.append(self.net.head(feats))
-        if not out:
-            return torch.zeros((self.n_members, 0), device=self.device)
+            out.append(self.net.head(feats)[:, start - first:])
         return torch.cat(out, dim=1)
 
-    def reward(self, images, batch_size: int = 256, centred: bool = True) -> torch.Tensor:
+    def reward(self, images, batch_size: int = 256, centred: bool = True, ragged: bool = False) -> torch.Tensor:
         """Ensemble-mean reward (B,) for uint8 images (B, H, W, 3), less ``pessimism`` times the
         members' ``spread`` (once ``centre_on`` has set their offsets), less ``offset`` and times
-        ``scale``, clamped to ``clip`` (unless not ``centred``: the head's raw mean)."""
-        m = self.member_rewards(images, batch_size)
+        ``scale``, clamped to ``clip`` (unless not ``centred``: the head's raw mean). ``ragged``:
+        as ``member_rewards``."""
+        m = self.member_rewards(images, batch_size, ragged)
         return self._centred(self._pessimistic(m)) if centred else m.mean(0)
 
     def _pessimistic(self, member_rewards: torch.Tensor) -> torch.Tensor:
@@ -415,10 +445,12 @@ class RewardEnsemble:
         return torch.cat(out) if out else torch.zeros((0, self.n_members * feature_dim(self.image_size)))
 
     # -- training
-    def _step(self, images: torch.Tensor, labels: torch.Tensor) -> None:
+    def _step(self, images: torch.Tensor, labels: torch.Tensor, weight: torch.Tensor | None = None) -> None:
         """One Adam step on one minibatch per member. images: uint8 (2, n*b, H, W, 3), [0] the
         first and [1] the second images of the pairs, member-major (member k's b pairs at rows
-        k*b..k*b+b-1); labels (n*b,). Loss and correct answers accumulate on the device."""
+        k*b..k*b+b-1); labels (n*b,). ``weight`` (n*b,), 0 or 1, the same count of ones for
+        every member: a padded minibatch, whose rows of weight 0 change nothing (loss, gradient,
+        counts). Loss and correct answers accumulate on the device."""
         n = self.n_members
         b = labels.shape[0] // n
         h, w, c = images.shape[2:]
@@ -437,35 +469,58 @@ class RewardEnsemble:
                                         for j in (0, 1)]) for k in range(n)])
         ra, rb = r[:, :b], r[:, b:]
         y = labels.view(n, b)
-        # the sum over members of each member's mean Bradley-Terry loss
-        loss = bradley_terry_loss(ra.reshape(-1), rb.reshape(-1), labels, self.label_noise) * n
+        # the sum over members of each member's mean Bradley-Terry loss (over its real pairs)
+        loss = bradley_terry_loss(ra.reshape(-1), rb.reshape(-1), labels, self.label_noise, weight) * n
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self._opt_step()
         with torch.no_grad():
-            self._loss_sum += loss.detach() * b
-            self._correct += ((rb > ra).long() == y).sum()
+            right = (rb > ra).long() == y
+            if weight is None:
+                self._loss_sum += loss.detach() * b
+                self._correct += right.sum()
+            else:
+                real = weight.view(n, b) > 0
+                self._loss_sum += loss.detach() * real.sum() / n
+                self._correct += (right & real).sum()
 
     def _minibatch(self, a: torch.Tensor, b: torch.Tensor, y: torch.Tensor, idx: torch.Tensor,
-                   full: bool) -> None:
+                   full: bool, batch_size: int | None = None) -> None:
         """Gather the pairs ``idx`` (member-major, (n*bs,)) and take one step. Full-size
         minibatches are gathered into fixed input buffers, and on CUDA the step is the replay of
-        a graph captured on them; the last, smaller minibatch of an epoch runs eagerly."""
+        a graph captured on them. The last, smaller minibatch of an epoch (``full`` False) runs
+        eagerly on its own size, or, with ``pad_last_minibatch`` (on CUDA), padded to
+        ``batch_size`` pairs a member with rows of weight 0 and replayed from a graph of its own:
+        the same step (the loss is the mean over the real pairs, the padding adds no gradient),
+        but one input shape for every round, where each new size of that minibatch had cuDNN's
+        benchmark mode tune its convolutions again (0.7-1 s a round on an H200, 2026-12-25h)."""
         size = idx.shape[0]
+        weight = None
         if not full:
-            self._step(torch.stack([a[idx], b[idx]]), y[idx])
-            return
-        if size not in self._static:
-            self._static[size] = (torch.empty((2, size, *a.shape[1:]), dtype=torch.uint8, device=self.device),
-                                  torch.empty(size, dtype=torch.long, device=self.device))
-        images, labels = self._static[size]
+            if not (self.pad_last_minibatch and batch_size and size < batch_size * self.n_members):
+                self._step(torch.stack([a[idx], b[idx]]), y[idx])
+                return
+            n = self.n_members
+            k = size // n
+            rows = idx.view(n, k)
+            idx = torch.cat([rows, rows[:, :1].expand(n, batch_size - k)], dim=1).reshape(-1)
+            size = idx.shape[0]
+        key = (size, not full)
+        if key not in self._static:
+            self._static[key] = (torch.empty((2, size, *a.shape[1:]), dtype=torch.uint8, device=self.device),
+                                 torch.empty(size, dtype=torch.long, device=self.device),
+                                 torch.empty(size, dtype=torch.float32, device=self.device) if not full else None)
+        images, labels, weight = self._static[key]
         torch.index_select(a, 0, idx, out=images[0])
         torch.index_select(b, 0, idx, out=images[1])
         torch.index_select(y, 0, idx, out=labels)
+        if weight is not None:
+            weight.view(self.n_members, -1).copy_(
+                (torch.arange(size // self.n_members, device=self.device) < k).float().expand(self.n_members, -1))
         if self._graphs is None:
-            self._step(images, labels)
+            self._step(images, labels, weight)
         else:
-            self._graphs(("step", size), lambda: self._step(images, labels))
+            self._graphs(("step", *key), lambda: self._step(images, labels, weight))
 
     def train_round(self, images_a, images_b, labels: np.ndarray,
                     epochs: int = 5, batch_size: int = 64, early_stop_acc: float = 0.97,
@@ -514,8 +569,8 @@ class RewardEnsemble:
         keep = labels >= 0
         if not keep.any():
             return float("nan")
-        ra = self.reward(images_a[keep]).cpu().numpy()
-        rb = self.reward(images_b[keep]).cpu().numpy()
+        ra = self.reward(images_a[keep], ragged=True).cpu().numpy()
+        rb = self.reward(images_b[keep], ragged=True).cpu().numpy()
         return float(np.mean((rb > ra).astype(int) == labels[keep]))
 
     # -- checkpointing
@@ -614,7 +669,7 @@ class RoundTraining:
             for s in range(full):
                 ens._minibatch(self.a, self.b, self.y, steps[s], full=True)
             if full * bs < n:
-                ens._minibatch(self.a, self.b, self.y, orders[:, full * bs:].reshape(-1), full=False)
+                ens._minibatch(self.a, self.b, self.y, orders[:, full * bs:].reshape(-1), full=False, batch_size=bs)
             if ens.device.type == "cuda":
                 self._event = torch.cuda.Event()
                 self._event.record()
