@@ -140,6 +140,21 @@ def test_bench_script_reports_every_part(tmp_path):
     assert [json.loads(x)["part"] for x in out.read_text().splitlines()] == parts
 
 
+def test_bench_reward_rounds_part_times_growing_rounds_padded_and_not():
+    """reward_rounds: real ensembles trained over growing rounds, padded and unpadded, each
+    round's held-out check, 5 epochs and the stability-style scoring timed."""
+    import bench
+
+    rows = bench.main(["--device", "cpu", "--parts", "reward_rounds", "--rounds", "3", "--round-pairs", "5"])
+    got = [r for r in rows if r["part"] == "reward_rounds"]
+    assert [r["variant"] for r in got] == ["padded", "unpadded"]
+    assert all(r["rounds"] == 3 and r["round_pairs"] == 5 and r["total_s"] > 0 for r in got)
+    assert all(abs(r["first_half_s"] + r["second_half_s"] - r["total_s"]) < 0.01 for r in got)
+    assert not got[0]["cudnn_benchmark"]           # the CPU has no cuDNN to tune
+    with pytest.raises(SystemExit, match="at least 1"):
+        bench.main(["--device", "cpu", "--parts", "reward_rounds", "--rounds", "0"])
+
+
 def test_bench_sac_streams_part_times_each_agent_count():
     """sac_streams: real SAC agents with their own buffers, serial and queued per agent; on the CPU
     queueing runs the updates inline, so both orders do the same work (and every agent trains)."""

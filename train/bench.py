@@ -23,6 +23,9 @@ Parts (``--parts``, comma separated):
           autocast, contiguous and channels-last (the last three on CUDA only).
   reward_train  one training epoch over ``--train-pairs`` pairs (what each label round repeats
           up to 5 times): eager vs the CUDA-graph step (+ channels-last; ``--cudnn-benchmark``).
+  reward_rounds  a never-freezing run's growing label rounds (``--rounds`` of ``--round-pairs``
+          new pairs; held-out check, 5 epochs, stability-style scoring), padded (fixed shapes, the
+          CUDA default) against unpadded (each round's own sizes, which cuDNN tunes anew).
   env     the training env alone (``--env-counts`` envs, camera on): ms per step waiting for the
           GPU after each step and queued, render_batch, and the captured physics alone (warp).
   labels  the labelled-pair store: gathering all labels for a reward-training round, after
@@ -302,6 +305,52 @@ def bench_reward_train(args, device) -> list[dict]:
                      "ms_per_minibatch": round(1000 * statistics.median(secs) / math.ceil(n / 64), 3)})
     torch.backends.cudnn.benchmark = False
     torch.backends.cuda.matmul.allow_tf32 = False
+    return rows
+
+
+def bench_reward_rounds(args, device) -> list[dict]:
+    """A never-freezing run's label rounds as they grow (C3): ``--rounds`` rounds, each adding
+    ``--round-pairs`` answered pairs, each scoring the round's new pairs with the model as it is
+    (the held-out check, ``RewardEnsemble.accuracy``), training 5 epochs on every pair so far
+    (early stop off) and scoring a growing set of frames (the stability check's anchors and
+    labelled frames), with the loop's settings on CUDA (CUDA graphs, bfloat16 training, cuDNN's
+    benchmark mode). Per variant: "padded" (``pad_last_minibatch``: the last minibatch and the
+    ragged scoring in fixed shapes, CUDA's default since 2026-12-25h) and "unpadded" (each round's
+    own sizes, as before); timed first, so that the full minibatch's tuning is not charged to the
+    second. On the CPU both run the same work but padded adds the padding's rows (no tuning to
+    save there)."""
+    torch.backends.cudnn.benchmark = device.type == "cuda"
+    gen = torch.Generator(device="cpu").manual_seed(3)
+    per, rounds = int(args.round_pairs), int(args.rounds)
+    if per < 1 or rounds < 1:
+        raise SystemExit("--round-pairs and --rounds must be at least 1")
+    n = per * rounds
+    a = torch.randint(0, 256, (n, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
+    b = torch.randint(0, 256, (n, *IMAGE), dtype=torch.uint8, generator=gen).to(device)
+    y = (torch.rand(n, generator=gen) > 0.5).long().numpy()
+    anchors = min(512, n)
+    rows = []
+    for variant in ("padded", "unpadded"):
+        ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, cuda_graphs=device.type == "cuda",
+                             reward_bf16_training=device.type == "cuda", reward_fused_inference=False)
+        ens.pad_last_minibatch = variant == "padded"
+        rng = np.random.default_rng(0)
+        per_round = []
+        for r in range(1, rounds + 1):
+            k = r * per
+            common.synchronize(device)
+            t = time.perf_counter()
+            ens.accuracy(a[k - per:k], b[k - per:k], y[k - per:k])
+            ens.train_round(a[:k], b[:k], y[:k], epochs=5, batch_size=64, early_stop_acc=2.0, rng=rng)
+            ens.reward(torch.cat([a[:anchors], a[:k], b[:k]]), centred=False, ragged=True)
+            common.synchronize(device)
+            per_round.append(time.perf_counter() - t)
+        half = rounds // 2
+        rows.append({"part": "reward_rounds", "variant": variant, "rounds": rounds, "round_pairs": per,
+                     "cudnn_benchmark": bool(torch.backends.cudnn.benchmark), "total_s": round(sum(per_round), 3),
+                     "first_half_s": round(sum(per_round[:half]), 3), "second_half_s": round(sum(per_round[half:]), 3),
+                     "median_round_s": round(statistics.median(per_round), 4)})
+    torch.backends.cudnn.benchmark = False
     return rows
 
 
@@ -601,6 +650,10 @@ def table(rows: list[dict]) -> str:
             lines.append(f"reward training ({r['variant']}, cudnn.benchmark {r['cudnn_benchmark']}): one epoch over "
                          f"{r['pairs']:,} pairs {r['epoch_s']:.3f} s ({r['ms_per_minibatch']:.3f} ms per minibatch "
                          f"of 64 pairs, 3 members)")
+        elif p == "reward_rounds":
+            lines.append(f"reward rounds ({r['variant']}, cudnn.benchmark {r['cudnn_benchmark']}): {r['rounds']} rounds of "
+                         f"+{r['round_pairs']} pairs, 5 epochs each, {r['total_s']:.2f} s ({r['first_half_s']:.2f} + "
+                         f"{r['second_half_s']:.2f}; median round {r['median_round_s']:.3f} s)")
         elif p == "env":
             extra = f", physics graph alone {r['physics_graph_ms']:.3f} ms" if "physics_graph_ms" in r else ""
             lines.append(f"env {r['env']} x{r['num_envs']} ({r['backend']}): step {r['step_ms_synced']:.3f} ms synced, "
@@ -661,6 +714,9 @@ def main(argv=None) -> list[dict]:
                    help=f"reward part: which inference layouts to time (default all on CUDA: {','.join(REWARD_LAYOUTS)})")
     p.add_argument("--cudnn-benchmark", action="store_true", help="reward and reward_train parts: torch.backends.cudnn.benchmark")
     p.add_argument("--train-pairs", type=int, default=2000, help="reward_train part: labelled pairs of the timed epoch")
+    p.add_argument("--rounds", type=int, default=60, help="reward_rounds part: label rounds")
+    p.add_argument("--round-pairs", type=int, default=35,
+                   help="reward_rounds part: answered pairs each round adds (a C3 run: ~35 of 40)")
     p.add_argument("--env-counts", default="10,50", help="env part: env counts to time")
     p.add_argument("--env-steps", type=int, default=100, help="env part: steps per timed block")
     p.add_argument("--env", default="FrankaPushButton-v0")
@@ -702,7 +758,8 @@ def main(argv=None) -> list[dict]:
               "time": time.strftime("%Y-%m-%d %H:%M:%S")}
     print(f"device: {header['name']} ({device}), torch {torch.__version__}", flush=True)
     rows = [header]
-    parts = {"sac": bench_sac, "sac_streams": bench_sac_streams, "reward": bench_reward, "reward_train": bench_reward_train, "env": bench_env,
+    parts = {"sac": bench_sac, "sac_streams": bench_sac_streams, "reward": bench_reward, "reward_train": bench_reward_train,
+             "reward_rounds": bench_reward_rounds, "env": bench_env,
              "labels": bench_labels, "pool": bench_pool, "loop": bench_loop}
     for name in [x.strip() for x in args.parts.split(",") if x.strip()]:
         if name not in parts:
