@@ -250,9 +250,11 @@ def test_train_round_matches_separate_members_reference(grouped, pair_batch, pad
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("gemm", [False, True], ids=["grouped", "gemm"])
 def test_cuda_graph_training_matches_eager_on_cuda(gemm):
-    """On CUDA the full minibatches replay a captured graph: the same steps as the eager path
-    (plain SGD, so the parameters must agree to rounding), and with the fused capturable Adam of
-    the loops the same accuracy and nearly the same parameters."""
+    """On CUDA the full minibatches replay a captured graph, and the last, smaller one, padded
+    to the full size with rows of weight 0 (``pad_last_minibatch``, CUDA's default), a graph of
+    its own: the same steps as the eager path on the unpadded minibatches (plain SGD, so the
+    parameters must agree to rounding), and with the fused capturable Adam of the loops the same
+    accuracy and nearly the same parameters."""
     rng = np.random.default_rng(5)
     a, b, y = _brightness_pairs(200, rng)          # 3 full minibatches and a partial one an epoch
     for opt in ("sgd", "adam"):
@@ -262,10 +264,13 @@ def test_cuda_graph_training_matches_eager_on_cuda(gemm):
                                  reward_convs="gemm" if gemm else "auto")
             if opt == "sgd":
                 ens.opt = torch.optim.SGD(ens.net.parameters(), lr=0.05)
+            assert ens.pad_last_minibatch            # CUDA's default
+            ens.pad_last_minibatch = graphs          # the eager reference on the unpadded minibatches
             stats = ens.train_round(a, b, y, epochs=3, early_stop_acc=2.0, rng=np.random.default_rng(1))
             runs.append((ens, stats))
         (e0, s0), (e1, s1) = runs
-        assert len(e1._graphs) == 1 and e0._graphs is None     # the graph was captured and replayed
+        # the graphs were captured and replayed: the full minibatch's and the padded last one's
+        assert len(e1._graphs) == 2 and e0._graphs is None
         assert abs(s0["acc"] - s1["acc"]) < 0.02
         tol = dict(rtol=1e-3, atol=1e-5) if opt == "sgd" else dict(rtol=1e-2, atol=3e-4)
         for p0, p1 in zip(e0.net.parameters(), e1.net.parameters()):
