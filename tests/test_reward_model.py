@@ -517,3 +517,7 @@ def test_ragged_scoring_takes_few_shapes_and_the_same_rewards(n):
     seen.clear()
     ens.reward(imgs[:min(n, 50)], batch_size=64)
     assert seen == [min(n, 50)]
+    # a scoring copy (the loop's scorer, the probes' readouts) scores ragged calls the same way
+    copy_ = ens.inference_copy()
+    assert copy_.pad_last_minibatch
+    torch.testing.assert_close(copy_.reward(imgs, batch_size=64, ragged=True), plain, rtol=1e-5, atol=1e-6)

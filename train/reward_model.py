@@ -545,7 +545,7 @@ class RewardEnsemble:
         and ``features`` work; it cannot train). ``copy_weights_from`` refreshes it."""
         c = object.__new__(RewardEnsemble)
         for k in ("device", "bf16_inference", "bf16_training", "n_members", "image_size", "channels_last", "offset",
-                  "member_offsets", "scale", "clip", "pessimism"):
+                  "member_offsets", "scale", "clip", "pessimism", "pad_last_minibatch"):
             setattr(c, k, getattr(self, k))
         c.net = copy.deepcopy(self.net).eval()
         for p_ in c.net.parameters():
