@@ -397,7 +397,7 @@ def labels_section(run_dir: pathlib.Path) -> dict:
     can only reward the approach (results/learning section 14)."""
     records, _ = rundata.read_jsonl(run_dir / "labels.jsonl")
     rounds = sorted({int(r["round"]) for r in records})
-    events, _ = rundata.read_jsonl(run_dir / "events.jsonl") if (run_dir / "events.jsonl").exists() else ([], None)
+    events, _ = rundata.read_jsonl(run_dir / "events.jsonl")      # or events.jsonl.gz; [] without either
     freeze = next((int(e["env_steps"]) for e in events if e.get("event") == "freeze"), None)
     moved = object_moved(records)
     success = [bool(r["success_a"]) or bool(r["success_b"]) for r in records]

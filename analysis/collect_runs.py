@@ -5,10 +5,12 @@
     python analysis/collect_runs.py runs/sweep --to results/study --include-incomplete
 
 Per run directory (found as make_tables.py finds them: a config.json beside metrics.jsonl or
-summary.json) it copies ``config.json``, ``metrics.jsonl``, ``events.jsonl`` and ``summary.json``
-to ``<to>/<run directory name>/``, and ``labels.jsonl`` (the labelled pairs with the env's progress
-of each side, what the labels table reads) gzip-compressed as ``labels.jsonl.gz``: what analysis/
-reads, a few hundred KB at most. Checkpoints, replay buffers, label images, the label cache and
+summary.json) it copies ``config.json``, ``metrics.jsonl`` and ``summary.json`` to
+``<to>/<run directory name>/``, and ``events.jsonl`` (label rounds, reward updates, the freeze) and
+``labels.jsonl`` (the labelled pairs with the env's progress of each side, what the labels table
+reads) gzip-compressed as ``events.jsonl.gz`` and ``labels.jsonl.gz``: what analysis/ reads
+(``rundata.read_jsonl`` finds either name), a few hundred KB at most. Compressed, a run's events
+take ~1/5 of the room: committed results travel with every GPU call, 64 MiB in all. Checkpoints, replay buffers, label images, the label cache and
 TensorBoard files stay where they are.
 
 A run without ``summary.json`` ``complete: true`` is left out unless ``--include-incomplete`` (it
@@ -31,14 +33,24 @@ sys.path.insert(1, str(pathlib.Path(__file__).resolve().parents[1] / "train"))
 import rundata  # noqa: E402
 from sweep import RUN_IDENTITY  # noqa: E402  (standard library only at import)
 
-SMALL_FILES = ("config.json", "metrics.jsonl", "events.jsonl", "summary.json")
-LABELS_FILE = "labels.jsonl"     # copied compressed, as LABELS_FILE + ".gz"
+SMALL_FILES = ("config.json", "metrics.jsonl", "summary.json")
+COMPRESSED_FILES = ("events.jsonl", "labels.jsonl")     # copied compressed, as NAME + ".gz"
 
 
-def _labels_gz(src: pathlib.Path) -> bytes:
-    """``labels.jsonl`` gzip-compressed with no timestamp or name in the header, so the same file
-    always gives the same bytes (an unchanged run is recognised as such)."""
-    return gzip.compress(src.read_bytes(), compresslevel=9, mtime=0)
+def gz_bytes(data: bytes) -> bytes:
+    """``data`` gzip-compressed with no timestamp or name in the header, so the same file always
+    gives the same bytes (an unchanged run is recognised as such)."""
+    return gzip.compress(data, compresslevel=9, mtime=0)
+
+
+def _compressed(src: pathlib.Path, name: str) -> bytes | None:
+    """The run's ``name`` compressed (from ``name``, or ``name.gz`` as a collected run keeps it),
+    or None where it has neither."""
+    if (src / name).exists():
+        return gz_bytes((src / name).read_bytes())
+    if (src / (name + ".gz")).exists():
+        return (src / (name + ".gz")).read_bytes()
+    return None
 
 
 def _identity(config: dict | None) -> tuple:
@@ -80,8 +92,7 @@ def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: 
                 raise SystemExit(f"{dst} already holds another run ({_identity(theirs)}) than {src} "
                                  f"({_identity(run.config)}); rename one of them")
         files = [f for f in SMALL_FILES if (src / f).exists()]
-        labels = (_labels_gz(src / LABELS_FILE) if (src / LABELS_FILE).exists()
-                  else (src / (LABELS_FILE + ".gz")).read_bytes() if (src / (LABELS_FILE + ".gz")).exists() else None)
+        packed = {name + ".gz": data for name in COMPRESSED_FILES if (data := _compressed(src, name)) is not None}
         stated = {}
         if card:
             recorded = run.config.get("device_name")
@@ -102,20 +113,23 @@ def collect(roots, to: pathlib.Path, include_incomplete: bool = False, dry_run: 
         else:
             stated = None
         same = all((dst / f).exists() and (dst / f).read_bytes() == (src / f).read_bytes() for f in files)
-        gz = dst / (LABELS_FILE + ".gz")
-        same = same and (labels is None or (gz.exists() and gz.read_bytes() == labels))
-        if same and (stated is None or rundata.read_json(dst / rundata.CARD_FILE) == stated):
+        same = same and all((dst / g).exists() and (dst / g).read_bytes() == data for g, data in packed.items())
+        # a plain copy left from before the compressed ones would be read instead of them
+        stale = [dst / g[:-3] for g in packed if (dst / g[:-3]).exists() and (dst / g[:-3]).resolve() != (src / g[:-3]).resolve()]
+        if same and not stale and (stated is None or rundata.read_json(dst / rundata.CARD_FILE) == stated):
             done["unchanged"].append(str(dst))
             continue
         if not dry_run:
             dst.mkdir(parents=True, exist_ok=True)
             for f in files:
                 shutil.copy2(src / f, dst / f)
-            if labels is not None:
-                gz.write_bytes(labels)
+            for g, data in packed.items():
+                (dst / g).write_bytes(data)
+            for f in stale:
+                f.unlink()
             if stated is not None:
                 (dst / rundata.CARD_FILE).write_text(json.dumps(stated, indent=1) + "\n")
-        names = files + ([gz.name] if labels is not None else []) + ([rundata.CARD_FILE] if stated else [])
+        names = files + list(packed) + ([rundata.CARD_FILE] if stated else [])
         done["copied"].append(f"{src} -> {dst} ({', '.join(names)})")
     return done
 

@@ -1090,15 +1090,24 @@ def test_collect_runs_copies_the_small_files_only(runs_root, tmp_path):
     done = collect_runs.main([str(src), "--to", str(to)])
     assert len(done["copied"]) == 6 and done["skipped_incomplete"] == [str((src / "unfinished").resolve())]
     for d in to.iterdir():
-        assert sorted(p.name for p in d.iterdir()) == sorted(collect_runs.SMALL_FILES + ("labels.jsonl.gz",))
+        assert sorted(p.name for p in d.iterdir()) == sorted(collect_runs.SMALL_FILES + ("events.jsonl.gz", "labels.jsonl.gz"))
         for f in collect_runs.SMALL_FILES:
             assert (d / f).read_bytes() == (src / d.name / f).read_bytes()
-        # the labelled pairs, compressed: the same records, read by the analysis under either name
-        assert gzip.decompress((d / "labels.jsonl.gz").read_bytes()) == (src / d.name / "labels.jsonl").read_bytes()
+        # the events and the labelled pairs, compressed: the same records, read by the analysis under either name
+        for f in collect_runs.COMPRESSED_FILES:
+            assert gzip.decompress((d / (f + ".gz")).read_bytes()) == (src / d.name / f).read_bytes()
         assert rundata.load_run(d).labels == _jsonl(src / d.name / "labels.jsonl")
+        assert rundata.load_run(d).events == _jsonl(src / d.name / "events.jsonl")
     assert any((src / "a-s0").glob("checkpoint.pt"))                  # what stays behind
     assert collect_runs.main([str(src), "--to", str(to)])["unchanged"] and not collect_runs.main(
         [str(src), "--to", str(to)])["copied"]
+    # a collected run collected again (a results directory merged into another) stays compressed,
+    # and a plain events.jsonl left in the destination from before is replaced, not read instead
+    again = tmp_path / "again"
+    assert collect_runs.main([str(to), "--to", str(again)])["copied"]
+    assert sorted(p.name for p in (again / "a-s0").iterdir()) == sorted(p.name for p in (to / "a-s0").iterdir())
+    (to / "a-s0" / "events.jsonl").write_text('{"event": "stale"}\n')
+    assert collect_runs.main([str(src), "--to", str(to)])["copied"] and not (to / "a-s0" / "events.jsonl").exists()
     # the copies are what analysis reads: the same tables as from the originals
     t1 = {t.name: t.rows for t in make_tables.main(["--runs", str(to), "--out", str(tmp_path / "o1"), "--quiet"])}
     t2 = {t.name: t.rows for t in make_tables.main(["--runs", str(runs_root), "--bench", str(to), "--out",
