@@ -47,6 +47,7 @@ def test_defaults_per_device_without_touching_cuda():
     # CUDA: the measured best of docs/performance.md, no flag needed
     assert cuda.cuda_graphs and cuda.compile and cuda.compile_optimizer and cuda.stream_priorities
     assert cuda.cudnn_benchmark and cuda.reward_fused_inference and cuda.relabel_batch == 4096
+    assert cuda.reward_fixed_shapes and not cpu.reward_fixed_shapes
     assert cuda.compile_mode == "default" and cuda.reward_convs == "auto" and not cuda.reward_channels_last
     # the CPU: eager (no graphs, no compiling), per-member convolutions (auto), batches of 256
     assert not (cpu.cuda_graphs or cpu.compile or cpu.stream_priorities or cpu.cudnn_benchmark

@@ -497,15 +497,15 @@ def test_pessimism_is_the_mean_less_k_times_the_centred_spread():
 
 @pytest.mark.parametrize("n", [1, 5, 16, 17, 40, 100, 256, 300, 513])
 def test_ragged_scoring_takes_few_shapes_and_the_same_rewards(n):
-    """``reward(..., ragged=True)`` with ``pad_last_minibatch`` (CUDA's default; set here on the
-    CPU): the batches the network sees take a few shapes whatever the count (powers of two from
+    """``reward(..., ragged=True)`` with ``pad_last_minibatch`` (``SpeedConfig.reward_fixed_shapes``,
+    CUDA's default; set here on the CPU): the batches the network sees take a few shapes whatever the count (powers of two from
     16 below the batch size, the batch size above it), so cuDNN's benchmark mode does not tune
     again for every round's count, and the rewards are those of the plain call."""
     rng = np.random.default_rng(n)
     imgs = rng.integers(0, 256, (n, 128, 128, 3), dtype=np.uint8)
-    ens = RewardEnsemble(3, 128, seed=2)
-    plain = ens.reward(imgs, batch_size=64)
-    ens.pad_last_minibatch = True
+    plain = RewardEnsemble(3, 128, seed=2).reward(imgs, batch_size=64)
+    ens = RewardEnsemble(3, 128, seed=2, reward_fixed_shapes=True)      # the SpeedConfig field sets it
+    assert ens.pad_last_minibatch and not RewardEnsemble(3, 128, seed=2).pad_last_minibatch
     seen = []
     features = ens.net.features
     ens.net.features = lambda x, **kw: (seen.append(x.shape[0]), features(x, **kw))[1]

@@ -314,7 +314,7 @@ def bench_reward_rounds(args, device) -> list[dict]:
     (the held-out check, ``RewardEnsemble.accuracy``), training 5 epochs on every pair so far
     (early stop off) and scoring a growing set of frames (the stability check's anchors and
     labelled frames), with the loop's settings on CUDA (CUDA graphs, bfloat16 training, cuDNN's
-    benchmark mode). Per variant: "padded" (``pad_last_minibatch``: the last minibatch and the
+    benchmark mode). Per variant: "padded" (``SpeedConfig.reward_fixed_shapes``: the last minibatch and the
     ragged scoring in fixed shapes, CUDA's default since 2026-12-25h) and "unpadded" (each round's
     own sizes, as before); timed first, so that the full minibatch's tuning is not charged to the
     second. On the CPU both run the same work but padded adds the padding's rows (no tuning to
@@ -332,8 +332,8 @@ def bench_reward_rounds(args, device) -> list[dict]:
     rows = []
     for variant in ("padded", "unpadded"):
         ens = RewardEnsemble(3, IMAGE[0], device=device, seed=0, cuda_graphs=device.type == "cuda",
-                             reward_bf16_training=device.type == "cuda", reward_fused_inference=False)
-        ens.pad_last_minibatch = variant == "padded"
+                             reward_bf16_training=device.type == "cuda", reward_fused_inference=False,
+                             reward_fixed_shapes=variant == "padded")
         rng = np.random.default_rng(0)
         per_round = []
         for r in range(1, rounds + 1):

@@ -94,6 +94,13 @@ class SpeedConfig:
     reward_fused_inference: bool = False
     """CUDA, float32 scoring and relabelling: cuDNN's fused convolution + bias + ReLU kernels
     (the same function; +3% relabelling, H200). On by default on CUDA."""
+    reward_fixed_shapes: bool = False
+    """The reward model's ragged work in fixed shapes: each epoch's last, smaller minibatch padded
+    to the full size with rows of weight 0 (and replayed from a CUDA graph), the round's held-out
+    check and stability frames scored in a few batch sizes (``RewardEnsemble.pad_last_minibatch``;
+    the same numbers). With ``cudnn_benchmark`` every new shape was tuned again: 0.7-1 s on each
+    round with a new last-minibatch size, ~56-60 s per never-freezing run (H200, 2026-12-25h). On
+    by default on CUDA (on a CPU it only adds the padding's work)."""
     reward_channels_last: bool = False
     """The reward model's convolutions in NHWC layout (measured: no gain, H100)."""
     reward_first_layer_channels: int = 3
@@ -159,7 +166,7 @@ class SpeedConfig:
         touched), with the two opt-ins and then ``overrides`` (field names) applied."""
         cuda = torch.device(device).type == "cuda"
         fields = dict(cuda_graphs=cuda, compile=cuda, stream_priorities=cuda, cudnn_benchmark=cuda,
-                      reward_fused_inference=cuda, relabel_batch=4096 if cuda else 256)
+                      reward_fused_inference=cuda, reward_fixed_shapes=cuda, relabel_batch=4096 if cuda else 256)
         if fast_numerics:
             fields.update(dict.fromkeys(NUMERICS_FIELDS, True))
         if fast_schedule:

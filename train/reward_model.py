@@ -308,9 +308,10 @@ class RewardEnsemble:
             self._opt_step = fast.compile_fn(self._adam_step, speed, elementwise=True)
         self._graphs = fast.CudaGraphs(self.device) if self.cuda_graphs else None
         self._static: dict = {}        # per minibatch size (and padded or not): the graph's input buffers
-        # the last, smaller minibatch of an epoch padded to the full size (``_minibatch``): on CUDA,
+        # the last, smaller minibatch of an epoch padded to the full size (``_minibatch``) and the
+        # ragged scoring in a few shapes: SpeedConfig.reward_fixed_shapes, on by default on CUDA,
         # where each new input shape costs a cuDNN benchmark; elsewhere it would only add work
-        self.pad_last_minibatch = self.device.type == "cuda"
+        self.pad_last_minibatch = bool(speed.reward_fixed_shapes)
         self._loss_sum = torch.zeros((), device=self.device)
         self._correct = torch.zeros((), dtype=torch.long, device=self.device)
         self.rounds_trained = 0
@@ -489,7 +490,8 @@ class RewardEnsemble:
         """Gather the pairs ``idx`` (member-major, (n*bs,)) and take one step. Full-size
         minibatches are gathered into fixed input buffers, and on CUDA the step is the replay of
         a graph captured on them. The last, smaller minibatch of an epoch (``full`` False) runs
-        eagerly on its own size, or, with ``pad_last_minibatch`` (on CUDA), padded to
+        eagerly on its own size, or, with ``pad_last_minibatch`` (``SpeedConfig.reward_fixed_shapes``,
+        on by default on CUDA), padded to
         ``batch_size`` pairs a member with rows of weight 0 and replayed from a graph of its own:
         the same step (the loss is the mean over the real pairs, the padding adds no gradient),
         but one input shape for every round, where each new size of that minibatch had cuDNN's
